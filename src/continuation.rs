@@ -1,0 +1,225 @@
+//! A reusable homotopy driver over a parameter `σ ∈ [0, 1]`.
+//!
+//! [`continuation`] advances `σ` from 0 to 1 with an adaptive step: the step shrinks after a
+//! failed solve and grows after an easy success (few Newton iterations). Every solve is warm
+//! started from the previous converged solution. When the step falls below its minimum, the
+//! driver stops with [`ContinuationError::StepTooSmall`], which carries the last good solution
+//! and its `σ`, so no work is lost.
+//!
+//! The first use is the sensitivity ramp of the robust problem,
+//! `S(tf) = (1 - σ) S_nominal(tf)` ([`crate::robust`]); any other homotopy (for example a friction
+//! smoothing parameter) uses the same driver with its own step closure.
+
+use crate::solution::{SolveCounters, Solution};
+use serde::{Deserialize, Serialize};
+
+/// Step-size control of the continuation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ContinuationOptions {
+    /// First step in σ.
+    pub initial_step: f64,
+    /// Smallest step before giving up.
+    pub min_step: f64,
+    /// Largest step.
+    pub max_step: f64,
+    /// Factor applied to the step after an easy success (> 1).
+    pub growth: f64,
+    /// Factor applied to the step after a failure (in (0, 1)).
+    pub shrink: f64,
+    /// A solve with at most this many Newton iterations counts as easy.
+    pub easy_iterations: u64,
+    /// Bound on the number of attempted steps.
+    pub max_steps: usize,
+}
+
+impl Default for ContinuationOptions {
+    fn default() -> Self {
+        Self {
+            initial_step: 0.5,
+            min_step: 1e-3,
+            max_step: 1.0,
+            growth: 2.0,
+            shrink: 0.35,
+            easy_iterations: 5,
+            max_steps: 200,
+        }
+    }
+}
+
+impl ContinuationOptions {
+    /// Checks that the options are consistent.
+    pub fn validate(&self) -> Result<(), ContinuationError> {
+        let bad = |name: &'static str, value: f64| ContinuationError::InvalidOption { name, value };
+        if !(self.min_step > 0.0 && self.min_step.is_finite()) {
+            return Err(bad("min_step", self.min_step));
+        }
+        if !(self.max_step >= self.min_step && self.max_step.is_finite()) {
+            return Err(bad("max_step", self.max_step));
+        }
+        if !(self.initial_step >= self.min_step && self.initial_step <= self.max_step) {
+            return Err(bad("initial_step", self.initial_step));
+        }
+        if !(self.growth >= 1.0 && self.growth.is_finite()) {
+            return Err(bad("growth", self.growth));
+        }
+        if !(self.shrink > 0.0 && self.shrink < 1.0) {
+            return Err(bad("shrink", self.shrink));
+        }
+        if self.max_steps == 0 {
+            return Err(bad("max_steps", 0.0));
+        }
+        Ok(())
+    }
+}
+
+/// Errors of the continuation driver.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ContinuationError {
+    /// An option is out of range.
+    #[error("invalid continuation option {name} = {value}")]
+    InvalidOption {
+        /// Option name.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+    },
+    /// The step fell below `min_step`; the last converged solution is attached.
+    #[error(
+        "continuation stalled at σ = {sigma} (step {step:e} < minimum); last failure: {last_failure}"
+    )]
+    StepTooSmall {
+        /// σ of the last good solution.
+        sigma: f64,
+        /// The step that failed.
+        step: f64,
+        /// Why the last attempt failed.
+        last_failure: String,
+        /// The last converged solution, at `sigma`.
+        last_good: Box<Solution>,
+    },
+    /// `max_steps` attempts did not reach σ = 1; the last converged solution is attached.
+    #[error("continuation used its {max_steps} steps and stopped at σ = {sigma}")]
+    TooManySteps {
+        /// σ of the last good solution.
+        sigma: f64,
+        /// The limit.
+        max_steps: usize,
+        /// The last converged solution, at `sigma`.
+        last_good: Box<Solution>,
+    },
+}
+
+impl ContinuationError {
+    /// The last good solution, when the driver got that far.
+    pub fn last_good(&self) -> Option<&Solution> {
+        match self {
+            ContinuationError::StepTooSmall { last_good, .. }
+            | ContinuationError::TooManySteps { last_good, .. } => Some(last_good),
+            ContinuationError::InvalidOption { .. } => None,
+        }
+    }
+}
+
+/// One accepted continuation step.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ContinuationRecord {
+    /// σ reached.
+    pub sigma: f64,
+    /// Newton iterations it took.
+    pub iterations: u64,
+    /// Max-norm of the residual there.
+    pub residual_norm: f64,
+}
+
+/// The result of a completed continuation.
+#[derive(Clone, Debug)]
+pub struct ContinuationOutcome {
+    /// The solution at σ = 1.
+    pub solution: Solution,
+    /// Accepted steps in order.
+    pub path: Vec<ContinuationRecord>,
+    /// Attempts that failed and were retried with a smaller step.
+    pub rejected_steps: usize,
+    /// Work summed over every attempt, accepted or not.
+    pub counters: SolveCounters,
+}
+
+/// Runs the homotopy from `start` (the converged solution at σ = 0) to σ = 1.
+///
+/// `solve_at(σ, warm_start)` solves the problem at `σ` from the warm start. It returns a solution
+/// (accepted if [`Solution::converged`]) or an error message (treated as a failed step).
+pub fn continuation<F>(
+    options: &ContinuationOptions,
+    start: Solution,
+    mut solve_at: F,
+) -> Result<ContinuationOutcome, ContinuationError>
+where
+    F: FnMut(f64, &Solution) -> Result<Solution, String>,
+{
+    options.validate()?;
+    let mut sigma = 0.0;
+    let mut step = options.initial_step;
+    let mut current = start;
+    let mut path = Vec::new();
+    let mut counters = SolveCounters::default();
+    let mut rejected = 0;
+    let mut attempts = 0;
+    while sigma < 1.0 {
+        if attempts >= options.max_steps {
+            return Err(ContinuationError::TooManySteps {
+                sigma,
+                max_steps: options.max_steps,
+                last_good: Box::new(current),
+            });
+        }
+        attempts += 1;
+        let target = (sigma + step).min(1.0);
+        let failure = match solve_at(target, &current) {
+            Ok(sol) => {
+                counters.add(&sol.counters);
+                counters.continuation_steps += 1;
+                if sol.converged() {
+                    let iterations = sol.counters.newton_iterations;
+                    path.push(ContinuationRecord {
+                        sigma: target,
+                        iterations,
+                        residual_norm: sol.residual_norm,
+                    });
+                    sigma = target;
+                    current = sol;
+                    if iterations <= options.easy_iterations {
+                        step = (step * options.growth).min(options.max_step);
+                    }
+                    continue;
+                }
+                format!(
+                    "{:?} with residual {:e} at σ = {target}",
+                    sol.termination, sol.residual_norm
+                )
+            }
+            Err(message) => {
+                counters.continuation_steps += 1;
+                message
+            }
+        };
+        rejected += 1;
+        step *= options.shrink;
+        if step < options.min_step {
+            return Err(ContinuationError::StepTooSmall {
+                sigma,
+                step,
+                last_failure: failure,
+                last_good: Box::new(current),
+            });
+        }
+    }
+    current.counters = counters;
+    Ok(ContinuationOutcome {
+        solution: current,
+        path,
+        rejected_steps: rejected,
+        counters,
+    })
+}

@@ -1,0 +1,165 @@
+//! Typed errors, one enum per layer, joined in [`Error`].
+//!
+//! Outcomes are not errors: a Newton solve that stops at its iteration limit returns a solution
+//! whose [`crate::solution::Termination`] says so. Errors are reserved for invalid input and
+//! numerical breakdown, and every variant carries the context needed to act on it.
+
+pub use crate::continuation::ContinuationError;
+pub use crate::integrate::IntegrationError;
+pub use crate::nonlinear::NonlinearError;
+pub use crate::pmp::PmpError;
+
+/// Invalid problem definitions, found by [`crate::problem::ProblemBuilder::build`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ProblemError {
+    /// The plant has no state.
+    #[error("the plant has no states")]
+    NoStates,
+    /// The plant has no control.
+    #[error("the plant has no controls")]
+    NoControls,
+    /// `tf <= t0`.
+    #[error("tf must be greater than t0 (t0 = {t0}, tf = {tf})")]
+    EmptyHorizon {
+        /// Initial time.
+        t0: f64,
+        /// Final time.
+        tf: f64,
+    },
+    /// A vector has the wrong length.
+    #[error("{what}: expected {expected} values, found {found}")]
+    DimensionMismatch {
+        /// Which input.
+        what: &'static str,
+        /// Required length.
+        expected: usize,
+        /// Given length.
+        found: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("{what}: entry {index} is not finite")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+        /// Index of the entry.
+        index: usize,
+    },
+    /// A parameter to desensitize does not exist in the plant.
+    #[error("unknown parameter {name:?}; the plant has {available:?}")]
+    UnknownParameter {
+        /// The name asked for.
+        name: String,
+        /// The plant's parameter names.
+        available: Vec<String>,
+    },
+    /// A parameter was named twice.
+    #[error("parameter {name:?} is listed twice")]
+    DuplicateParameter {
+        /// The repeated name.
+        name: String,
+    },
+}
+
+/// Failures of the shooting method, found while solving.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ShootingError {
+    /// The shooting options are invalid.
+    #[error("invalid shooting option {name}: {reason}")]
+    InvalidOption {
+        /// Option name.
+        name: &'static str,
+        /// Why it is invalid.
+        reason: String,
+    },
+    /// The guess does not fit the problem.
+    #[error("guess: expected {expected} values per node, found {found}")]
+    GuessDimension {
+        /// Required length.
+        expected: usize,
+        /// Given length.
+        found: usize,
+    },
+    /// The guess contains NaN or infinity.
+    #[error("the guess is not finite at node {node}")]
+    GuessNonFinite {
+        /// Node index.
+        node: usize,
+    },
+    /// Integration of a shooting interval failed.
+    #[error("integration of shooting interval {interval} failed: {source}")]
+    Integration {
+        /// Interval index.
+        interval: usize,
+        /// The integrator's error.
+        #[source]
+        source: IntegrationError,
+    },
+    /// A pointwise evaluation of the Hamiltonian system failed.
+    #[error("shooting interval {interval}: {source}")]
+    Pmp {
+        /// Interval index.
+        interval: usize,
+        /// The PMP error.
+        #[source]
+        source: PmpError,
+    },
+    /// The nonlinear solver broke down.
+    #[error(transparent)]
+    Nonlinear(#[from] NonlinearError),
+}
+
+/// Any error of the library.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum Error {
+    /// Problem building.
+    #[error(transparent)]
+    Problem(#[from] ProblemError),
+    /// Integration.
+    #[error(transparent)]
+    Integration(#[from] IntegrationError),
+    /// Hamiltonian evaluation.
+    #[error(transparent)]
+    Pmp(#[from] PmpError),
+    /// Nonlinear solve.
+    #[error(transparent)]
+    Nonlinear(#[from] NonlinearError),
+    /// Shooting.
+    #[error(transparent)]
+    Shooting(#[from] ShootingError),
+    /// Continuation.
+    #[error(transparent)]
+    Continuation(#[from] Box<ContinuationError>),
+    /// A stage of a multi-stage solve did not converge; its last iterate is attached.
+    #[error("{stage} did not converge ({termination:?}, residual {residual_norm:e})")]
+    NotConverged {
+        /// Which stage.
+        stage: &'static str,
+        /// Why its solver stopped.
+        termination: crate::solution::Termination,
+        /// Residual max-norm of the last iterate.
+        residual_norm: f64,
+        /// The last iterate.
+        last: Box<crate::solution::Solution>,
+    },
+    /// File input/output.
+    #[error("I/O error on {path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// JSON (de)serialization.
+    #[error("JSON error in {path}: {source}")]
+    Json {
+        /// The file.
+        path: String,
+        /// The underlying error.
+        #[source]
+        source: serde_json::Error,
+    },
+}

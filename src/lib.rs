@@ -1,0 +1,79 @@
+//! # desens: robust trajectory planning by desensitized optimal control
+//!
+//! A control engineer plans a rest-to-rest motion of a nonlinear plant whose parameters are
+//! uncertain. `desens` augments the plant with the sensitivities `S = ∂x/∂η` of the uncertain
+//! parameters, imposes `S(t0) = S(tf) = 0`, and solves the resulting optimal-control problem by the
+//! indirect method (Pontryagin's minimum principle), following Boscariol & Gasparetto (2015).
+//! The user writes the dynamics `f` and the cost `L` once; everything else is derived by
+//! automatic differentiation.
+//!
+//! ## Map of the library
+//!
+//! | module | what it is for |
+//! |---|---|
+//! | [`plant`] | the [`plant::Plant`] trait: dynamics and cost, generic over an AD scalar |
+//! | [`pmp`] | automatic sensitivity augmentation, Hamiltonian, `u*`, costates, field Jacobian |
+//! | [`problem`] | [`problem::ProblemBuilder`]: horizon, boundary conditions, parameters to desensitize |
+//! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities |
+//! | [`nonlinear`] | Newton (line search) and Levenberg–Marquardt as argmin solvers on nalgebra 0.35 |
+//! | [`shooting`] | multiple shooting for the TPBVP, with the block-structured Jacobian |
+//! | [`continuation`] | adaptive homotopy driver that keeps the last good solution |
+//! | [`robust`] | nominal solve, embedding, and the σ-ramp of `S(tf)` to the robust plan |
+//! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde |
+//! | [`simulate`] | feed-forward evaluation of a plan on a perturbed plant |
+//! | [`cases`] | the paper's test cases as ready-made plants |
+//! | [`error`] | one typed error enum per layer |
+//!
+//! ## Example: a custom plant, planned nominally and robustly
+//!
+//! ```
+//! use desens::plant::{Plant, Scalar};
+//! use desens::problem::ProblemBuilder;
+//! use desens::shooting::{Guess, MultipleShooting};
+//!
+//! /// An undamped linear oscillator q'' = -k q + u, state [q, q'].
+//! #[derive(Clone)]
+//! struct Oscillator;
+//!
+//! impl Plant for Oscillator {
+//!     fn state_names(&self) -> Vec<String> { vec!["q".into(), "v".into()] }
+//!     fn control_names(&self) -> Vec<String> { vec!["u".into()] }
+//!     fn parameter_names(&self) -> Vec<String> { vec!["k".into()] }
+//!     fn nominal_parameters(&self) -> Vec<f64> { vec![4.0] }
+//!     fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]) {
+//!         dx[0] = x[1];
+//!         dx[1] = -p[0] * x[0] + u[0];
+//!     }
+//!     fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T { u[0] * u[0] * 0.5 }
+//!     fn control_affine(&self) -> bool { true }
+//!     fn cost_quadratic_in_control(&self) -> bool { true }
+//! }
+//!
+//! let robust = ProblemBuilder::new(Oscillator)
+//!     .horizon(0.0, 3.0)
+//!     .initial_state(&[0.0, 0.0])
+//!     .final_state(&[1.0, 0.0])
+//!     .desensitize(&["k"])
+//!     .build()?;
+//! let plan = desens::robust::solve_robust(&robust, &MultipleShooting::default(), &Default::default())?;
+//! assert!(plan.robust.converged());
+//! assert!(plan.robust.cost > plan.nominal.cost); // robustness costs effort
+//! let s_tf = plan.robust.sensitivity(3.0);
+//! assert!(s_tf.amax() < 1e-8); // S(tf) = 0
+//! # Ok::<(), desens::error::Error>(())
+//! ```
+
+pub mod cases;
+pub mod continuation;
+pub mod error;
+pub mod integrate;
+pub mod nonlinear;
+pub mod plant;
+pub mod pmp;
+pub mod problem;
+pub mod robust;
+pub mod shooting;
+pub mod simulate;
+pub mod solution;
+
+pub use error::Error;

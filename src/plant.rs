@@ -1,0 +1,90 @@
+//! The user's side of the library: a plant model written once, generic over the scalar type.
+//!
+//! A [`Plant`] states its dimensions, its dynamics `x' = f(t, x, u, p)` and its cost
+//! `J = φ(x(tf)) + ∫ L(t, x, u) dt`. Every method is generic over a [`Scalar`], a forward-mode
+//! automatic-differentiation number from `num-dual` (plain `f64` included). The library evaluates
+//! the same code with nested dual numbers to obtain every derivative the indirect method needs:
+//! `f_x`, `f_η` for the sensitivity equations, the Hamiltonian gradient for the costates, and the
+//! derivatives of those for the shooting Jacobian. No derivative is ever written by hand.
+//!
+//! ```
+//! use desens::plant::{Plant, Scalar};
+//!
+//! /// A double integrator q'' = u with the state x = [q, q'].
+//! struct DoubleIntegrator;
+//!
+//! impl Plant for DoubleIntegrator {
+//!     fn state_names(&self) -> Vec<String> { vec!["q".into(), "q'".into()] }
+//!     fn control_names(&self) -> Vec<String> { vec!["u".into()] }
+//!     fn parameter_names(&self) -> Vec<String> { vec![] }
+//!     fn nominal_parameters(&self) -> Vec<f64> { vec![] }
+//!     fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], _p: &[T], dx: &mut [T]) {
+//!         dx[0] = x[1];
+//!         dx[1] = u[0];
+//!     }
+//!     fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T {
+//!         u[0] * u[0] * 0.5
+//!     }
+//!     fn control_affine(&self) -> bool { true }
+//!     fn cost_quadratic_in_control(&self) -> bool { true }
+//! }
+//! # let _ = DoubleIntegrator.states();
+//! ```
+
+use num_dual::DualNum;
+
+/// The scalar type a plant is evaluated with: `f64` or any (nested) `num-dual` number over `f64`.
+pub trait Scalar: DualNum<Primitive = f64> + Copy {}
+impl<T: DualNum<Primitive = f64> + Copy> Scalar for T {}
+
+/// A controlled plant `x' = f(t, x, u, p)` with a Bolza cost.
+///
+/// Requirements: `f`, `L` and `φ` must be at least three times differentiable in `x`, `u` and the
+/// desensitized parameters where the solver integrates (the shooting Jacobian of a desensitized
+/// problem contains third derivatives of `f`). Non-smooth terms such as `sign()` are allowed where
+/// the caller handles the switching (events) or smooths them.
+pub trait Plant {
+    /// Names of the state components, one per state (their number is `n`).
+    fn state_names(&self) -> Vec<String>;
+    /// Names of the control inputs (their number is `m`).
+    fn control_names(&self) -> Vec<String>;
+    /// Names of the model parameters (their number is `p`); uncertain ones are chosen by name.
+    fn parameter_names(&self) -> Vec<String>;
+    /// Nominal values of the parameters, in the order of [`Plant::parameter_names`].
+    fn nominal_parameters(&self) -> Vec<f64>;
+
+    /// The dynamics `dx = f(t, x, u, p)`; `dx` has length `n` and arrives filled with zeros.
+    fn dynamics<T: Scalar>(&self, t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]);
+
+    /// The running cost `L(t, x, u)`.
+    fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T;
+
+    /// The terminal cost `φ(x(tf))`; zero by default.
+    fn terminal_cost<T: Scalar>(&self, _x: &[T]) -> T {
+        T::from(0.0)
+    }
+
+    /// True when `f` is affine in `u`. Together with [`Plant::cost_quadratic_in_control`] it makes
+    /// `H` quadratic in `u`, and `u*` then follows from one Newton step on `∂H/∂u = 0`.
+    fn control_affine(&self) -> bool {
+        false
+    }
+
+    /// True when `L` is quadratic (or affine) in `u`.
+    fn cost_quadratic_in_control(&self) -> bool {
+        false
+    }
+
+    /// Number of states `n`.
+    fn states(&self) -> usize {
+        self.state_names().len()
+    }
+    /// Number of controls `m`.
+    fn controls(&self) -> usize {
+        self.control_names().len()
+    }
+    /// Number of parameters `p`.
+    fn parameters(&self) -> usize {
+        self.parameter_names().len()
+    }
+}

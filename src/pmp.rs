@@ -1,0 +1,695 @@
+//! The indirect method, derived automatically: sensitivity augmentation and Pontryagin's
+//! minimum principle.
+//!
+//! Given a [`Plant`] with `n` states, `m` controls and the indices of `q` parameters η to
+//! desensitize, [`HamiltonianSystem`] builds
+//!
+//! * the augmented state `z = [x, S₁, …, S_q]` (length `N = n(1+q)`), with
+//!   `S_j' = f_x S_j + f_{η_j}`. Each `S_j'` is one directional derivative of `f` in the direction
+//!   `(x, η) += ε (S_j, e_j)`, evaluated with a dual number, so the sensitivity equations cost one
+//!   plant evaluation each and are never written by hand;
+//! * the Hamiltonian `H = L + λᵀ F(z, u)`;
+//! * the optimal control `u*(t, z, λ)` from `∂H/∂u = 0`: one Newton step when `H` is quadratic in
+//!   `u` (control-affine plant, quadratic cost), a pointwise Newton solve otherwise. The strong
+//!   Legendre–Clebsch condition `H_uu ≻ 0` is checked at every evaluation;
+//! * the Hamiltonian vector field `y' = G(t, y)`, `y = [z, λ]`,
+//!   `G = [∂H/∂λ, -∂H/∂z]` evaluated at `u*`;
+//! * the Jacobian–vector product `G_y v` for the variational equations of the shooting method. The
+//!   control's dependence on `y` enters through the implicit-function theorem,
+//!   `u*_y v = -H_uu⁻¹ H_uy v`, obtained by evaluating `∂H/∂u` in dual numbers at the converged
+//!   `ū`, which is exact to first order.
+//!
+//! Derivative orders: `F` contains `f_x`, `G` contains `F_z`, and `G_y` contains `F_zz`, so the
+//! plant is evaluated with up to three nested [`num_dual::Dual`] levels. All buffers are
+//! `SmallVec`s with inline storage, so evaluations do not allocate for `2N ≤ 32`.
+
+use crate::plant::{Plant, Scalar};
+use nalgebra::{DMatrix, DVector};
+use num_dual::Dual;
+use smallvec::SmallVec;
+use std::cell::{Ref, RefCell};
+
+/// Inline buffer used in the hot evaluation loops.
+pub(crate) type Buf<T> = SmallVec<[T; 8]>;
+
+/// Builds a [`Buf`] in place (no by-value return of the inline storage).
+macro_rules! buf {
+    ($n:expr, $v:expr) => {{
+        let mut b = Buf::new();
+        b.resize($n, $v);
+        b
+    }};
+}
+
+/// Lifts a slice into a [`Buf`] of duals with zero derivative, in place.
+macro_rules! lift {
+    ($v:expr) => {{
+        let mut b = Buf::new();
+        b.extend($v.iter().map(|&a| Dual::from_re(a)));
+        b
+    }};
+}
+
+/// Failures of the pointwise PMP evaluations.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum PmpError {
+    /// `H_uu` is not positive definite at this point, so `∂H/∂u = 0` is not a minimum.
+    #[error("the Legendre–Clebsch condition fails at t = {time}: H_uu is not positive definite")]
+    LegendreClebsch {
+        /// Time of the evaluation.
+        time: f64,
+    },
+    /// The pointwise Newton solve of `∂H/∂u = 0` did not converge.
+    #[error("∂H/∂u = 0 not solved at t = {time}: |∂H/∂u| = {residual:e} after {iterations} Newton steps")]
+    ControlNotConverged {
+        /// Time of the evaluation.
+        time: f64,
+        /// Last residual max-norm.
+        residual: f64,
+        /// Newton steps taken.
+        iterations: usize,
+    },
+    /// The plant or the cost produced NaN or infinity.
+    #[error("the plant or cost produced a non-finite value at t = {time}")]
+    NonFinite {
+        /// Time of the evaluation.
+        time: f64,
+    },
+}
+
+/// Control solution at one point: `ū` and `H_uu⁻¹` there.
+#[derive(Clone, Debug)]
+struct ControlPoint {
+    t: f64,
+    y: Buf<f64>,
+    u: Buf<f64>,
+    huu_inv: Buf<f64>,
+}
+
+/// Field Jacobian at one point.
+#[derive(Clone, Debug)]
+struct JacobianPoint {
+    t: f64,
+    y: Vec<f64>,
+    jac: DMatrix<f64>,
+}
+
+/// Automatic desensitization and PMP derivation for a plant.
+#[derive(Debug)]
+pub struct HamiltonianSystem<P: Plant> {
+    plant: P,
+    n: usize,
+    m: usize,
+    parameters: Vec<f64>,
+    desensitized: Vec<usize>,
+    quadratic: bool,
+    cache: RefCell<Option<ControlPoint>>,
+    jacobian_cache: RefCell<Option<JacobianPoint>>,
+}
+
+impl<P: Plant + Clone> Clone for HamiltonianSystem<P> {
+    fn clone(&self) -> Self {
+        Self {
+            plant: self.plant.clone(),
+            n: self.n,
+            m: self.m,
+            parameters: self.parameters.clone(),
+            desensitized: self.desensitized.clone(),
+            quadratic: self.quadratic,
+            cache: RefCell::new(None),
+            jacobian_cache: RefCell::new(None),
+        }
+    }
+}
+
+
+/// Solves the small dense system `A x = b` (row-major `A`, `k × k`) in place; `false` if singular.
+fn solve_small(a: &mut [f64], b: &mut [f64], k: usize) -> bool {
+    // Gaussian elimination with partial pivoting.
+    for col in 0..k {
+        let mut piv = col;
+        for r in col + 1..k {
+            if a[r * k + col].abs() > a[piv * k + col].abs() {
+                piv = r;
+            }
+        }
+        if a[piv * k + col].abs() < 1e-300 || !a[piv * k + col].is_finite() {
+            return false;
+        }
+        if piv != col {
+            for c in 0..k {
+                a.swap(col * k + c, piv * k + c);
+            }
+            b.swap(col, piv);
+        }
+        let d = a[col * k + col];
+        for r in col + 1..k {
+            let factor = a[r * k + col] / d;
+            if factor != 0.0 {
+                for c in col..k {
+                    a[r * k + c] -= factor * a[col * k + c];
+                }
+                b[r] -= factor * b[col];
+            }
+        }
+    }
+    for col in (0..k).rev() {
+        let mut s = b[col];
+        for c in col + 1..k {
+            s -= a[col * k + c] * b[c];
+        }
+        b[col] = s / a[col * k + col];
+    }
+    true
+}
+
+/// Cholesky test of positive definiteness for a small symmetric matrix (row-major).
+fn positive_definite(a: &[f64], k: usize) -> bool {
+    let mut l: Buf<f64> = buf!(k * k, 0.0);
+    for i in 0..k {
+        for j in 0..=i {
+            let mut s = a[i * k + j];
+            for p in 0..j {
+                s -= l[i * k + p] * l[j * k + p];
+            }
+            if i == j {
+                if !(s > 0.0) {
+                    return false;
+                }
+                l[i * k + i] = s.sqrt();
+            } else {
+                l[i * k + j] = s / l[j * k + j];
+            }
+        }
+    }
+    true
+}
+
+impl<P: Plant> HamiltonianSystem<P> {
+    /// Builds the system for `plant` with parameter values `parameters` and the parameter indices
+    /// to desensitize. Dimensions are checked by [`crate::problem::ProblemBuilder`]; this
+    /// constructor trusts them.
+    pub fn new(plant: P, parameters: Vec<f64>, desensitized: Vec<usize>) -> Self {
+        let n = plant.states();
+        let m = plant.controls();
+        let quadratic = plant.control_affine() && plant.cost_quadratic_in_control();
+        Self {
+            plant,
+            n,
+            m,
+            parameters,
+            desensitized,
+            quadratic,
+            cache: RefCell::new(None),
+            jacobian_cache: RefCell::new(None),
+        }
+    }
+
+    /// The plant.
+    pub fn plant(&self) -> &P {
+        &self.plant
+    }
+    /// Number of plant states `n`.
+    pub fn states(&self) -> usize {
+        self.n
+    }
+    /// Number of controls `m`.
+    pub fn controls(&self) -> usize {
+        self.m
+    }
+    /// Number of desensitized parameters `q`.
+    pub fn desensitized(&self) -> &[usize] {
+        &self.desensitized
+    }
+    /// Parameter values used by the dynamics.
+    pub fn parameters(&self) -> &[f64] {
+        &self.parameters
+    }
+    /// Length `N = n(1+q)` of the augmented state `z`.
+    pub fn augmented_states(&self) -> usize {
+        self.n * (1 + self.desensitized.len())
+    }
+    /// Length `2N` of the Hamiltonian state `y = [z, λ]`.
+    pub fn dimension(&self) -> usize {
+        2 * self.augmented_states()
+    }
+    /// True when `u*` comes from a single Newton step.
+    pub fn is_quadratic_in_control(&self) -> bool {
+        self.quadratic
+    }
+
+    /// Augmented dynamics `F(z, u)`: the plant and its sensitivity equations.
+    pub fn augmented_dynamics<T: Scalar>(&self, t: f64, z: &[T], u: &[T], out: &mut [T]) {
+        let n = self.n;
+        let mut p: Buf<T> = Buf::new();
+        p.extend(self.parameters.iter().map(|&a| T::from(a)));
+        if self.desensitized.is_empty() {
+            out[..n].fill(T::from(0.0));
+            self.plant.dynamics(t, &z[..n], u, &p, &mut out[..n]);
+            return;
+        }
+        let ud = lift!(u);
+        let mut xd: Buf<Dual<T>> = buf!(n, Dual::from_re(T::from(0.0)));
+        let mut pd: Buf<Dual<T>> = lift!(&p);
+        let mut fd: Buf<Dual<T>> = buf!(n, Dual::from_re(T::from(0.0)));
+        for (j, &eta) in self.desensitized.iter().enumerate() {
+            let s = &z[n * (1 + j)..n * (2 + j)];
+            for i in 0..n {
+                xd[i] = Dual::new(z[i], s[i]);
+            }
+            for (k, pk) in pd.iter_mut().enumerate() {
+                pk.eps = T::from(if k == eta { 1.0 } else { 0.0 });
+            }
+            fd.fill(Dual::from_re(T::from(0.0)));
+            self.plant.dynamics(t, &xd, &ud, &pd, &mut fd);
+            for i in 0..n {
+                if j == 0 {
+                    out[i] = fd[i].re;
+                }
+                out[n * (1 + j) + i] = fd[i].eps;
+            }
+        }
+    }
+
+    /// Hamiltonian `H = L + λᵀ F(z, u)`.
+    pub fn hamiltonian<T: Scalar>(&self, t: f64, z: &[T], lambda: &[T], u: &[T]) -> T {
+        let nz = self.augmented_states();
+        let mut f: Buf<T> = buf!(nz, T::from(0.0));
+        self.augmented_dynamics(t, z, u, &mut f);
+        let mut h = self.plant.running_cost(t, &z[..self.n], u);
+        for i in 0..nz {
+            h += lambda[i] * f[i];
+        }
+        h
+    }
+
+    /// `∂H/∂u` into `out` (length `m`).
+    pub fn hamiltonian_control_gradient<T: Scalar>(
+        &self,
+        t: f64,
+        z: &[T],
+        lambda: &[T],
+        u: &[T],
+        out: &mut [T],
+    ) {
+        let zd = lift!(z);
+        let ld = lift!(lambda);
+        let mut ud = lift!(u);
+        for a in 0..self.m {
+            ud[a].eps = T::from(1.0);
+            out[a] = self.hamiltonian(t, &zd, &ld, &ud).eps;
+            ud[a].eps = T::from(0.0);
+        }
+    }
+
+    /// `∂H/∂z` into `out` (length `N`).
+    pub fn hamiltonian_state_gradient<T: Scalar>(
+        &self,
+        t: f64,
+        z: &[T],
+        lambda: &[T],
+        u: &[T],
+        out: &mut [T],
+    ) {
+        let mut zd = lift!(z);
+        let ld = lift!(lambda);
+        let ud = lift!(u);
+        for i in 0..self.augmented_states() {
+            zd[i].eps = T::from(1.0);
+            out[i] = self.hamiltonian(t, &zd, &ld, &ud).eps;
+            zd[i].eps = T::from(0.0);
+        }
+    }
+
+    /// `H_uu` (row-major `m × m`) at a point, in `f64`.
+    fn hamiltonian_control_hessian(&self, t: f64, z: &[f64], lambda: &[f64], u: &[f64]) -> Buf<f64> {
+        let m = self.m;
+        let zd: Buf<Dual<Dual<f64>>> = z.iter().map(|&a| Dual::from_re(Dual::from_re(a))).collect();
+        let ld: Buf<Dual<Dual<f64>>> =
+            lambda.iter().map(|&a| Dual::from_re(Dual::from_re(a))).collect();
+        let mut hess: Buf<f64> = buf!(m * m, 0.0);
+        for a in 0..m {
+            for b in a..m {
+                let ud: Buf<Dual<Dual<f64>>> = (0..m)
+                    .map(|c| {
+                        Dual::new(
+                            Dual::new(u[c], if c == b { 1.0 } else { 0.0 }),
+                            Dual::new(if c == a { 1.0 } else { 0.0 }, 0.0),
+                        )
+                    })
+                    .collect();
+                let h = self.hamiltonian(t, &zd, &ld, &ud).eps.eps;
+                hess[a * m + b] = h;
+                hess[b * m + a] = h;
+            }
+        }
+        hess
+    }
+
+    /// The optimal control `u*(t, y)` with `H_uu⁻¹`, cached for the last point.
+    fn control_point(&self, t: f64, y: &[f64]) -> Result<Ref<'_, ControlPoint>, PmpError> {
+        let hit = matches!(self.cache.borrow().as_ref(), Some(cp) if cp.t == t && cp.y.as_slice() == y);
+        if !hit {
+            let cp = self.solve_control(t, y)?;
+            *self.cache.borrow_mut() = Some(cp);
+        }
+        Ref::filter_map(self.cache.borrow(), |c| c.as_ref()).map_err(|_| PmpError::NonFinite { time: t })
+    }
+
+    fn solve_control(&self, t: f64, y: &[f64]) -> Result<ControlPoint, PmpError> {
+        let nz = self.augmented_states();
+        let m = self.m;
+        let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
+        let mut u: Buf<f64> = buf!(m, 0.0);
+        let mut g: Buf<f64> = buf!(m, 0.0);
+        let max_steps = if self.quadratic { 1 } else { 30 };
+        let mut residual = f64::INFINITY;
+        let mut hess: Buf<f64> = SmallVec::new();
+        for step in 0..=max_steps {
+            self.hamiltonian_control_gradient(t, z, lambda, &u, &mut g);
+            residual = g.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
+            if !residual.is_finite() {
+                return Err(PmpError::NonFinite { time: t });
+            }
+            let scale = 1.0 + u.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
+            hess = self.hamiltonian_control_hessian(t, z, lambda, &u);
+            if hess.iter().any(|h| !h.is_finite()) {
+                return Err(PmpError::NonFinite { time: t });
+            }
+            if !positive_definite(&hess, m) {
+                return Err(PmpError::LegendreClebsch { time: t });
+            }
+            if step == max_steps || (step > 0 && residual <= 1e-13 * scale) {
+                break;
+            }
+            let mut a = hess.clone();
+            let mut delta: Buf<f64> = g.iter().map(|v| -v).collect();
+            if !solve_small(&mut a, &mut delta, m) {
+                return Err(PmpError::LegendreClebsch { time: t });
+            }
+            let dmax = delta.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
+            for a in 0..m {
+                u[a] += delta[a];
+            }
+            if self.quadratic {
+                // One exact step; the Hessian is independent of u.
+                residual = 0.0;
+                break;
+            }
+            if dmax <= 1e-14 * scale {
+                break;
+            }
+        }
+        if !self.quadratic && residual > 1e-8 * (1.0 + u.iter().fold(0.0_f64, |a, v| a.max(v.abs()))) {
+            return Err(PmpError::ControlNotConverged {
+                time: t,
+                residual,
+                iterations: max_steps,
+            });
+        }
+        // H_uu⁻¹ column by column.
+        let mut huu_inv: Buf<f64> = buf!(m * m, 0.0);
+        for col in 0..m {
+            let mut a = hess.clone();
+            let mut e: Buf<f64> = buf!(m, 0.0);
+            e[col] = 1.0;
+            if !solve_small(&mut a, &mut e, m) {
+                return Err(PmpError::LegendreClebsch { time: t });
+            }
+            for r in 0..m {
+                huu_inv[r * m + col] = e[r];
+            }
+        }
+        if u.iter().any(|v| !v.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        Ok(ControlPoint {
+            t,
+            y: y.iter().copied().collect(),
+            u,
+            huu_inv,
+        })
+    }
+
+    /// The optimal control `u*(t, y)` into `u` (length `m`).
+    pub fn optimal_control(&self, t: f64, y: &[f64], u: &mut [f64]) -> Result<(), PmpError> {
+        let cp = self.control_point(t, y)?;
+        u.copy_from_slice(&cp.u);
+        Ok(())
+    }
+
+    /// `G(t, y)` for a given control (generic; used with dual numbers for the Jacobian).
+    fn field_with_control<T: Scalar>(&self, t: f64, y: &[T], u: &[T], out: &mut [T]) {
+        let nz = self.augmented_states();
+        let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
+        let (dz, dl) = out.split_at_mut(nz);
+        self.augmented_dynamics(t, z, u, dz);
+        self.hamiltonian_state_gradient(t, z, lambda, u, &mut dl[..nz]);
+        for v in dl.iter_mut() {
+            *v = -*v;
+        }
+    }
+
+    /// The Hamiltonian vector field `y' = G(t, y) = [∂H/∂λ, -∂H/∂z]` at `u*(t, y)`.
+    pub fn field(&self, t: f64, y: &[f64], out: &mut [f64]) -> Result<(), PmpError> {
+        let cp = self.control_point(t, y)?;
+        self.field_with_control(t, y, &cp.u, out);
+        if out.iter().any(|v| !v.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        Ok(())
+    }
+
+    /// `G_y(t, y) v` by one forward-mode pass through the whole field (a second, independent
+    /// AD route to the same quantity as [`Self::field_jacobian_vector`]; used to cross-check it).
+    pub fn field_jacobian_vector_forward(
+        &self,
+        t: f64,
+        y: &[f64],
+        v: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), PmpError> {
+        let cp = self.control_point(t, y)?;
+        let nz = self.augmented_states();
+        let m = self.m;
+        let yd: Buf<Dual<f64>> = y.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
+        // u*(y + εv) = ū - H_uu⁻¹ H_u(y + εv, ū) to first order in ε.
+        let ubar: Buf<Dual<f64>> = cp.u.iter().map(|&a| Dual::from_re(a)).collect();
+        let mut hu: Buf<Dual<f64>> = buf!(m, Dual::from_re(0.0));
+        self.hamiltonian_control_gradient(t, &yd[..nz], &yd[nz..], &ubar, &mut hu);
+        let mut ud = ubar.clone();
+        for a in 0..m {
+            let mut du = 0.0;
+            for b in 0..m {
+                du -= cp.huu_inv[a * m + b] * hu[b].eps;
+            }
+            ud[a].eps = du;
+        }
+        let mut od: Buf<Dual<f64>> = buf!(2 * nz, Dual::from_re(0.0));
+        self.field_with_control(t, &yd, &ud, &mut od);
+        for (o, d) in out.iter_mut().zip(&od) {
+            *o = d.eps;
+        }
+        if out.iter().any(|v| !v.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        Ok(())
+    }
+
+    /// The Jacobian–vector product `G_y(t, y) v`, from the cached Jacobian at `(t, y)`.
+    pub fn field_jacobian_vector(
+        &self,
+        t: f64,
+        y: &[f64],
+        v: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), PmpError> {
+        self.ensure_jacobian(t, y)?;
+        let cache = self.jacobian_cache.borrow();
+        let Some(jp) = cache.as_ref() else {
+            return Err(PmpError::NonFinite { time: t });
+        };
+        let d = jp.jac.nrows();
+        for (r, o) in out.iter_mut().enumerate().take(d) {
+            let mut s = 0.0;
+            for (c, vc) in v.iter().enumerate().take(d) {
+                s += jp.jac[(r, c)] * vc;
+            }
+            *o = s;
+        }
+        Ok(())
+    }
+
+    /// The full Jacobian `G_y` (2N × 2N) of the Hamiltonian vector field.
+    ///
+    /// `G = 𝕁 ∇Ĥ` with the reduced Hamiltonian `Ĥ(y) = H(y, u*(y))` and `𝕁 = [[0, I], [-I, 0]]`,
+    /// so `G_y = 𝕁 (H_yy - H_yu H_uu⁻¹ H_uy)`. The Hessian blocks come from second-order duals:
+    /// `H_zz` (`N(N+1)/2` passes), `H_zu`, and `F_z`, `F_u` (first-order passes; `H_λλ = 0`).
+    pub fn field_jacobian(&self, t: f64, y: &[f64]) -> Result<DMatrix<f64>, PmpError> {
+        self.ensure_jacobian(t, y)?;
+        let cache = self.jacobian_cache.borrow();
+        cache
+            .as_ref()
+            .map(|jp| jp.jac.clone())
+            .ok_or(PmpError::NonFinite { time: t })
+    }
+
+    fn ensure_jacobian(&self, t: f64, y: &[f64]) -> Result<(), PmpError> {
+        if let Some(jp) = self.jacobian_cache.borrow().as_ref() {
+            if jp.t == t && jp.y.as_slice() == y {
+                return Ok(());
+            }
+        }
+        let cp = self.control_point(t, y)?;
+        let jac = self.compute_field_jacobian(t, y, &cp);
+        if jac.iter().any(|v| !v.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        *self.jacobian_cache.borrow_mut() = Some(JacobianPoint {
+            t,
+            y: y.to_vec(),
+            jac,
+        });
+        Ok(())
+    }
+
+    fn compute_field_jacobian(&self, t: f64, y: &[f64], cp: &ControlPoint) -> DMatrix<f64> {
+        let nz = self.augmented_states();
+        let m = self.m;
+        let d = 2 * nz;
+        let (z, lambda) = (&y[..nz], &y[nz..d]);
+        type D2 = Dual<Dual<f64>>;
+        let c2 = |a: f64| -> D2 { Dual::from_re(Dual::from_re(a)) };
+        // Second-order blocks H_zz and H_zu.
+        let mut zdd: Buf<D2> = Buf::new();
+        zdd.extend(z.iter().map(|&a| c2(a)));
+        let mut ldd: Buf<D2> = Buf::new();
+        ldd.extend(lambda.iter().map(|&a| c2(a)));
+        let mut udd: Buf<D2> = Buf::new();
+        udd.extend(cp.u.iter().map(|&a| c2(a)));
+        let mut hzz = DMatrix::<f64>::zeros(nz, nz);
+        for a in 0..nz {
+            zdd[a].eps.re = 1.0;
+            for b in a..nz {
+                zdd[b].re.eps = 1.0;
+                let h = self.hamiltonian(t, &zdd, &ldd, &udd).eps.eps;
+                hzz[(a, b)] = h;
+                hzz[(b, a)] = h;
+                zdd[b].re.eps = 0.0;
+            }
+            zdd[a].eps.re = 0.0;
+        }
+        let mut hzu = DMatrix::<f64>::zeros(nz, m);
+        for a in 0..nz {
+            zdd[a].eps.re = 1.0;
+            for c in 0..m {
+                udd[c].re.eps = 1.0;
+                hzu[(a, c)] = self.hamiltonian(t, &zdd, &ldd, &udd).eps.eps;
+                udd[c].re.eps = 0.0;
+            }
+            zdd[a].eps.re = 0.0;
+        }
+        // First-order blocks F_z and F_u.
+        let mut zd: Buf<Dual<f64>> = lift!(z);
+        let mut ud: Buf<Dual<f64>> = lift!(&cp.u);
+        let mut fd: Buf<Dual<f64>> = buf!(nz, Dual::from_re(0.0));
+        let mut fz = DMatrix::<f64>::zeros(nz, nz);
+        for i in 0..nz {
+            zd[i].eps = 1.0;
+            self.augmented_dynamics(t, &zd, &ud, &mut fd);
+            for j in 0..nz {
+                fz[(j, i)] = fd[j].eps;
+            }
+            zd[i].eps = 0.0;
+        }
+        let mut fu = DMatrix::<f64>::zeros(nz, m);
+        for c in 0..m {
+            ud[c].eps = 1.0;
+            self.augmented_dynamics(t, &zd, &ud, &mut fd);
+            for j in 0..nz {
+                fu[(j, c)] = fd[j].eps;
+            }
+            ud[c].eps = 0.0;
+        }
+        let huu_inv = DMatrix::from_row_slice(m, m, &cp.huu_inv);
+        // H_uy = [H_zuᵀ, F_uᵀ] (m × d).
+        let mut huy = DMatrix::<f64>::zeros(m, d);
+        huy.view_mut((0, 0), (m, nz)).copy_from(&hzu.transpose());
+        huy.view_mut((0, nz), (m, nz)).copy_from(&fu.transpose());
+        let k = &huu_inv * &huy; // u*_y = -k
+        let mut jac = DMatrix::<f64>::zeros(d, d);
+        // Rows of z': [F_z, 0] - F_u k.
+        jac.view_mut((0, 0), (nz, nz)).copy_from(&fz);
+        let fk = &fu * &k;
+        let mut top = jac.view_mut((0, 0), (nz, d));
+        top -= &fk;
+        // Rows of λ': -([H_zz, F_zᵀ] - H_zu k).
+        let hk = &hzu * &k;
+        for r in 0..nz {
+            for c in 0..nz {
+                jac[(nz + r, c)] = -(hzz[(r, c)] - hk[(r, c)]);
+                jac[(nz + r, nz + c)] = -(fz[(c, r)] - hk[(r, nz + c)]);
+            }
+        }
+        jac
+    }
+
+    /// Running cost `L(t, x, u*(t, y))` at a Hamiltonian state.
+    pub fn running_cost_at(&self, t: f64, y: &[f64]) -> Result<f64, PmpError> {
+        let cp = self.control_point(t, y)?;
+        Ok(self.plant.running_cost(t, &y[..self.n], &cp.u))
+    }
+
+    /// Value of `H` at `(t, y, u*(t, y))`.
+    pub fn hamiltonian_at(&self, t: f64, y: &[f64]) -> Result<f64, PmpError> {
+        let cp = self.control_point(t, y)?;
+        let nz = self.augmented_states();
+        Ok(self.hamiltonian(t, &y[..nz], &y[nz..], &cp.u))
+    }
+
+    /// Terminal cost `φ(x)`.
+    pub fn terminal_cost(&self, x: &[f64]) -> f64 {
+        self.plant.terminal_cost(x)
+    }
+
+    /// Gradient `∂φ/∂x` (length n).
+    pub fn terminal_gradient(&self, x: &[f64]) -> DVector<f64> {
+        let mut xd = lift!(x);
+        let mut g = DVector::zeros(self.n);
+        for i in 0..self.n {
+            xd[i].eps = 1.0;
+            g[i] = self.plant.terminal_cost(&xd).eps;
+            xd[i].eps = 0.0;
+        }
+        g
+    }
+
+    /// Hessian `∂²φ/∂x²` (n × n).
+    pub fn terminal_hessian(&self, x: &[f64]) -> DMatrix<f64> {
+        let n = self.n;
+        let mut h = DMatrix::zeros(n, n);
+        for a in 0..n {
+            for b in a..n {
+                let xd: Buf<Dual<Dual<f64>>> = (0..n)
+                    .map(|c| {
+                        Dual::new(
+                            Dual::new(x[c], if c == b { 1.0 } else { 0.0 }),
+                            Dual::new(if c == a { 1.0 } else { 0.0 }, 0.0),
+                        )
+                    })
+                    .collect();
+                let v = self.plant.terminal_cost(&xd).eps.eps;
+                h[(a, b)] = v;
+                h[(b, a)] = v;
+            }
+        }
+        h
+    }
+
+    /// The plant's own dynamics at given parameter values (for simulation).
+    pub fn plant_dynamics(&self, t: f64, x: &[f64], u: &[f64], p: &[f64], dx: &mut [f64]) {
+        dx.fill(0.0);
+        self.plant.dynamics(t, x, u, p, dx);
+    }
+}

@@ -1,0 +1,371 @@
+//! The optimal-control problem: plant, horizon, boundary conditions and the parameters to
+//! desensitize, validated once by [`ProblemBuilder`].
+//!
+//! A [`Problem`] is built once and can then be solved by any method (multiple shooting, and
+//! later collocation) from any guess, without rebuilding it. It owns the automatically derived
+//! [`HamiltonianSystem`] and the two-point boundary conditions of the TPBVP:
+//!
+//! * each augmented state component `z_i` is [`Boundary::Fixed`] or [`Boundary::Free`] at `t0`
+//!   and at `tf`;
+//! * a free component at `t0` gives the transversality condition `λ_i(t0) = 0`, a free component at
+//!   `tf` gives `λ_i(tf) = ∂φ/∂z_i`.
+//!
+//! Sensitivities of desensitized parameters are fixed at zero at both ends (`S(t0) = S(tf) = 0`,
+//! paper eq. 15). [`Problem::set_sensitivity_target`] moves the terminal target, which is how
+//! the σ-continuation ramps the constraint in.
+
+use crate::error::ProblemError;
+use crate::plant::Plant;
+use crate::pmp::HamiltonianSystem;
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+
+/// A boundary condition on one state component at one end of the horizon.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Boundary {
+    /// The component takes this value.
+    Fixed(f64),
+    /// The component is free; the matching transversality condition on its costate applies.
+    Free,
+}
+
+/// Builder of a [`Problem`], with validation in [`ProblemBuilder::build`].
+#[derive(Clone, Debug)]
+pub struct ProblemBuilder<P: Plant> {
+    plant: P,
+    t0: f64,
+    tf: f64,
+    initial: Option<Vec<Boundary>>,
+    terminal: Option<Vec<Boundary>>,
+    parameters: Option<Vec<f64>>,
+    desensitize: Vec<String>,
+}
+
+impl<P: Plant> ProblemBuilder<P> {
+    /// Starts a problem for `plant`, horizon `[0, 1]`, all states free, nominal parameters.
+    pub fn new(plant: P) -> Self {
+        Self {
+            plant,
+            t0: 0.0,
+            tf: 1.0,
+            initial: None,
+            terminal: None,
+            parameters: None,
+            desensitize: Vec::new(),
+        }
+    }
+
+    /// Sets the horizon `[t0, tf]`.
+    pub fn horizon(mut self, t0: f64, tf: f64) -> Self {
+        self.t0 = t0;
+        self.tf = tf;
+        self
+    }
+
+    /// Boundary conditions at `t0`, one per plant state.
+    pub fn initial(mut self, conditions: Vec<Boundary>) -> Self {
+        self.initial = Some(conditions);
+        self
+    }
+
+    /// Boundary conditions at `tf`, one per plant state.
+    pub fn terminal(mut self, conditions: Vec<Boundary>) -> Self {
+        self.terminal = Some(conditions);
+        self
+    }
+
+    /// Fixes the whole initial state.
+    pub fn initial_state(self, x0: &[f64]) -> Self {
+        self.initial(x0.iter().map(|&v| Boundary::Fixed(v)).collect())
+    }
+
+    /// Fixes the whole final state.
+    pub fn final_state(self, xf: &[f64]) -> Self {
+        self.terminal(xf.iter().map(|&v| Boundary::Fixed(v)).collect())
+    }
+
+    /// Overrides the plant's nominal parameter values.
+    pub fn parameters(mut self, values: &[f64]) -> Self {
+        self.parameters = Some(values.to_vec());
+        self
+    }
+
+    /// Names the parameters whose sensitivities are driven to zero at `t0` and `tf`.
+    pub fn desensitize(mut self, names: &[&str]) -> Self {
+        self.desensitize = names.iter().map(|s| s.to_string()).collect();
+        self
+    }
+
+    /// Validates everything and derives the Hamiltonian system.
+    pub fn build(self) -> Result<Problem<P>, ProblemError> {
+        let n = self.plant.states();
+        let m = self.plant.controls();
+        let names = self.plant.parameter_names();
+        if n == 0 {
+            return Err(ProblemError::NoStates);
+        }
+        if m == 0 {
+            return Err(ProblemError::NoControls);
+        }
+        if !self.t0.is_finite() || !self.tf.is_finite() {
+            return Err(ProblemError::NonFinite {
+                what: "horizon",
+                index: 0,
+            });
+        }
+        if self.tf <= self.t0 {
+            return Err(ProblemError::EmptyHorizon {
+                t0: self.t0,
+                tf: self.tf,
+            });
+        }
+        let parameters = self
+            .parameters
+            .unwrap_or_else(|| self.plant.nominal_parameters());
+        if parameters.len() != names.len() {
+            return Err(ProblemError::DimensionMismatch {
+                what: "parameters",
+                expected: names.len(),
+                found: parameters.len(),
+            });
+        }
+        if let Some(i) = parameters.iter().position(|v| !v.is_finite()) {
+            return Err(ProblemError::NonFinite {
+                what: "parameters",
+                index: i,
+            });
+        }
+        let initial = self.initial.unwrap_or_else(|| vec![Boundary::Free; n]);
+        let terminal = self.terminal.unwrap_or_else(|| vec![Boundary::Free; n]);
+        for (what, bc) in [("initial conditions", &initial), ("terminal conditions", &terminal)] {
+            if bc.len() != n {
+                return Err(ProblemError::DimensionMismatch {
+                    what,
+                    expected: n,
+                    found: bc.len(),
+                });
+            }
+            if let Some(i) = bc
+                .iter()
+                .position(|b| matches!(b, Boundary::Fixed(v) if !v.is_finite()))
+            {
+                return Err(ProblemError::NonFinite { what, index: i });
+            }
+        }
+        let mut desensitized = Vec::with_capacity(self.desensitize.len());
+        for name in &self.desensitize {
+            let Some(idx) = names.iter().position(|p| p == name) else {
+                return Err(ProblemError::UnknownParameter {
+                    name: name.clone(),
+                    available: names.clone(),
+                });
+            };
+            if desensitized.contains(&idx) {
+                return Err(ProblemError::DuplicateParameter { name: name.clone() });
+            }
+            desensitized.push(idx);
+        }
+        let q = desensitized.len();
+        let mut initial_z = initial.clone();
+        let mut terminal_z = terminal.clone();
+        initial_z.extend(std::iter::repeat_n(Boundary::Fixed(0.0), n * q));
+        terminal_z.extend(std::iter::repeat_n(Boundary::Fixed(0.0), n * q));
+        let system = HamiltonianSystem::new(self.plant, parameters, desensitized);
+        // Check the plant evaluates to finite values at the start.
+        let x0: Vec<f64> = initial
+            .iter()
+            .map(|b| match b {
+                Boundary::Fixed(v) => *v,
+                Boundary::Free => 0.0,
+            })
+            .collect();
+        let mut dx = vec![0.0; n];
+        system.plant_dynamics(self.t0, &x0, &vec![0.0; m], system.parameters(), &mut dx);
+        if let Some(i) = dx.iter().position(|v| !v.is_finite()) {
+            return Err(ProblemError::NonFinite {
+                what: "plant dynamics at the initial state",
+                index: i,
+            });
+        }
+        Ok(Problem {
+            system,
+            t0: self.t0,
+            tf: self.tf,
+            initial: initial_z,
+            terminal: terminal_z,
+            parameter_names: names,
+        })
+    }
+}
+
+/// A validated optimal-control problem with its derived two-point boundary-value problem.
+#[derive(Debug)]
+pub struct Problem<P: Plant> {
+    system: HamiltonianSystem<P>,
+    t0: f64,
+    tf: f64,
+    initial: Vec<Boundary>,
+    terminal: Vec<Boundary>,
+    parameter_names: Vec<String>,
+}
+
+impl<P: Plant + Clone> Clone for Problem<P> {
+    fn clone(&self) -> Self {
+        Self {
+            system: self.system.clone(),
+            t0: self.t0,
+            tf: self.tf,
+            initial: self.initial.clone(),
+            terminal: self.terminal.clone(),
+            parameter_names: self.parameter_names.clone(),
+        }
+    }
+}
+
+impl<P: Plant + Clone> Problem<P> {
+    /// The same problem without sensitivity augmentation (the nominal optimal-control problem).
+    pub fn nominal(&self) -> Problem<P> {
+        let n = self.system.states();
+        Problem {
+            system: HamiltonianSystem::new(
+                self.system.plant().clone(),
+                self.system.parameters().to_vec(),
+                Vec::new(),
+            ),
+            t0: self.t0,
+            tf: self.tf,
+            initial: self.initial[..n].to_vec(),
+            terminal: self.terminal[..n].to_vec(),
+            parameter_names: self.parameter_names.clone(),
+        }
+    }
+}
+
+impl<P: Plant> Problem<P> {
+    /// The derived Hamiltonian system.
+    pub fn system(&self) -> &HamiltonianSystem<P> {
+        &self.system
+    }
+    /// The plant.
+    pub fn plant(&self) -> &P {
+        self.system.plant()
+    }
+    /// Initial time.
+    pub fn t0(&self) -> f64 {
+        self.t0
+    }
+    /// Final time.
+    pub fn tf(&self) -> f64 {
+        self.tf
+    }
+    /// Dimension `2N` of the Hamiltonian state `y = [z, λ]`.
+    pub fn dimension(&self) -> usize {
+        self.system.dimension()
+    }
+    /// Conditions on the augmented state at `t0` (length `N`).
+    pub fn initial_conditions(&self) -> &[Boundary] {
+        &self.initial
+    }
+    /// Conditions on the augmented state at `tf` (length `N`).
+    pub fn terminal_conditions(&self) -> &[Boundary] {
+        &self.terminal
+    }
+    /// Names of all plant parameters.
+    pub fn parameter_names(&self) -> &[String] {
+        &self.parameter_names
+    }
+    /// Names of the desensitized parameters.
+    pub fn desensitized_names(&self) -> Vec<String> {
+        self.system
+            .desensitized()
+            .iter()
+            .map(|&i| self.parameter_names[i].clone())
+            .collect()
+    }
+
+    /// Sets the terminal target of all sensitivities, `S(tf) = target` (length `n·q`).
+    pub fn set_sensitivity_target(&mut self, target: &[f64]) -> Result<(), ProblemError> {
+        let n = self.system.states();
+        let expected = self.system.augmented_states() - n;
+        if target.len() != expected {
+            return Err(ProblemError::DimensionMismatch {
+                what: "sensitivity target",
+                expected,
+                found: target.len(),
+            });
+        }
+        if let Some(i) = target.iter().position(|v| !v.is_finite()) {
+            return Err(ProblemError::NonFinite {
+                what: "sensitivity target",
+                index: i,
+            });
+        }
+        for (b, &v) in self.terminal[n..].iter_mut().zip(target) {
+            *b = Boundary::Fixed(v);
+        }
+        Ok(())
+    }
+
+    /// Boundary residual `r(y(t0), y(tf))` (length `2N`): `N` rows at `t0`, then `N` at `tf`.
+    pub fn boundary_residual(&self, y0: &[f64], yf: &[f64], out: &mut [f64]) {
+        let nz = self.system.augmented_states();
+        let n = self.system.states();
+        let grad = self.system.terminal_gradient(&yf[..n]);
+        for i in 0..nz {
+            out[i] = match self.initial[i] {
+                Boundary::Fixed(a) => y0[i] - a,
+                Boundary::Free => y0[nz + i],
+            };
+            out[nz + i] = match self.terminal[i] {
+                Boundary::Fixed(b) => yf[i] - b,
+                Boundary::Free => yf[nz + i] - if i < n { grad[i] } else { 0.0 },
+            };
+        }
+    }
+
+    /// Jacobians of [`Self::boundary_residual`] with respect to `y(t0)` and `y(tf)`, each `2N × 2N`.
+    pub fn boundary_jacobians(&self, yf: &[f64]) -> (DMatrix<f64>, DMatrix<f64>) {
+        let nz = self.system.augmented_states();
+        let n = self.system.states();
+        let d = 2 * nz;
+        let mut b0 = DMatrix::zeros(d, d);
+        let mut bf = DMatrix::zeros(d, d);
+        let hess = self.system.terminal_hessian(&yf[..n]);
+        for i in 0..nz {
+            match self.initial[i] {
+                Boundary::Fixed(_) => b0[(i, i)] = 1.0,
+                Boundary::Free => b0[(i, nz + i)] = 1.0,
+            }
+            match self.terminal[i] {
+                Boundary::Fixed(_) => bf[(nz + i, i)] = 1.0,
+                Boundary::Free => {
+                    bf[(nz + i, nz + i)] = 1.0;
+                    if i < n {
+                        for j in 0..n {
+                            bf[(nz + i, j)] -= hess[(i, j)];
+                        }
+                    }
+                }
+            }
+        }
+        (b0, bf)
+    }
+
+    /// The default guess at time `t`: states on the straight line between the fixed boundary
+    /// values (a free end takes the other end's value, or 0), sensitivities and costates zero.
+    pub fn default_guess(&self, t: f64) -> DVector<f64> {
+        let nz = self.system.augmented_states();
+        let s = (t - self.t0) / (self.tf - self.t0);
+        let mut y = DVector::zeros(2 * nz);
+        for i in 0..nz {
+            let (a, b) = match (self.initial[i], self.terminal[i]) {
+                (Boundary::Fixed(a), Boundary::Fixed(b)) => (a, b),
+                (Boundary::Fixed(a), Boundary::Free) => (a, a),
+                (Boundary::Free, Boundary::Fixed(b)) => (b, b),
+                (Boundary::Free, Boundary::Free) => (0.0, 0.0),
+            };
+            y[i] = a + s * (b - a);
+        }
+        y
+    }
+}

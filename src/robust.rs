@@ -1,0 +1,155 @@
+//! From the nominal plan to the robust plan by continuation in the sensitivity end-constraint.
+//!
+//! [`solve_robust`] runs the chain the design card asks for:
+//!
+//! 1. solve the nominal problem (no sensitivities) from the default guess;
+//! 2. embed it in the augmented problem: integrate `S' = f_x S + f_η` along the nominal
+//!    trajectory with zero sensitivity costates. With `λ_S ≡ 0` the augmented Hamiltonian system
+//!    reproduces the nominal `x`, `λ_x` and `u*` exactly, so this is the exact solution of the
+//!    augmented problem with the end target `S(tf) = S_nominal(tf)` (σ = 0);
+//! 3. ramp the target `S(tf) = (1 - σ) S_nominal(tf)` from σ = 0 to σ = 1 with the adaptive
+//!    [`crate::continuation`] driver, warm starting each step from the last.
+//!
+//! A failed ramp returns [`crate::continuation::ContinuationError`] with the last good solution.
+
+use crate::continuation::{continuation, ContinuationOptions, ContinuationRecord};
+use crate::error::{Error, ShootingError};
+use crate::integrate::integrate;
+use crate::plant::Plant;
+use crate::problem::Problem;
+use crate::shooting::{Guess, HamiltonianField, MultipleShooting, ShootingSystem};
+use crate::solution::{SolveCounters, Solution};
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+
+/// Options of the robust chain.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RobustOptions {
+    /// Step control of the σ-ramp.
+    pub continuation: ContinuationOptions,
+}
+
+/// The nominal and the robust plan with the continuation path between them.
+#[derive(Clone, Debug)]
+pub struct RobustPlan {
+    /// Solution of the nominal problem.
+    pub nominal: Solution,
+    /// Solution of the desensitized problem.
+    pub robust: Solution,
+    /// `S(tf)` of the nominal plan (the σ = 0 target).
+    pub nominal_sensitivity: Vec<f64>,
+    /// Accepted continuation steps.
+    pub path: Vec<ContinuationRecord>,
+    /// Work of the whole chain (nominal solve, embedding and continuation).
+    pub counters: SolveCounters,
+}
+
+fn require_converged(stage: &'static str, s: Solution) -> Result<Solution, Error> {
+    if s.converged() {
+        Ok(s)
+    } else {
+        Err(Error::NotConverged {
+            stage,
+            termination: s.termination,
+            residual_norm: s.residual_norm,
+            last: Box::new(s),
+        })
+    }
+}
+
+/// Embeds a nominal solution in the augmented problem `robust` (see the module docs), on the
+/// solver's shooting nodes. Returns the embedded solution and `S_nominal(tf)`.
+pub fn embed_nominal<P: Plant>(
+    robust: &Problem<P>,
+    nominal: &Solution,
+    solver: &MultipleShooting,
+) -> Result<(Solution, Vec<f64>), ShootingError> {
+    let nodes = solver.options.node_times(robust.t0(), robust.tf())?;
+    let system = robust.system();
+    let n = system.states();
+    let nz = system.augmented_states();
+    let d = 2 * nz;
+    let kk = nodes.len() - 1;
+    let field = HamiltonianField::new(system);
+    let mut x = DVector::zeros(d * kk);
+    let mut s_carry = vec![0.0; nz - n];
+    for k in 0..kk {
+        let yn = nominal.evaluate(nodes[k]);
+        if yn.len() != 2 * n {
+            return Err(ShootingError::GuessDimension {
+                expected: 2 * n,
+                found: yn.len(),
+            });
+        }
+        let mut y = DVector::zeros(d);
+        y.rows_mut(0, n).copy_from(&yn.rows(0, n));
+        y.rows_mut(n, nz - n).copy_from_slice(&s_carry);
+        y.rows_mut(nz, n).copy_from(&yn.rows(n, n));
+        x.rows_mut(k * d, d).copy_from(&y);
+        let flow = integrate(
+            &field,
+            nodes[k],
+            nodes[k + 1],
+            y.as_slice(),
+            None,
+            false,
+            &solver.options.integrator,
+        )
+        .map_err(|source| ShootingError::Integration {
+            interval: k,
+            source,
+        })?;
+        if let Some(e) = field.failure.borrow_mut().take() {
+            return Err(ShootingError::Pmp {
+                interval: k,
+                source: e,
+            });
+        }
+        s_carry.copy_from_slice(&flow.y_end.as_slice()[n..nz]);
+    }
+    let mut target_problem_terminal = s_carry.clone();
+    target_problem_terminal.shrink_to_fit();
+    let shooting = ShootingSystem::new(robust, nodes, solver.options.integrator.clone());
+    let embedded = shooting.build_solution(&x, "nominal plan embedded in the augmented problem".into())?;
+    Ok((embedded, target_problem_terminal))
+}
+
+/// Solves the nominal problem, then ramps the sensitivity constraint in (see the module docs).
+pub fn solve_robust<P: Plant + Clone>(
+    robust: &Problem<P>,
+    solver: &MultipleShooting,
+    options: &RobustOptions,
+) -> Result<RobustPlan, Error> {
+    options
+        .continuation
+        .validate()
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    let nominal_problem = robust.nominal();
+    let nominal = require_converged(
+        "nominal solve",
+        solver.solve(&nominal_problem, &Guess::Default)?,
+    )?;
+    let mut counters = nominal.counters;
+    let (embedded, s_nominal) = embed_nominal(robust, &nominal, solver)?;
+    let solve_at = |sigma: f64, warm: &Solution| -> Result<Solution, String> {
+        let mut p = robust.clone();
+        let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
+        p.set_sensitivity_target(&target).map_err(|e| e.to_string())?;
+        solver
+            .solve(&p, &Guess::Solution(warm))
+            .map_err(|e| e.to_string())
+    };
+    let outcome = continuation(&options.continuation, embedded, solve_at)
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    counters.add(&outcome.counters);
+    let mut robust_solution = outcome.solution;
+    robust_solution.counters = counters;
+    Ok(RobustPlan {
+        nominal,
+        robust: robust_solution,
+        nominal_sensitivity: s_nominal,
+        path: outcome.path,
+        counters,
+    })
+}

@@ -1,0 +1,653 @@
+//! Multiple shooting for the Hamiltonian TPBVP, on diffsol's integrators, driven by the argmin
+//! Newton / Levenberg–Marquardt solvers of [`crate::nonlinear`].
+//!
+//! # Formulation
+//!
+//! The horizon is split at nodes `t0 = τ₀ < τ₁ < … < τ_K = tf`. The unknowns are the Hamiltonian
+//! states `s_k = y(τ_k)`, `k = 0 … K-1`, each of dimension `d = 2N`. With `φ_k(s_k)` the flow of
+//! `y' = G(t, y)` over `[τ_k, τ_{k+1}]`, the residual is
+//!
+//! ```text
+//! R(s) = [ r₀(s₀)                 ]   N rows: conditions at t0
+//!        [ φ₀(s₀)     - s₁        ]   d rows: continuity
+//!        [   …                    ]
+//!        [ φ_{K-2}(s_{K-2}) - s_{K-1} ]
+//!        [ r_f(φ_{K-1}(s_{K-1}))  ]   N rows: conditions at tf
+//! ```
+//!
+//! a square system of `dK` equations. Single shooting is `K = 1`.
+//!
+//! # Jacobian and its sparsity
+//!
+//! `Φ_k = ∂φ_k/∂s_k` comes from the variational equations, integrated by diffsol as forward
+//! sensitivities with `G_y v` from automatic differentiation ([`crate::pmp`]). The Jacobian is
+//! almost block diagonal (`B₀`, `B_f` are the boundary Jacobians, here for `K = 4`):
+//!
+//! ```text
+//!          s₀      s₁      s₂      s₃
+//! r₀    [ B₀                            ]
+//! c₀    [ Φ₀     -I                     ]
+//! c₁    [         Φ₁     -I             ]
+//! c₂    [                 Φ₂     -I     ]
+//! r_f   [                        B_f Φ₃ ]
+//! ```
+//!
+//! [`jacobian_pattern`] returns this pattern and is tested against the assembled matrix. The
+//! Newton step is solved by [`BandedSolve`], an LU factorisation with partial pivoting
+//! restricted to the band, which costs `O(K d³)` instead of the dense `O(K³ d³)`.
+//!
+//! # Requirements and limitations
+//!
+//! The vector field must be smooth along each interval (no switching inside an interval). For
+//! strongly unstable costate dynamics use more nodes; for stiff plants choose
+//! [`crate::integrate::Method::Bdf`] or [`crate::integrate::Method::Esdirk34`].
+
+use crate::error::ShootingError;
+use crate::integrate::{integrate, IntegratorOptions, VectorField, WorkCounters};
+use crate::nonlinear::{self, LinearSolve, NonlinearOptions};
+use crate::plant::Plant;
+use crate::pmp::{HamiltonianSystem, PmpError};
+use crate::problem::Problem;
+use crate::solution::{Knot, SolveCounters, Solution, GAUSS5};
+use nalgebra::{DMatrix, DVector};
+use serde::{Deserialize, Serialize};
+use std::cell::{Cell, RefCell};
+
+/// Placement of the shooting nodes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Nodes {
+    /// `K` intervals of equal length.
+    Uniform(usize),
+    /// Explicit node times, strictly increasing, from `t0` to `tf` inclusive.
+    Times(Vec<f64>),
+}
+
+/// Options of the multiple-shooting method.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ShootingOptions {
+    /// Shooting nodes (default: 4 uniform intervals).
+    pub nodes: Nodes,
+    /// Integrator and tolerances (default: tsit45, rtol = atol = 1e-10).
+    pub integrator: IntegratorOptions,
+    /// Nonlinear solver (default: Newton with line search, tolerance 1e-10).
+    pub nonlinear: NonlinearOptions,
+}
+
+impl Default for ShootingOptions {
+    fn default() -> Self {
+        Self {
+            nodes: Nodes::Uniform(4),
+            integrator: IntegratorOptions::default(),
+            nonlinear: NonlinearOptions::default(),
+        }
+    }
+}
+
+impl ShootingOptions {
+    /// Node times for the horizon `[t0, tf]`.
+    pub fn node_times(&self, t0: f64, tf: f64) -> Result<Vec<f64>, ShootingError> {
+        match &self.nodes {
+            Nodes::Uniform(k) => {
+                if *k == 0 {
+                    return Err(ShootingError::InvalidOption {
+                        name: "nodes",
+                        reason: "at least one shooting interval is needed".into(),
+                    });
+                }
+                let h = (tf - t0) / *k as f64;
+                Ok((0..=*k)
+                    .map(|i| if i == *k { tf } else { t0 + h * i as f64 })
+                    .collect())
+            }
+            Nodes::Times(times) => {
+                let ok = times.len() >= 2
+                    && times.iter().all(|t| t.is_finite())
+                    && times.windows(2).all(|w| w[1] > w[0])
+                    && times.first() == Some(&t0)
+                    && times.last() == Some(&tf);
+                if !ok {
+                    return Err(ShootingError::InvalidOption {
+                        name: "nodes",
+                        reason: format!(
+                            "node times must increase strictly from t0 = {t0} to tf = {tf}"
+                        ),
+                    });
+                }
+                Ok(times.clone())
+            }
+        }
+    }
+}
+
+/// An initial guess for a solve.
+pub enum Guess<'a> {
+    /// The problem's default guess: straight lines between the fixed boundary values, zero
+    /// sensitivities and costates ([`Problem::default_guess`]).
+    Default,
+    /// A previous solution of the same dimension (warm start).
+    Solution(&'a Solution),
+    /// Any function of time returning `y = [z, λ]`.
+    Function(&'a dyn Fn(f64) -> DVector<f64>),
+}
+
+impl Guess<'_> {
+    /// Value of the guess at `t`.
+    pub fn at<P: Plant>(&self, problem: &Problem<P>, t: f64) -> DVector<f64> {
+        match self {
+            Guess::Default => problem.default_guess(t),
+            Guess::Solution(s) => s.evaluate(t),
+            Guess::Function(f) => f(t),
+        }
+    }
+}
+
+/// Adapter from the Hamiltonian system to the integrator's [`VectorField`], remembering the
+/// first pointwise failure so that it can be reported as a typed error.
+pub(crate) struct HamiltonianField<'a, P: Plant> {
+    pub(crate) system: &'a HamiltonianSystem<P>,
+    pub(crate) failure: RefCell<Option<PmpError>>,
+}
+
+impl<'a, P: Plant> HamiltonianField<'a, P> {
+    pub(crate) fn new(system: &'a HamiltonianSystem<P>) -> Self {
+        Self {
+            system,
+            failure: RefCell::new(None),
+        }
+    }
+    fn record(&self, e: PmpError, out: &mut [f64]) {
+        out.fill(f64::NAN);
+        let mut f = self.failure.borrow_mut();
+        if f.is_none() {
+            *f = Some(e);
+        }
+    }
+}
+
+impl<P: Plant> VectorField for HamiltonianField<'_, P> {
+    fn dimension(&self) -> usize {
+        self.system.dimension()
+    }
+    fn rhs(&self, t: f64, y: &[f64], dy: &mut [f64]) {
+        if let Err(e) = self.system.field(t, y, dy) {
+            self.record(e, dy);
+        }
+    }
+    fn jacobian_vector(&self, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
+        if let Err(e) = self.system.field_jacobian_vector(t, y, v, jv) {
+            self.record(e, jv);
+        }
+    }
+}
+
+/// The sparsity pattern of the shooting Jacobian for `K` intervals and a problem whose
+/// boundary Jacobians have the given patterns (`true` = structurally nonzero).
+pub fn jacobian_pattern(intervals: usize, b0: &DMatrix<f64>, bf: &DMatrix<f64>) -> DMatrix<bool> {
+    let d = b0.ncols();
+    let half = d / 2;
+    let size = d * intervals;
+    let mut p = DMatrix::from_element(size, size, false);
+    for r in 0..half {
+        for c in 0..d {
+            p[(r, c)] = b0[(r, c)] != 0.0;
+        }
+    }
+    for k in 0..intervals.saturating_sub(1) {
+        let row = half + k * d;
+        for r in 0..d {
+            for c in 0..d {
+                p[(row + r, k * d + c)] = true;
+            }
+            p[(row + r, (k + 1) * d + r)] = true;
+        }
+    }
+    let row = half + (intervals - 1) * d;
+    let col = (intervals - 1) * d;
+    for r in 0..half {
+        // B_f Φ is dense in the rows where B_f has any entry.
+        let any = (0..d).any(|c| bf[(half + r, c)] != 0.0);
+        for c in 0..d {
+            p[(row + r, col + c)] = any;
+        }
+    }
+    p
+}
+
+/// Linear solver for the almost-block-diagonal shooting Jacobian: LU with partial pivoting
+/// confined to the band.
+///
+/// With the row order above, row `r` of a continuity block `k` has nonzeros only in column
+/// blocks `k` and `k+1`, so the matrix is banded with lower bandwidth `d/2 + d - 1` and upper
+/// bandwidth `2d - d/2 - 1`. Partial pivoting widens the upper band of `U` to their sum, and the
+/// factorisation costs `O(K d³)` instead of the dense `O(K³ d³)`.
+#[derive(Clone, Debug)]
+pub struct BandedSolve {
+    /// Lower bandwidth.
+    pub lower: usize,
+    /// Upper bandwidth.
+    pub upper: usize,
+}
+
+impl BandedSolve {
+    /// The band of the shooting Jacobian with block size `d` (the Hamiltonian dimension).
+    pub fn for_shooting(d: usize) -> Self {
+        let half = d / 2;
+        Self {
+            lower: half + d - 1,
+            upper: (2 * d).saturating_sub(half + 1),
+        }
+    }
+}
+
+impl LinearSolve for BandedSolve {
+    fn solve(&self, j: &DMatrix<f64>, rhs: &DVector<f64>) -> Option<DVector<f64>> {
+        let size = j.nrows();
+        if size != j.ncols() || size != rhs.len() {
+            return None;
+        }
+        let (kl, ku) = (self.lower, self.upper);
+        let mut a = j.clone();
+        let mut b = rhs.clone();
+        for c in 0..size {
+            let row_end = (c + kl + 1).min(size);
+            let col_end = (c + kl + ku + 1).min(size);
+            let mut piv = c;
+            let mut best = a[(c, c)].abs();
+            for r in c + 1..row_end {
+                let v = a[(r, c)].abs();
+                if v > best {
+                    best = v;
+                    piv = r;
+                }
+            }
+            if !(best > 0.0 && best.is_finite()) {
+                return None;
+            }
+            if piv != c {
+                for k in c..col_end {
+                    a.swap((c, k), (piv, k));
+                }
+                b.swap_rows(c, piv);
+            }
+            let pivot = a[(c, c)];
+            for r in c + 1..row_end {
+                let f = a[(r, c)] / pivot;
+                if f != 0.0 {
+                    a[(r, c)] = 0.0;
+                    for k in c + 1..col_end {
+                        let v = a[(c, k)];
+                        a[(r, k)] -= f * v;
+                    }
+                    let v = b[c];
+                    b[r] -= f * v;
+                }
+            }
+        }
+        for c in (0..size).rev() {
+            let col_end = (c + kl + ku + 1).min(size);
+            let mut s = b[c];
+            for k in c + 1..col_end {
+                s -= a[(c, k)] * b[k];
+            }
+            b[c] = s / a[(c, c)];
+        }
+        b.iter().all(|v| v.is_finite()).then_some(b)
+    }
+}
+
+/// The shooting residual and Jacobian as an argmin problem.
+pub(crate) struct ShootingSystem<'a, P: Plant> {
+    problem: &'a Problem<P>,
+    field: HamiltonianField<'a, P>,
+    nodes: Vec<f64>,
+    integrator: IntegratorOptions,
+    work: Cell<WorkCounters>,
+    residual_evaluations: Cell<u64>,
+    jacobian_evaluations: Cell<u64>,
+    failure: RefCell<Option<ShootingError>>,
+}
+
+impl<'a, P: Plant> ShootingSystem<'a, P> {
+    pub(crate) fn new(problem: &'a Problem<P>, nodes: Vec<f64>, integrator: IntegratorOptions) -> Self {
+        Self {
+            problem,
+            field: HamiltonianField::new(problem.system()),
+            nodes,
+            integrator,
+            work: Cell::new(WorkCounters::default()),
+            residual_evaluations: Cell::new(0),
+            jacobian_evaluations: Cell::new(0),
+            failure: RefCell::new(None),
+        }
+    }
+
+    fn intervals(&self) -> usize {
+        self.nodes.len() - 1
+    }
+
+    fn add_work(&self, w: &WorkCounters) {
+        let mut total = self.work.get();
+        total.add(w);
+        self.work.set(total);
+    }
+
+    /// Integrates interval `k` from `s`; optionally with Φ.
+    fn flow(
+        &self,
+        k: usize,
+        s: &[f64],
+        with_jacobian: bool,
+        record: bool,
+    ) -> Result<crate::integrate::Flow, ShootingError> {
+        let d = self.problem.dimension();
+        let identity = DMatrix::<f64>::identity(d, d);
+        *self.field.failure.borrow_mut() = None;
+        let result = integrate(
+            &self.field,
+            self.nodes[k],
+            self.nodes[k + 1],
+            s,
+            if with_jacobian { Some(&identity) } else { None },
+            record,
+            &self.integrator,
+        );
+        if let Some(e) = self.field.failure.borrow_mut().take() {
+            return Err(ShootingError::Pmp {
+                interval: k,
+                source: e,
+            });
+        }
+        match result {
+            Ok(flow) => {
+                self.add_work(&flow.counters);
+                Ok(flow)
+            }
+            Err(source) => Err(ShootingError::Integration {
+                interval: k,
+                source,
+            }),
+        }
+    }
+
+    /// Residual and, if asked, Jacobian at the unknowns `x`.
+    pub(crate) fn evaluate(
+        &self,
+        x: &DVector<f64>,
+        with_jacobian: bool,
+    ) -> Result<(DVector<f64>, Option<DMatrix<f64>>), ShootingError> {
+        let d = self.problem.dimension();
+        let half = d / 2;
+        let kk = self.intervals();
+        let size = d * kk;
+        let mut r = DVector::zeros(size);
+        let mut jac = if with_jacobian {
+            Some(DMatrix::zeros(size, size))
+        } else {
+            None
+        };
+        let mut bc = vec![0.0; d];
+        let s0 = x.rows(0, d);
+        for k in 0..kk {
+            let s = x.rows(k * d, d);
+            let flow = self.flow(k, s.as_slice(), with_jacobian, false)?;
+            if k + 1 < kk {
+                let row = half + k * d;
+                let next = x.rows((k + 1) * d, d);
+                for i in 0..d {
+                    r[row + i] = flow.y_end[i] - next[i];
+                }
+                if let (Some(j), Some(phi)) = (jac.as_mut(), flow.sensitivity.as_ref()) {
+                    j.view_mut((row, k * d), (d, d)).copy_from(phi);
+                    for i in 0..d {
+                        j[(row + i, (k + 1) * d + i)] = -1.0;
+                    }
+                }
+            } else {
+                self.problem
+                    .boundary_residual(s0.as_slice(), flow.y_end.as_slice(), &mut bc);
+                for i in 0..half {
+                    r[i] = bc[i];
+                    r[size - half + i] = bc[half + i];
+                }
+                if let Some(j) = jac.as_mut() {
+                    let (b0, bf) = self.problem.boundary_jacobians(flow.y_end.as_slice());
+                    j.view_mut((0, 0), (half, d))
+                        .copy_from(&b0.view((0, 0), (half, d)));
+                    if let Some(phi) = flow.sensitivity.as_ref() {
+                        let bphi = bf.view((half, 0), (half, d)) * phi;
+                        j.view_mut((size - half, k * d), (half, d)).copy_from(&bphi);
+                    }
+                }
+            }
+        }
+        Ok((r, jac))
+    }
+
+    fn store_failure(&self, e: ShootingError) -> argmin::core::Error {
+        let msg = e.to_string();
+        *self.failure.borrow_mut() = Some(e);
+        argmin::core::Error::msg(msg)
+    }
+
+    /// Takes the typed failure recorded during the nonlinear solve, if any.
+    pub(crate) fn take_failure(&self) -> Option<ShootingError> {
+        self.failure.borrow_mut().take()
+    }
+
+    /// Builds the dense-output solution from converged node values.
+    pub(crate) fn build_solution(
+        &self,
+        x: &DVector<f64>,
+        method: String,
+    ) -> Result<Solution, ShootingError> {
+        let problem = self.problem;
+        let system = problem.system();
+        let d = problem.dimension();
+        let half = d / 2;
+        let kk = self.intervals();
+        let m = system.controls();
+        let mut knots = Vec::new();
+        let mut defects = Vec::with_capacity(kk);
+        let mut bc = vec![0.0; d];
+        let mut dy = vec![0.0; d];
+        let mut ddy = vec![0.0; d];
+        let mut u = vec![0.0; m];
+        let mut residual_norm = 0.0_f64;
+        for k in 0..kk {
+            let s = x.rows(k * d, d);
+            let flow = self.flow(k, s.as_slice(), false, true)?;
+            for (t, y) in &flow.steps {
+                let pmp = |e| ShootingError::Pmp {
+                    interval: k,
+                    source: e,
+                };
+                system.field(*t, y.as_slice(), &mut dy).map_err(pmp)?;
+                system
+                    .field_jacobian_vector(*t, y.as_slice(), &dy, &mut ddy)
+                    .map_err(pmp)?;
+                system.optimal_control(*t, y.as_slice(), &mut u).map_err(pmp)?;
+                knots.push(Knot {
+                    t: *t,
+                    y: y.as_slice().to_vec(),
+                    dy: dy.clone(),
+                    ddy: ddy.clone(),
+                    u: u.clone(),
+                });
+            }
+            if k + 1 < kk {
+                let next = x.rows((k + 1) * d, d);
+                let defect = (&flow.y_end - next).amax();
+                defects.push(defect);
+                residual_norm = residual_norm.max(defect);
+            } else {
+                problem.boundary_residual(x.rows(0, d).as_slice(), flow.y_end.as_slice(), &mut bc);
+                defects.push(0.0);
+            }
+        }
+        let boundary = bc.iter().fold(0.0_f64, |a, v| a.max(v.abs()));
+        residual_norm = residual_norm.max(boundary);
+        let _ = half;
+        let mut solution = Solution {
+            method,
+            states: system.states(),
+            controls: m,
+            desensitized: problem.desensitized_names(),
+            t0: problem.t0(),
+            tf: problem.tf(),
+            nodes: self.nodes.clone(),
+            knots,
+            cost: 0.0,
+            boundary_residual: boundary,
+            interval_defects: defects,
+            residual_norm,
+            counters: SolveCounters::default(),
+            termination: nonlinear::Termination::Converged,
+            log: Vec::new(),
+        };
+        solution.cost = quadrature_cost(problem, &solution).map_err(|e| ShootingError::Pmp {
+            interval: kk - 1,
+            source: e,
+        })?;
+        Ok(solution)
+    }
+
+    pub(crate) fn counters(&self) -> SolveCounters {
+        let w = self.work.get();
+        SolveCounters {
+            newton_iterations: 0,
+            residual_evaluations: self.residual_evaluations.get(),
+            jacobian_evaluations: self.jacobian_evaluations.get(),
+            rhs_evaluations: w.rhs_evaluations as u64,
+            jacobian_vector_products: w.jacobian_evaluations as u64,
+            integration_steps: w.steps as u64,
+            continuation_steps: 0,
+        }
+    }
+}
+
+/// `J = φ(x(tf)) + ∫ L dt` by five-point Gauss–Legendre quadrature on every dense-output segment.
+pub(crate) fn quadrature_cost<P: Plant>(
+    problem: &Problem<P>,
+    solution: &Solution,
+) -> Result<f64, PmpError> {
+    let system = problem.system();
+    let mut total = 0.0;
+    for w in solution.knots.windows(2) {
+        let (a, b) = (w[0].t, w[1].t);
+        if b <= a {
+            continue;
+        }
+        let half = 0.5 * (b - a);
+        let mid = 0.5 * (a + b);
+        for (xi, wi) in GAUSS5 {
+            let t = mid + half * xi;
+            let y = solution.evaluate(t);
+            total += half * wi * system.running_cost_at(t, y.as_slice())?;
+        }
+    }
+    let xf = solution.state(solution.tf);
+    Ok(total + system.terminal_cost(xf.as_slice()))
+}
+
+impl<P: Plant> argmin::core::Operator for ShootingSystem<'_, P> {
+    type Param = DVector<f64>;
+    type Output = DVector<f64>;
+    fn apply(&self, x: &Self::Param) -> Result<Self::Output, argmin::core::Error> {
+        self.residual_evaluations.set(self.residual_evaluations.get() + 1);
+        match self.evaluate(x, false) {
+            Ok((r, _)) => Ok(r),
+            Err(e) => {
+                // An unusable trial point (blow-up, NaN): the line search steps back. The typed
+                // failure is kept in case the solve cannot recover.
+                let _ = self.store_failure(e);
+                Ok(DVector::from_element(x.len(), f64::NAN))
+            }
+        }
+    }
+}
+
+impl<P: Plant> argmin::core::Jacobian for ShootingSystem<'_, P> {
+    type Param = DVector<f64>;
+    type Jacobian = DMatrix<f64>;
+    fn jacobian(&self, x: &Self::Param) -> Result<Self::Jacobian, argmin::core::Error> {
+        self.jacobian_evaluations.set(self.jacobian_evaluations.get() + 1);
+        match self.evaluate(x, true) {
+            Ok((_, Some(j))) => Ok(j),
+            Ok((_, None)) => Err(argmin::core::Error::msg("no Jacobian")),
+            Err(e) => Err(self.store_failure(e)),
+        }
+    }
+}
+
+/// The multiple-shooting method: options only; the problem and the guess come with each solve.
+#[derive(Clone, Debug, Default)]
+pub struct MultipleShooting {
+    /// Method options.
+    pub options: ShootingOptions,
+}
+
+impl MultipleShooting {
+    /// A solver with validated options.
+    pub fn new(options: ShootingOptions) -> Result<Self, ShootingError> {
+        options.integrator.validate().map_err(|e| ShootingError::InvalidOption {
+            name: "integrator",
+            reason: e.to_string(),
+        })?;
+        options.nonlinear.validate()?;
+        if let Nodes::Uniform(0) = options.nodes {
+            return Err(ShootingError::InvalidOption {
+                name: "nodes",
+                reason: "at least one shooting interval is needed".into(),
+            });
+        }
+        Ok(Self { options })
+    }
+
+    /// Solves `problem` from `guess`. Non-convergence is not an error: the returned solution
+    /// carries the last iterate and its [`crate::solution::Termination`].
+    pub fn solve<P: Plant>(
+        &self,
+        problem: &Problem<P>,
+        guess: &Guess,
+    ) -> Result<Solution, ShootingError> {
+        let nodes = self.options.node_times(problem.t0(), problem.tf())?;
+        let d = problem.dimension();
+        let kk = nodes.len() - 1;
+        let mut x0 = DVector::zeros(d * kk);
+        for k in 0..kk {
+            let g = guess.at(problem, nodes[k]);
+            if g.len() != d {
+                return Err(ShootingError::GuessDimension {
+                    expected: d,
+                    found: g.len(),
+                });
+            }
+            if g.iter().any(|v| !v.is_finite()) {
+                return Err(ShootingError::GuessNonFinite { node: k });
+            }
+            x0.rows_mut(k * d, d).copy_from(&g);
+        }
+        let system = ShootingSystem::new(problem, nodes, self.options.integrator.clone());
+        let linear = BandedSolve::for_shooting(d);
+        let result =
+            nonlinear::solve_with_linear_solver(&system, x0, &self.options.nonlinear, linear);
+        let outcome = match result {
+            Ok(o) => o,
+            Err(e) => {
+                return Err(system.take_failure().unwrap_or(ShootingError::Nonlinear(e)));
+            }
+        };
+        let method = format!(
+            "multiple shooting ({}, {} intervals)",
+            self.options.integrator.method, kk
+        );
+        let mut solution = system.build_solution(&outcome.x, method)?;
+        let mut counters = system.counters();
+        counters.newton_iterations = outcome.iterations;
+        solution.counters = counters;
+        solution.termination = outcome.termination;
+        solution.log = outcome.log;
+        Ok(solution)
+    }
+}

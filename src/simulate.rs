@@ -1,0 +1,206 @@
+//! Feed-forward evaluation: apply a planned control to the plant with perturbed parameters.
+//!
+//! [`simulate`] integrates `x' = f(t, x, u(t), p)` for any control function and parameter
+//! vector, with diffsol and AD Jacobians. [`feed_forward`] applies a plan's `u*(t)` on
+//! `[t0, tf]` and `u = 0` afterwards, as in the paper's evaluation of residual vibration; the
+//! two pieces are integrated separately so that the kink of `u` at `tf` falls on a step
+//! boundary. A [`Trajectory`] has cubic Hermite dense output and peak search.
+
+use crate::error::Error;
+use crate::integrate::{integrate, IntegrationError, IntegratorOptions, VectorField};
+use crate::plant::Plant;
+use crate::pmp::Buf;
+use crate::problem::Problem;
+use crate::solution::Solution;
+use nalgebra::DVector;
+use num_dual::Dual;
+use smallvec::SmallVec;
+use std::cell::RefCell;
+
+/// The plant in closed form with a given control function, as a vector field.
+struct PlantField<'a, P: Plant, U: Fn(f64, &mut [f64])> {
+    plant: &'a P,
+    parameters: &'a [f64],
+    control: U,
+    n: usize,
+    m: usize,
+    u: RefCell<Buf<f64>>,
+}
+
+impl<P: Plant, U: Fn(f64, &mut [f64])> VectorField for PlantField<'_, P, U> {
+    fn dimension(&self) -> usize {
+        self.n
+    }
+    fn rhs(&self, t: f64, y: &[f64], dy: &mut [f64]) {
+        let mut u = self.u.borrow_mut();
+        (self.control)(t, &mut u);
+        dy.fill(0.0);
+        self.plant.dynamics(t, y, &u, self.parameters, dy);
+    }
+    fn jacobian_vector(&self, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
+        let mut u = self.u.borrow_mut();
+        (self.control)(t, &mut u);
+        let yd: Buf<Dual<f64>> = y.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
+        let ud: Buf<Dual<f64>> = u.iter().map(|&a| Dual::from_re(a)).collect();
+        let pd: Buf<Dual<f64>> = self.parameters.iter().map(|&a| Dual::from_re(a)).collect();
+        let mut out: Buf<Dual<f64>> = SmallVec::from_elem(Dual::from_re(0.0), self.n);
+        self.plant.dynamics(t, &yd, &ud, &pd, &mut out);
+        for (j, o) in jv.iter_mut().zip(&out) {
+            *j = o.eps;
+        }
+    }
+}
+
+/// A simulated trajectory with dense output.
+#[derive(Clone, Debug, Default)]
+pub struct Trajectory {
+    /// Step times, increasing (a time may repeat where two pieces join).
+    pub times: Vec<f64>,
+    /// States at the step times.
+    pub states: Vec<DVector<f64>>,
+    /// State derivatives at the step times.
+    pub derivatives: Vec<DVector<f64>>,
+}
+
+impl Trajectory {
+    /// Appends another trajectory that starts where this one ends.
+    pub fn append(&mut self, other: Trajectory) {
+        self.times.extend(other.times);
+        self.states.extend(other.states);
+        self.derivatives.extend(other.derivatives);
+    }
+
+    /// Final state.
+    pub fn last_state(&self) -> Option<&DVector<f64>> {
+        self.states.last()
+    }
+
+    /// State at `t` by cubic Hermite interpolation (clamped to the time span).
+    pub fn state(&self, t: f64) -> DVector<f64> {
+        let k = self.times.len();
+        if k == 0 {
+            return DVector::zeros(0);
+        }
+        if k == 1 {
+            return self.states[0].clone();
+        }
+        let upper = self.times.partition_point(|&s| s <= t);
+        let mut i = upper.saturating_sub(1).min(k - 2);
+        while i > 0 && self.times[i + 1] <= self.times[i] {
+            i -= 1;
+        }
+        self.hermite(i, t)
+    }
+
+    fn hermite(&self, i: usize, t: f64) -> DVector<f64> {
+        let (ta, tb) = (self.times[i], self.times[i + 1]);
+        let h = tb - ta;
+        if h <= 0.0 {
+            return self.states[i].clone();
+        }
+        let s = ((t - ta) / h).clamp(0.0, 1.0);
+        let (s2, s3) = (s * s, s * s * s);
+        let h00 = 2.0 * s3 - 3.0 * s2 + 1.0;
+        let h10 = s3 - 2.0 * s2 + s;
+        let h01 = -2.0 * s3 + 3.0 * s2;
+        let h11 = s3 - s2;
+        &self.states[i] * h00
+            + &self.derivatives[i] * (h10 * h)
+            + &self.states[i + 1] * h01
+            + &self.derivatives[i + 1] * (h11 * h)
+    }
+
+    /// `max |x_c(t)|` over `[t_from, t_to]`, searched on the Hermite interpolant with
+    /// `samples` points per step.
+    pub fn peak_abs(&self, component: usize, t_from: f64, t_to: f64, samples: usize) -> f64 {
+        let mut peak = 0.0_f64;
+        let samples = samples.max(1);
+        for i in 0..self.times.len().saturating_sub(1) {
+            let (ta, tb) = (self.times[i], self.times[i + 1]);
+            if tb <= ta || tb < t_from || ta > t_to {
+                continue;
+            }
+            for j in 0..=samples {
+                let t = ta + (tb - ta) * j as f64 / samples as f64;
+                if t >= t_from && t <= t_to {
+                    peak = peak.max(self.hermite(i, t)[component].abs());
+                }
+            }
+        }
+        peak
+    }
+}
+
+/// Integrates the plant from `x0` over `[t0, t1]` under the control `control(t, u)`.
+pub fn simulate<P: Plant, U: Fn(f64, &mut [f64])>(
+    plant: &P,
+    parameters: &[f64],
+    x0: &[f64],
+    t0: f64,
+    t1: f64,
+    control: U,
+    options: &IntegratorOptions,
+) -> Result<Trajectory, IntegrationError> {
+    let field = PlantField {
+        plant,
+        parameters,
+        control,
+        n: plant.states(),
+        m: plant.controls(),
+        u: RefCell::new(SmallVec::from_elem(0.0, plant.controls())),
+    };
+    let _ = field.m;
+    let flow = integrate(&field, t0, t1, x0, None, true, options)?;
+    let mut trajectory = Trajectory::default();
+    let mut dx = vec![0.0; field.n];
+    for (t, x) in flow.steps {
+        field.rhs(t, x.as_slice(), &mut dx);
+        trajectory.times.push(t);
+        trajectory.states.push(x);
+        trajectory.derivatives.push(DVector::from_column_slice(&dx));
+    }
+    Ok(trajectory)
+}
+
+/// Applies the plan's `u*(t)` on `[t0, tf]` and `u = 0` on `[tf, t_end]` to the plant with
+/// `parameters`, from the plan's initial state.
+pub fn feed_forward<P: Plant>(
+    problem: &Problem<P>,
+    plan: &Solution,
+    parameters: &[f64],
+    t_end: f64,
+    options: &IntegratorOptions,
+) -> Result<Trajectory, Error> {
+    let plant = problem.plant();
+    let x0 = plan.state(plan.t0);
+    let failure = RefCell::new(None);
+    let control = |t: f64, u: &mut [f64]| match plan.control(problem, t) {
+        Ok(v) => u.copy_from_slice(v.as_slice()),
+        Err(e) => {
+            u.fill(f64::NAN);
+            failure.borrow_mut().get_or_insert(e);
+        }
+    };
+    let first = simulate(plant, parameters, x0.as_slice(), plan.t0, plan.tf, control, options);
+    if let Some(e) = failure.borrow_mut().take() {
+        return Err(e.into());
+    }
+    let mut trajectory = first?;
+    if t_end > plan.tf {
+        let xf = trajectory
+            .last_state()
+            .cloned()
+            .unwrap_or_else(|| x0.clone());
+        let rest = simulate(
+            plant,
+            parameters,
+            xf.as_slice(),
+            plan.tf,
+            t_end,
+            |_, u: &mut [f64]| u.fill(0.0),
+            options,
+        )?;
+        trajectory.append(rest);
+    }
+    Ok(trajectory)
+}

@@ -1,0 +1,256 @@
+//! The solution object: dense output, cost, residuals, work counters and termination.
+//!
+//! A [`Solution`] stores the Hamiltonian state `y = [z, λ]` at every accepted integration step
+//! (the *knots*) together with `y' = G(y)` and `y'' = G_y G`, so that [`Solution::evaluate`] is a
+//! quintic Hermite interpolant, accurate to `O(h⁶)` in the step size. It serializes with serde
+//! and is a valid warm start ([`crate::shooting::Guess::Solution`]) for the next solve.
+
+use crate::nonlinear::IterationRecord;
+use nalgebra::DVector;
+use serde::{Deserialize, Serialize};
+
+pub use crate::nonlinear::Termination;
+
+/// One dense-output knot.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Knot {
+    /// Time.
+    pub t: f64,
+    /// `y = [z, λ]`.
+    pub y: Vec<f64>,
+    /// `y'`.
+    pub dy: Vec<f64>,
+    /// `y''`.
+    pub ddy: Vec<f64>,
+    /// `u*(t, y)`.
+    pub u: Vec<f64>,
+}
+
+/// Work done by a solve.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SolveCounters {
+    /// Newton (or LM) iterations, summed over continuation steps.
+    pub newton_iterations: u64,
+    /// Evaluations of the shooting (or collocation) residual.
+    pub residual_evaluations: u64,
+    /// Evaluations of its Jacobian.
+    pub jacobian_evaluations: u64,
+    /// Evaluations of the Hamiltonian vector field.
+    pub rhs_evaluations: u64,
+    /// Jacobian–vector products of the vector field.
+    pub jacobian_vector_products: u64,
+    /// Accepted integration steps.
+    pub integration_steps: u64,
+    /// Continuation steps attempted (0 for a plain solve).
+    pub continuation_steps: u64,
+}
+
+impl SolveCounters {
+    /// Adds another solve's counts.
+    pub fn add(&mut self, other: &SolveCounters) {
+        self.newton_iterations += other.newton_iterations;
+        self.residual_evaluations += other.residual_evaluations;
+        self.jacobian_evaluations += other.jacobian_evaluations;
+        self.rhs_evaluations += other.rhs_evaluations;
+        self.jacobian_vector_products += other.jacobian_vector_products;
+        self.integration_steps += other.integration_steps;
+        self.continuation_steps += other.continuation_steps;
+    }
+}
+
+/// A solved (or last-iterate) TPBVP.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Solution {
+    /// Which method produced it, e.g. `"multiple shooting (tsit45)"`.
+    pub method: String,
+    /// Plant states `n`.
+    pub states: usize,
+    /// Controls `m`.
+    pub controls: usize,
+    /// Names of the desensitized parameters (`q` of them).
+    pub desensitized: Vec<String>,
+    /// Initial time.
+    pub t0: f64,
+    /// Final time.
+    pub tf: f64,
+    /// Shooting nodes (interval boundaries, including `t0` and `tf`).
+    pub nodes: Vec<f64>,
+    /// Dense-output knots in increasing time (node times appear twice, once per side).
+    pub knots: Vec<Knot>,
+    /// The cost `J = φ(x(tf)) + ∫ L dt`, by Gauss–Legendre quadrature on the dense output.
+    pub cost: f64,
+    /// Max-norm of the boundary conditions at the returned solution.
+    pub boundary_residual: f64,
+    /// Max-norm of the continuity defect of each shooting interval's end.
+    pub interval_defects: Vec<f64>,
+    /// Max-norm of the whole nonlinear residual (boundary conditions and continuity).
+    pub residual_norm: f64,
+    /// Work counters.
+    pub counters: SolveCounters,
+    /// Why the solver stopped.
+    pub termination: Termination,
+    /// Iteration log of the last nonlinear solve.
+    pub log: Vec<IterationRecord>,
+}
+
+/// Quintic Hermite basis on `s ∈ [0, 1]`.
+fn hermite5(s: f64) -> [f64; 6] {
+    let s2 = s * s;
+    let s3 = s2 * s;
+    let s4 = s3 * s;
+    let s5 = s4 * s;
+    [
+        1.0 - 10.0 * s3 + 15.0 * s4 - 6.0 * s5,
+        s - 6.0 * s3 + 8.0 * s4 - 3.0 * s5,
+        0.5 * (s2 - 3.0 * s3 + 3.0 * s4 - s5),
+        10.0 * s3 - 15.0 * s4 + 6.0 * s5,
+        -4.0 * s3 + 7.0 * s4 - 3.0 * s5,
+        0.5 * (s3 - 2.0 * s4 + s5),
+    ]
+}
+
+/// Derivative of the quintic Hermite basis with respect to `s`.
+fn hermite5_derivative(s: f64) -> [f64; 6] {
+    let s2 = s * s;
+    let s3 = s2 * s;
+    let s4 = s3 * s;
+    [
+        -30.0 * s2 + 60.0 * s3 - 30.0 * s4,
+        1.0 - 18.0 * s2 + 32.0 * s3 - 15.0 * s4,
+        0.5 * (2.0 * s - 9.0 * s2 + 12.0 * s3 - 5.0 * s4),
+        30.0 * s2 - 60.0 * s3 + 30.0 * s4,
+        -12.0 * s2 + 28.0 * s3 - 15.0 * s4,
+        0.5 * (3.0 * s2 - 8.0 * s3 + 5.0 * s4),
+    ]
+}
+
+impl Solution {
+    /// Length `N = n(1+q)` of the augmented state.
+    pub fn augmented_states(&self) -> usize {
+        self.states * (1 + self.desensitized.len())
+    }
+
+    /// True when the nonlinear solver converged.
+    pub fn converged(&self) -> bool {
+        self.termination == Termination::Converged
+    }
+
+    /// Index `i` of the knot segment `[knots[i], knots[i+1]]` containing `t` (clamped).
+    fn segment(&self, t: f64) -> Option<usize> {
+        let k = self.knots.len();
+        if k < 2 {
+            return None;
+        }
+        // First knot with time > t; node times appear twice, so step back over empty segments.
+        let upper = self.knots.partition_point(|kn| kn.t <= t);
+        let mut i = upper.saturating_sub(1).min(k - 2);
+        while i > 0 && self.knots[i + 1].t <= self.knots[i].t {
+            i -= 1;
+        }
+        Some(i)
+    }
+
+    fn interpolate(&self, t: f64, derivative: bool) -> DVector<f64> {
+        let d = self.knots.first().map_or(0, |k| k.y.len());
+        let Some(i) = self.segment(t) else {
+            return self
+                .knots
+                .first()
+                .map_or_else(|| DVector::zeros(d), |k| DVector::from_column_slice(&k.y));
+        };
+        let (a, b) = (&self.knots[i], &self.knots[i + 1]);
+        let h = b.t - a.t;
+        if h <= 0.0 {
+            return DVector::from_column_slice(&a.y);
+        }
+        let s = ((t - a.t) / h).clamp(0.0, 1.0);
+        let w = if derivative {
+            hermite5_derivative(s)
+        } else {
+            hermite5(s)
+        };
+        let scale = if derivative { 1.0 / h } else { 1.0 };
+        DVector::from_fn(d, |r, _| {
+            scale
+                * (w[0] * a.y[r]
+                    + h * w[1] * a.dy[r]
+                    + h * h * w[2] * a.ddy[r]
+                    + w[3] * b.y[r]
+                    + h * w[4] * b.dy[r]
+                    + h * h * w[5] * b.ddy[r])
+        })
+    }
+
+    /// `y(t) = [z, λ]` at any `t` in `[t0, tf]` (clamped outside).
+    pub fn evaluate(&self, t: f64) -> DVector<f64> {
+        self.interpolate(t, false)
+    }
+
+    /// `y'(t)` from the dense output.
+    pub fn evaluate_derivative(&self, t: f64) -> DVector<f64> {
+        self.interpolate(t, true)
+    }
+
+    /// Plant state `x(t)`.
+    pub fn state(&self, t: f64) -> DVector<f64> {
+        self.evaluate(t).rows(0, self.states).into_owned()
+    }
+
+    /// Sensitivities `S(t)` (length `n·q`, parameter by parameter).
+    pub fn sensitivity(&self, t: f64) -> DVector<f64> {
+        let nz = self.augmented_states();
+        self.evaluate(t)
+            .rows(self.states, nz - self.states)
+            .into_owned()
+    }
+
+    /// Costates `λ(t)` (length `N`).
+    pub fn costate(&self, t: f64) -> DVector<f64> {
+        let nz = self.augmented_states();
+        self.evaluate(t).rows(nz, nz).into_owned()
+    }
+
+    /// Initial costate `λ(t0)`.
+    pub fn initial_costate(&self) -> DVector<f64> {
+        self.costate(self.t0)
+    }
+
+    /// The optimal control `u*(t)` computed from `y(t)` with the problem's Hamiltonian system;
+    /// exact to the accuracy of the dense output.
+    pub fn control<P: crate::plant::Plant>(
+        &self,
+        problem: &crate::problem::Problem<P>,
+        t: f64,
+    ) -> Result<DVector<f64>, crate::pmp::PmpError> {
+        let y = self.evaluate(t);
+        let mut u = DVector::zeros(self.controls);
+        problem
+            .system()
+            .optimal_control(t, y.as_slice(), u.as_mut_slice())?;
+        Ok(u)
+    }
+
+    /// Knot times (the steps of the integrator).
+    pub fn times(&self) -> Vec<f64> {
+        self.knots.iter().map(|k| k.t).collect()
+    }
+
+    /// Serializes to a JSON string.
+    pub fn to_json(&self) -> Result<String, serde_json::Error> {
+        serde_json::to_string(self)
+    }
+
+    /// Reads a solution from JSON.
+    pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
+        serde_json::from_str(text)
+    }
+}
+
+/// Five-point Gauss–Legendre nodes on `[-1, 1]` and weights.
+pub(crate) const GAUSS5: [(f64, f64); 5] = [
+    (0.0, 0.568_888_888_888_888_9),
+    (-0.538_469_310_105_683_1, 0.478_628_670_499_366_5),
+    (0.538_469_310_105_683_1, 0.478_628_670_499_366_5),
+    (-0.906_179_845_938_664, 0.236_926_885_056_189_1),
+    (0.906_179_845_938_664, 0.236_926_885_056_189_1),
+];
