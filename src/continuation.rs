@@ -223,3 +223,71 @@ where
         counters,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cases::mass_spring;
+    use crate::shooting::{Guess, MultipleShooting};
+
+    fn converged_solution() -> Solution {
+        let problem = mass_spring::problem(false).expect("valid");
+        MultipleShooting::default()
+            .solve(&problem, &Guess::Default)
+            .expect("solves")
+    }
+
+    #[test]
+    fn adaptive_steps_reach_one_and_grow_after_easy_solves() {
+        let start = converged_solution();
+        let mut sigmas = Vec::new();
+        let outcome = continuation(&ContinuationOptions::default(), start, |sigma, warm| {
+            sigmas.push(sigma);
+            Ok(warm.clone())
+        })
+        .expect("completes");
+        assert_eq!(sigmas, vec![0.5, 1.0]);
+        assert_eq!(outcome.path.len(), 2);
+        assert_eq!(outcome.rejected_steps, 0);
+    }
+
+    #[test]
+    fn a_failing_step_returns_the_last_good_solution() {
+        let start = converged_solution();
+        let mut last_converged = 0.0;
+        let err = continuation(&ContinuationOptions::default(), start, |sigma, warm| {
+            if sigma <= 0.3 {
+                last_converged = sigma;
+                let mut s = warm.clone();
+                s.cost = sigma; // tag the solution with its σ
+                Ok(s)
+            } else {
+                Err(format!("cannot solve at {sigma}"))
+            }
+        })
+        .expect_err("must stall");
+        match &err {
+            ContinuationError::StepTooSmall {
+                sigma, last_good, ..
+            } => {
+                assert!(*sigma <= 0.3 && *sigma > 0.29, "stalled at {sigma}");
+                assert_eq!(last_good.cost, *sigma);
+                assert_eq!(*sigma, last_converged);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        assert!(err.last_good().is_some());
+    }
+
+    #[test]
+    fn invalid_options_are_rejected() {
+        let o = ContinuationOptions {
+            shrink: 1.5,
+            ..Default::default()
+        };
+        assert!(matches!(
+            o.validate(),
+            Err(ContinuationError::InvalidOption { name: "shrink", .. })
+        ));
+    }
+}

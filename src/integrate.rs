@@ -1362,33 +1362,6 @@ mod tests {
         }
     }
 
-    /// Rough timing of a 40-state linear oscillator chain with a 40 × 40 sensitivity.
-    /// Run with `cargo test --release -- --ignored --nocapture timing`.
-    #[test]
-    #[ignore]
-    fn timing_40_states() {
-        let chain = Chain { masses: 20 };
-        let n = chain.dimension();
-        let y0: Vec<f64> = (0..n).map(|i| ((i as f64) * 0.37).sin()).collect();
-        let id = DMatrix::<f64>::identity(n, n);
-        for m in Method::ALL {
-            for (label, dirs) in [("state only", None), ("with 40x40 sensitivity", Some(&id))] {
-                let o = opts(m);
-                let reps = 5;
-                let start = Instant::now();
-                let mut c = WorkCounters::default();
-                for _ in 0..reps {
-                    let f = integrate(&chain, 0.0, 10.0, &y0, dirs, false, &o).expect("timing");
-                    c = f.counters;
-                }
-                let per = start.elapsed() / reps;
-                println!(
-                    "{m:>8} {label:<24} t=0..10: {per:>10.2?} per call, {} steps, {} rhs, {} jvp",
-                    c.steps, c.rhs_evaluations, c.jacobian_evaluations
-                );
-            }
-        }
-    }
 
     /// y' = -k y (stiff for large k).
     struct Decay {

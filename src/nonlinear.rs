@@ -1093,7 +1093,14 @@ where
         let slope = g.dot(&dx);
 
         let accepted = if self.line_search {
-            let found = match self.globalization {
+            // A regularised fallback step is not a Newton step, so the error-oriented test
+            // (built on simplified Newton corrections) does not apply to it.
+            let globalization = if damping.is_some() {
+                Globalization::Armijo
+            } else {
+                self.globalization
+            };
+            let found = match globalization {
                 Globalization::Armijo => {
                     self.backtrack(problem, &x, &dx, phi0, slope, m, iteration)?
                 }
@@ -1623,11 +1630,64 @@ mod tests {
         )
     }
 
+    /// Options for the Armijo-specific tests (the default globalization is error-oriented).
     fn opts(method: NonlinearMethod) -> NonlinearOptions {
         NonlinearOptions {
             method,
+            globalization: Globalization::Armijo,
             ..NonlinearOptions::default()
         }
+    }
+
+    fn scaled_rosenbrock(
+        scale: f64,
+    ) -> Sys<impl Fn(&DVector<f64>) -> Res, impl Fn(&DVector<f64>) -> Jac> {
+        Sys::new(
+            move |x: &DVector<f64>| Ok(dvector![scale * 10.0 * (x[1] - x[0] * x[0]), 1.0 - x[0]]),
+            move |x: &DVector<f64>| {
+                Ok(DMatrix::from_row_slice(
+                    2,
+                    2,
+                    &[-scale * 20.0 * x[0], scale * 10.0, -1.0, 0.0],
+                ))
+            },
+        )
+    }
+
+    #[test]
+    fn error_oriented_newton_converges_and_is_affine_invariant() {
+        let o = NonlinearOptions::default();
+        assert_eq!(o.globalization, Globalization::ErrorOriented);
+        let base = solve(&scaled_rosenbrock(1.0), dvector![-1.2, 1.0], &o).unwrap();
+        assert_eq!(base.termination, Termination::Converged);
+        assert_abs_diff_eq!(base.x[0], 1.0, epsilon = 1e-10);
+        assert_abs_diff_eq!(base.x[1], 1.0, epsilon = 1e-10);
+        // Scaling a residual row changes neither the Newton steps nor the damping factors.
+        let scaled = solve(&scaled_rosenbrock(1e4), dvector![-1.2, 1.0], &o).unwrap();
+        let lengths = |out: &NonlinearOutcome| -> Vec<f64> {
+            out.log.iter().map(|r| r.step_length).collect()
+        };
+        let (a, b) = (lengths(&base), lengths(&scaled));
+        assert!(a.len() >= 2 && a.len() == b.len(), "{a:?} vs {b:?}");
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-9, "{a:?} vs {b:?}");
+        }
+        // The Armijo search is not invariant: it behaves differently on the scaled system.
+        let armijo = solve(&scaled_rosenbrock(1e4), dvector![-1.2, 1.0], &opts(NonlinearMethod::Newton)).unwrap();
+        assert_ne!(lengths(&armijo), b);
+    }
+
+    #[test]
+    fn error_oriented_newton_converges_quadratically_on_circle_line() {
+        let out = solve(&circle_line(), dvector![1.0, 0.5], &NonlinearOptions::default()).unwrap();
+        assert_eq!(out.termination, Termination::Converged);
+        assert_abs_diff_eq!(out.x[0], S2, epsilon = 1e-12);
+        assert_abs_diff_eq!(out.x[1], S2, epsilon = 1e-12);
+        let n: Vec<f64> = out.log.iter().map(|r| r.residual_norm).collect();
+        let k = n.len();
+        assert!(k >= 3);
+        // Last ratios r_{k+1} / r_k² stay bounded: quadratic convergence.
+        assert!(n[k - 2] / (n[k - 3] * n[k - 3]) < 1.0, "{n:?}");
     }
 
     const S2: f64 = std::f64::consts::SQRT_2;

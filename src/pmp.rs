@@ -347,6 +347,28 @@ impl<P: Plant> HamiltonianSystem<P> {
         hess
     }
 
+    /// `L_uu` (row-major `m × m`) at a point.
+    fn cost_control_hessian(&self, t: f64, x: &[f64], u: &[f64]) -> Buf<f64> {
+        let m = self.m;
+        let mut xd: Buf<Dual<Dual<f64>>> = Buf::new();
+        xd.extend(x.iter().map(|&a| Dual::from_re(Dual::from_re(a))));
+        let mut ud: Buf<Dual<Dual<f64>>> = Buf::new();
+        ud.extend(u.iter().map(|&a| Dual::from_re(Dual::from_re(a))));
+        let mut hess: Buf<f64> = buf!(m * m, 0.0);
+        for a in 0..m {
+            ud[a].eps.re = 1.0;
+            for b in a..m {
+                ud[b].re.eps = 1.0;
+                let h = self.plant.running_cost(t, &xd, &ud).eps.eps;
+                hess[a * m + b] = h;
+                hess[b * m + a] = h;
+                ud[b].re.eps = 0.0;
+            }
+            ud[a].eps.re = 0.0;
+        }
+        hess
+    }
+
     /// The optimal control `u*(t, y)` with `H_uu⁻¹`, cached for the last point.
     fn control_point(&self, t: f64, y: &[f64]) -> Result<Ref<'_, ControlPoint>, PmpError> {
         let hit = matches!(self.cache.borrow().as_ref(), Some(cp) if cp.t == t && cp.y.as_slice() == y);
@@ -373,7 +395,12 @@ impl<P: Plant> HamiltonianSystem<P> {
                 return Err(PmpError::NonFinite { time: t });
             }
             let scale = 1.0 + u.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
-            hess = self.hamiltonian_control_hessian(t, z, lambda, &u);
+            hess = if self.quadratic {
+                // F is affine in u, so H_uu = L_uu: no plant evaluation needed.
+                self.cost_control_hessian(t, &z[..self.n], &u)
+            } else {
+                self.hamiltonian_control_hessian(t, z, lambda, &u)
+            };
             if hess.iter().any(|h| !h.is_finite()) {
                 return Err(PmpError::NonFinite { time: t });
             }

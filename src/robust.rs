@@ -108,11 +108,14 @@ pub fn embed_nominal<P: Plant>(
         }
         s_carry.copy_from_slice(&flow.y_end.as_slice()[n..nz]);
     }
-    let mut target_problem_terminal = s_carry.clone();
-    target_problem_terminal.shrink_to_fit();
-    let shooting = ShootingSystem::new(robust, nodes, solver.options.integrator.clone());
+    let shooting = ShootingSystem::new(
+        robust,
+        nodes,
+        solver.options.integrator.clone(),
+        solver.options.jacobian_error_control,
+    );
     let embedded = shooting.build_solution(&x, "nominal plan embedded in the augmented problem".into())?;
-    Ok((embedded, target_problem_terminal))
+    Ok((embedded, s_carry))
 }
 
 /// Solves the nominal problem, then ramps the sensitivity constraint in (see the module docs).

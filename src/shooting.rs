@@ -70,8 +70,11 @@ pub struct ShootingOptions {
     pub nodes: Nodes,
     /// Integrator and tolerances (default: tsit45, rtol = atol = 1e-10).
     pub integrator: IntegratorOptions,
-    /// Nonlinear solver (default: Newton with line search, tolerance 1e-10).
+    /// Nonlinear solver (default: Newton with error-oriented damping, tolerance 1e-10).
     pub nonlinear: NonlinearOptions,
+    /// Control the integration error of the variational equations too (default `false`: the
+    /// Jacobian only steers Newton, the residual is always integrated to full accuracy).
+    pub jacobian_error_control: bool,
 }
 
 impl Default for ShootingOptions {
@@ -80,6 +83,7 @@ impl Default for ShootingOptions {
             nodes: Nodes::Uniform(4),
             integrator: IntegratorOptions::default(),
             nonlinear: NonlinearOptions::default(),
+            jacobian_error_control: false,
         }
     }
 }
@@ -302,6 +306,7 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     field: HamiltonianField<'a, P>,
     nodes: Vec<f64>,
     integrator: IntegratorOptions,
+    jacobian_error_control: bool,
     work: Cell<WorkCounters>,
     residual_evaluations: Cell<u64>,
     jacobian_evaluations: Cell<u64>,
@@ -309,12 +314,18 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
 }
 
 impl<'a, P: Plant> ShootingSystem<'a, P> {
-    pub(crate) fn new(problem: &'a Problem<P>, nodes: Vec<f64>, integrator: IntegratorOptions) -> Self {
+    pub(crate) fn new(
+        problem: &'a Problem<P>,
+        nodes: Vec<f64>,
+        integrator: IntegratorOptions,
+        jacobian_error_control: bool,
+    ) -> Self {
         Self {
             problem,
             field: HamiltonianField::new(problem.system()),
             nodes,
             integrator,
+            jacobian_error_control,
             work: Cell::new(WorkCounters::default()),
             residual_evaluations: Cell::new(0),
             jacobian_evaluations: Cell::new(0),
@@ -343,6 +354,13 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         let d = self.problem.dimension();
         let identity = DMatrix::<f64>::identity(d, d);
         *self.field.failure.borrow_mut() = None;
+        // The variational equations only feed the Newton matrix: by default their error is
+        // not controlled (the step size follows the state), which saves a third of the work
+        // without changing the converged solution.
+        let mut options = self.integrator.clone();
+        if with_jacobian && !self.jacobian_error_control {
+            options.sensitivity_error_control = false;
+        }
         let result = integrate(
             &self.field,
             self.nodes[k],
@@ -350,7 +368,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             s,
             if with_jacobian { Some(&identity) } else { None },
             record,
-            &self.integrator,
+            &options,
         );
         if let Some(e) = self.field.failure.borrow_mut().take() {
             return Err(ShootingError::Pmp {
@@ -628,7 +646,12 @@ impl MultipleShooting {
             }
             x0.rows_mut(k * d, d).copy_from(&g);
         }
-        let system = ShootingSystem::new(problem, nodes, self.options.integrator.clone());
+        let system = ShootingSystem::new(
+            problem,
+            nodes,
+            self.options.integrator.clone(),
+            self.options.jacobian_error_control,
+        );
         let linear = BandedSolve::for_shooting(d);
         let result =
             nonlinear::solve_with_linear_solver(&system, x0, &self.options.nonlinear, linear);
@@ -649,5 +672,110 @@ impl MultipleShooting {
         solution.termination = outcome.termination;
         solution.log = outcome.log;
         Ok(solution)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cases::mass_spring;
+
+    #[test]
+    fn banded_solve_matches_dense_lu_on_the_shooting_jacobian() {
+        for robust in [false, true] {
+            let problem = mass_spring::problem(robust).expect("valid");
+            let d = problem.dimension();
+            let nodes = ShootingOptions::default()
+                .node_times(problem.t0(), problem.tf())
+                .expect("valid");
+            let kk = nodes.len() - 1;
+            let system =
+                ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
+            let x = DVector::from_fn(d * kk, |i, _| 0.3 * ((i as f64) * 0.7).sin());
+            let (r, j) = system.evaluate(&x, true).expect("integrates");
+            let j = j.expect("jacobian");
+            let banded = BandedSolve::for_shooting(d).solve(&j, &r).expect("regular");
+            let dense = j.clone().lu().solve(&r).expect("regular");
+            let err = (&banded - &dense).amax() / dense.amax();
+            assert!(err < 1e-10, "banded vs dense LU differ by {err:e}");
+            // The Jacobian has no entry outside the band the solver assumes.
+            let band = BandedSolve::for_shooting(d);
+            for rr in 0..j.nrows() {
+                for cc in 0..j.ncols() {
+                    if j[(rr, cc)] != 0.0 {
+                        assert!(cc + band.lower >= rr && cc <= rr + band.upper, "({rr},{cc})");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn jacobian_pattern_matches_the_assembled_jacobian() {
+        let problem = mass_spring::problem(true).expect("valid");
+        let d = problem.dimension();
+        let options = ShootingOptions {
+            nodes: Nodes::Uniform(3),
+            ..Default::default()
+        };
+        let nodes = options.node_times(0.0, 2.0).expect("valid");
+        let system = ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
+        let x = DVector::from_fn(3 * d, |i, _| 0.1 + 0.01 * i as f64);
+        let (_, j) = system.evaluate(&x, true).expect("integrates");
+        let j = j.expect("jacobian");
+        let (b0, bf) = problem.boundary_jacobians(&vec![0.0; d]);
+        let pattern = jacobian_pattern(3, &b0, &bf);
+        let mut structural = 0;
+        for r in 0..j.nrows() {
+            for c in 0..j.ncols() {
+                if j[(r, c)] != 0.0 {
+                    assert!(pattern[(r, c)], "nonzero outside the pattern at ({r}, {c})");
+                }
+                structural += usize::from(pattern[(r, c)]);
+            }
+        }
+        // d/2 + d/2 boundary rows with one entry each (all components fixed) plus the
+        // continuity blocks: 2 blocks of d×d Φ and d entries of -I each; the final block
+        // B_f Φ is dense in its d/2 rows.
+        let half = d / 2;
+        assert_eq!(structural, half + 2 * (d * d + d) + half * d);
+    }
+
+    #[test]
+    fn bad_node_options_are_errors() {
+        let bad = ShootingOptions {
+            nodes: Nodes::Times(vec![0.0, 1.5, 1.0, 2.0]),
+            ..Default::default()
+        };
+        assert!(matches!(
+            bad.node_times(0.0, 2.0),
+            Err(ShootingError::InvalidOption { name: "nodes", .. })
+        ));
+        let zero = ShootingOptions {
+            nodes: Nodes::Uniform(0),
+            ..Default::default()
+        };
+        assert!(MultipleShooting::new(zero).is_err());
+    }
+
+    #[test]
+    fn guess_of_the_wrong_dimension_is_an_error() {
+        let problem = mass_spring::problem(true).expect("valid");
+        let f = |_t: f64| DVector::zeros(3);
+        let err = MultipleShooting::default()
+            .solve(&problem, &Guess::Function(&f))
+            .expect_err("must fail");
+        assert!(matches!(
+            err,
+            ShootingError::GuessDimension {
+                expected: 8,
+                found: 3
+            }
+        ));
+        let nan = |_t: f64| DVector::from_element(8, f64::NAN);
+        let err = MultipleShooting::default()
+            .solve(&problem, &Guess::Function(&nan))
+            .expect_err("must fail");
+        assert!(matches!(err, ShootingError::GuessNonFinite { node: 0 }));
     }
 }

@@ -1,6 +1,8 @@
 //! Helpers shared by the examples: command line, CSV and SVG figures.
 #![allow(dead_code)]
 
+pub mod mass_spring;
+
 use plotters::prelude::*;
 use std::error::Error;
 use std::fmt::Write as _;
