@@ -10,6 +10,7 @@
 //! `S(tf) = (1 - σ) S_nominal(tf)` ([`crate::robust`]); any other homotopy (for example a friction
 //! smoothing parameter) uses the same driver with its own step closure.
 
+use crate::shooting::Guess;
 use crate::solution::{SolveCounters, Solution};
 use serde::{Deserialize, Serialize};
 
@@ -31,18 +32,21 @@ pub struct ContinuationOptions {
     pub easy_iterations: u64,
     /// Bound on the number of attempted steps.
     pub max_steps: usize,
+    /// Predict each step by the secant through the last two solutions (default `true`).
+    pub secant_predictor: bool,
 }
 
 impl Default for ContinuationOptions {
     fn default() -> Self {
         Self {
-            initial_step: 0.5,
+            initial_step: 1.0,
             min_step: 1e-3,
             max_step: 1.0,
             growth: 2.0,
             shrink: 0.35,
             easy_iterations: 5,
             max_steps: 200,
+            secant_predictor: true,
         }
     }
 }
@@ -148,20 +152,24 @@ pub struct ContinuationOutcome {
 
 /// Runs the homotopy from `start` (the converged solution at σ = 0) to σ = 1.
 ///
-/// `solve_at(σ, warm_start)` solves the problem at `σ` from the warm start. It returns a solution
+/// `solve_at(σ, guess)` solves the problem at `σ` from the guess. It returns a solution
 /// (accepted if [`Solution::converged`]) or an error message (treated as a failed step).
+///
+/// The guess is the last converged solution for the first step, and afterwards the secant
+/// predictor `y_k + (σ - σ_k)/(σ_k - σ_{k-1}) · (y_k - y_{k-1})` through the last two.
 pub fn continuation<F>(
     options: &ContinuationOptions,
     start: Solution,
     mut solve_at: F,
 ) -> Result<ContinuationOutcome, ContinuationError>
 where
-    F: FnMut(f64, &Solution) -> Result<Solution, String>,
+    F: FnMut(f64, &Guess) -> Result<Solution, String>,
 {
     options.validate()?;
     let mut sigma = 0.0;
     let mut step = options.initial_step;
     let mut current = start;
+    let mut previous: Option<(f64, Solution)> = None;
     let mut path = Vec::new();
     let mut counters = SolveCounters::default();
     let mut rejected = 0;
@@ -176,7 +184,19 @@ where
         }
         attempts += 1;
         let target = (sigma + step).min(1.0);
-        let failure = match solve_at(target, &current) {
+        let attempt = match &previous {
+            Some((sigma_prev, prev)) if options.secant_predictor => {
+                let ratio = (target - sigma) / (sigma - sigma_prev);
+                let predictor = |t: f64| {
+                    let yk = current.evaluate(t);
+                    let yp = prev.evaluate(t);
+                    &yk + (&yk - yp) * ratio
+                };
+                solve_at(target, &Guess::Function(&predictor))
+            }
+            _ => solve_at(target, &Guess::Solution(&current)),
+        };
+        let failure = match attempt {
             Ok(sol) => {
                 counters.add(&sol.counters);
                 counters.continuation_steps += 1;
@@ -187,8 +207,8 @@ where
                         iterations,
                         residual_norm: sol.residual_norm,
                     });
+                    previous = Some((sigma, std::mem::replace(&mut current, sol)));
                     sigma = target;
-                    current = sol;
                     if iterations <= options.easy_iterations {
                         step = (step * options.growth).min(options.max_step);
                     }
@@ -241,13 +261,17 @@ mod tests {
     fn adaptive_steps_reach_one_and_grow_after_easy_solves() {
         let start = converged_solution();
         let mut sigmas = Vec::new();
-        let outcome = continuation(&ContinuationOptions::default(), start, |sigma, warm| {
+        let options = ContinuationOptions {
+            initial_step: 0.25,
+            ..Default::default()
+        };
+        let outcome = continuation(&options, start.clone(), |sigma, _| {
             sigmas.push(sigma);
-            Ok(warm.clone())
+            Ok(start.clone())
         })
         .expect("completes");
-        assert_eq!(sigmas, vec![0.5, 1.0]);
-        assert_eq!(outcome.path.len(), 2);
+        assert_eq!(sigmas, vec![0.25, 0.75, 1.0]);
+        assert_eq!(outcome.path.len(), 3);
         assert_eq!(outcome.rejected_steps, 0);
     }
 
@@ -255,10 +279,10 @@ mod tests {
     fn a_failing_step_returns_the_last_good_solution() {
         let start = converged_solution();
         let mut last_converged = 0.0;
-        let err = continuation(&ContinuationOptions::default(), start, |sigma, warm| {
+        let err = continuation(&ContinuationOptions::default(), start.clone(), |sigma, _| {
             if sigma <= 0.3 {
                 last_converged = sigma;
-                let mut s = warm.clone();
+                let mut s = start.clone();
                 s.cost = sigma; // tag the solution with its σ
                 Ok(s)
             } else {

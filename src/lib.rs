@@ -17,6 +17,7 @@
 //! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities |
 //! | [`nonlinear`] | Newton (line search) and Levenberg–Marquardt as argmin solvers on nalgebra 0.35 |
 //! | [`shooting`] | multiple shooting for the TPBVP, with the block-structured Jacobian |
+//! | [`collocation`] | Lobatto IIIA collocation with residual control and mesh refinement (as `solve_bvp`) |
 //! | [`continuation`] | adaptive homotopy driver that keeps the last good solution |
 //! | [`robust`] | nominal solve, embedding, and the σ-ramp of `S(tf)` to the robust plan |
 //! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde |
@@ -64,6 +65,7 @@
 //! ```
 
 pub mod cases;
+pub mod collocation;
 pub mod continuation;
 pub mod error;
 pub mod integrate;

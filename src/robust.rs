@@ -135,12 +135,12 @@ pub fn solve_robust<P: Plant + Clone>(
     )?;
     let mut counters = nominal.counters;
     let (embedded, s_nominal) = embed_nominal(robust, &nominal, solver)?;
-    let solve_at = |sigma: f64, warm: &Solution| -> Result<Solution, String> {
+    let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
         let mut p = robust.clone();
         let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
         p.set_sensitivity_target(&target).map_err(|e| e.to_string())?;
         solver
-            .solve(&p, &Guess::Solution(warm))
+            .solve(&p, guess)
             .map_err(|e| e.to_string())
     };
     let outcome = continuation(&options.continuation, embedded, solve_at)

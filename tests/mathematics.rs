@@ -842,3 +842,69 @@ fn run_shooting_check<P: Plant>(
     }
     (err, pattern_count)
 }
+
+/// A free end with a terminal cost: the solved problem satisfies the transversality condition
+/// `λ(tf) = ∂φ/∂x(tf)` (checked against FD of `φ`), a free initial component has `λ(t0) = 0`,
+/// the cost includes `φ(x(tf))`, and `λ(t0)` of the fixed component is `∂J*/∂x0` by central FD
+/// of re-solves.
+#[test]
+fn transversality_and_terminal_cost() {
+    let build = |q0: f64| {
+        ProblemBuilder::new(TerminalCost)
+            .horizon(0.0, 1.5)
+            .initial(vec![Boundary::Fixed(q0), Boundary::Free])
+            .terminal(vec![Boundary::Free, Boundary::Free])
+            .build()
+            .unwrap()
+    };
+    let solver = MultipleShooting::default();
+    let problem = build(0.2);
+    let sol = solver.solve(&problem, &Guess::Default).unwrap();
+    assert!(sol.converged());
+    let xf = sol.state(1.5);
+    let phi = |x: &[f64]| vec![TerminalCost.terminal_cost(x)];
+    let grad = fd_jacobian(xf.as_slice(), 1, 1e-6, phi);
+    let lf = sol.costate(1.5);
+    println!(
+        "λ(tf) = {:?}, ∂φ/∂x by FD = {:?}",
+        lf.as_slice(),
+        grad.as_slice()
+    );
+    assert!(grad.amax() > 0.1, "the terminal cost should matter");
+    assert_close("λ(tf) = ∂φ/∂x", lf.as_slice(), grad.as_slice(), 1e-8);
+    let l0 = sol.initial_costate();
+    assert!(
+        l0[1].abs() < 1e-9,
+        "free initial velocity: λ_v(t0) = {}",
+        l0[1]
+    );
+    // The cost is ∫ L + φ: recompute ∫ u²/2 by Simpson on the dense output.
+    let n = 3000;
+    let mut integral = 0.0;
+    for i in 0..=n {
+        let t = 1.5 * i as f64 / n as f64;
+        let w = if i == 0 || i == n {
+            1.0
+        } else if i % 2 == 1 {
+            4.0
+        } else {
+            2.0
+        };
+        let u = sol.control(&problem, t).unwrap()[0];
+        integral += w * 0.5 * u * u;
+    }
+    integral *= 1.5 / n as f64 / 3.0;
+    let expected = integral + TerminalCost.terminal_cost(xf.as_slice());
+    assert_close("J = ∫L + φ", &[sol.cost], &[expected], 1e-9);
+    // λ_q(t0) = ∂J*/∂q0.
+    let h = 1e-5;
+    let jp = solver
+        .solve(&build(0.2 + h), &Guess::Solution(&sol))
+        .unwrap();
+    let jm = solver
+        .solve(&build(0.2 - h), &Guess::Solution(&sol))
+        .unwrap();
+    let fd = (jp.cost - jm.cost) / (2.0 * h);
+    println!("λ_q(t0) = {:.10}, ∂J*/∂q0 by FD = {fd:.10}", l0[0]);
+    assert_close("λ_q(t0) = ∂J*/∂q0", &[l0[0]], &[fd], 1e-6);
+}

@@ -1,5 +1,11 @@
 //! The paper's two test cases as ready-made plants, defined exactly as in `docs/test-cases.md`.
 //!
 //! * [`mass_spring`]: test case I, a Duffing spring–mass, `m q'' = -k q - k q³ + u`.
+//! * [`flexible_link`]: test case II, a flexible link on a geared motor with (smoothed or exact)
+//!   Coulomb friction.
+//! * [`stick_slip`]: test case II's real plant, exact Coulomb friction with stiction, simulated
+//!   with events.
 
+pub mod flexible_link;
 pub mod mass_spring;
+pub mod stick_slip;
