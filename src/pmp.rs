@@ -32,22 +32,21 @@ use std::cell::{Ref, RefCell};
 /// Inline buffer used in the hot evaluation loops.
 pub(crate) type Buf<T> = SmallVec<[T; 8]>;
 
-/// Builds a [`Buf`] in place (no by-value return of the inline storage).
+/// Declares a [`Buf`] filled with a value, built in place: the inline storage is never moved
+/// (a block expression returning the buffer costs a memcpy of the whole inline array).
 macro_rules! buf {
-    ($n:expr, $v:expr) => {{
-        let mut b = Buf::new();
-        b.resize($n, $v);
-        b
-    }};
+    ($name:ident : $t:ty = [$v:expr; $n:expr]) => {
+        let mut $name: Buf<$t> = Buf::new();
+        $name.resize($n, $v);
+    };
 }
 
-/// Lifts a slice into a [`Buf`] of duals with zero derivative, in place.
+/// Declares a [`Buf`] of duals with zero derivative lifted from a slice, built in place.
 macro_rules! lift {
-    ($v:expr) => {{
-        let mut b = Buf::new();
-        b.extend($v.iter().map(|&a| Dual::from_re(a)));
-        b
-    }};
+    ($name:ident = $v:expr) => {
+        let mut $name: Buf<Dual<_>> = Buf::new();
+        $name.extend($v.iter().map(|&a| Dual::from_re(a)));
+    };
 }
 
 /// Failures of the pointwise PMP evaluations.
@@ -166,7 +165,7 @@ fn solve_small(a: &mut [f64], b: &mut [f64], k: usize) -> bool {
 
 /// Cholesky test of positive definiteness for a small symmetric matrix (row-major).
 fn positive_definite(a: &[f64], k: usize) -> bool {
-    let mut l: Buf<f64> = buf!(k * k, 0.0);
+    buf!(l: f64 = [0.0; k * k]);
     for i in 0..k {
         for j in 0..=i {
             let mut s = a[i * k + j];
@@ -249,10 +248,10 @@ impl<P: Plant> HamiltonianSystem<P> {
             self.plant.dynamics(t, &z[..n], u, &p, &mut out[..n]);
             return;
         }
-        let ud = lift!(u);
-        let mut xd: Buf<Dual<T>> = buf!(n, Dual::from_re(T::from(0.0)));
-        let mut pd: Buf<Dual<T>> = lift!(&p);
-        let mut fd: Buf<Dual<T>> = buf!(n, Dual::from_re(T::from(0.0)));
+        lift!(ud = u);
+        buf!(xd: Dual<T> = [Dual::from_re(T::from(0.0)); n]);
+        lift!(pd = &p);
+        buf!(fd: Dual<T> = [Dual::from_re(T::from(0.0)); n]);
         for (j, &eta) in self.desensitized.iter().enumerate() {
             let s = &z[n * (1 + j)..n * (2 + j)];
             for i in 0..n {
@@ -275,7 +274,7 @@ impl<P: Plant> HamiltonianSystem<P> {
     /// Hamiltonian `H = L + λᵀ F(z, u)`.
     pub fn hamiltonian<T: Scalar>(&self, t: f64, z: &[T], lambda: &[T], u: &[T]) -> T {
         let nz = self.augmented_states();
-        let mut f: Buf<T> = buf!(nz, T::from(0.0));
+        buf!(f: T = [T::from(0.0); nz]);
         self.augmented_dynamics(t, z, u, &mut f);
         let mut h = self.plant.running_cost(t, &z[..self.n], u);
         for i in 0..nz {
@@ -293,9 +292,9 @@ impl<P: Plant> HamiltonianSystem<P> {
         u: &[T],
         out: &mut [T],
     ) {
-        let zd = lift!(z);
-        let ld = lift!(lambda);
-        let mut ud = lift!(u);
+        lift!(zd = z);
+        lift!(ld = lambda);
+        lift!(ud = u);
         for a in 0..self.m {
             ud[a].eps = T::from(1.0);
             out[a] = self.hamiltonian(t, &zd, &ld, &ud).eps;
@@ -312,9 +311,9 @@ impl<P: Plant> HamiltonianSystem<P> {
         u: &[T],
         out: &mut [T],
     ) {
-        let mut zd = lift!(z);
-        let ld = lift!(lambda);
-        let ud = lift!(u);
+        lift!(zd = z);
+        lift!(ld = lambda);
+        lift!(ud = u);
         for i in 0..self.augmented_states() {
             zd[i].eps = T::from(1.0);
             out[i] = self.hamiltonian(t, &zd, &ld, &ud).eps;
@@ -328,7 +327,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         let zd: Buf<Dual<Dual<f64>>> = z.iter().map(|&a| Dual::from_re(Dual::from_re(a))).collect();
         let ld: Buf<Dual<Dual<f64>>> =
             lambda.iter().map(|&a| Dual::from_re(Dual::from_re(a))).collect();
-        let mut hess: Buf<f64> = buf!(m * m, 0.0);
+        buf!(hess: f64 = [0.0; m * m]);
         for a in 0..m {
             for b in a..m {
                 let ud: Buf<Dual<Dual<f64>>> = (0..m)
@@ -354,7 +353,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         xd.extend(x.iter().map(|&a| Dual::from_re(Dual::from_re(a))));
         let mut ud: Buf<Dual<Dual<f64>>> = Buf::new();
         ud.extend(u.iter().map(|&a| Dual::from_re(Dual::from_re(a))));
-        let mut hess: Buf<f64> = buf!(m * m, 0.0);
+        buf!(hess: f64 = [0.0; m * m]);
         for a in 0..m {
             ud[a].eps.re = 1.0;
             for b in a..m {
@@ -383,8 +382,8 @@ impl<P: Plant> HamiltonianSystem<P> {
         let nz = self.augmented_states();
         let m = self.m;
         let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
-        let mut u: Buf<f64> = buf!(m, 0.0);
-        let mut g: Buf<f64> = buf!(m, 0.0);
+        buf!(u: f64 = [0.0; m]);
+        buf!(g: f64 = [0.0; m]);
         let max_steps = if self.quadratic { 1 } else { 30 };
         let mut residual = f64::INFINITY;
         let mut hess: Buf<f64> = SmallVec::new();
@@ -436,10 +435,10 @@ impl<P: Plant> HamiltonianSystem<P> {
             });
         }
         // H_uu⁻¹ column by column.
-        let mut huu_inv: Buf<f64> = buf!(m * m, 0.0);
+        buf!(huu_inv: f64 = [0.0; m * m]);
         for col in 0..m {
             let mut a = hess.clone();
-            let mut e: Buf<f64> = buf!(m, 0.0);
+            buf!(e: f64 = [0.0; m]);
             e[col] = 1.0;
             if !solve_small(&mut a, &mut e, m) {
                 return Err(PmpError::LegendreClebsch { time: t });
@@ -503,7 +502,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         let yd: Buf<Dual<f64>> = y.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
         // u*(y + εv) = ū - H_uu⁻¹ H_u(y + εv, ū) to first order in ε.
         let ubar: Buf<Dual<f64>> = cp.u.iter().map(|&a| Dual::from_re(a)).collect();
-        let mut hu: Buf<Dual<f64>> = buf!(m, Dual::from_re(0.0));
+        buf!(hu: Dual<f64> = [Dual::from_re(0.0); m]);
         self.hamiltonian_control_gradient(t, &yd[..nz], &yd[nz..], &ubar, &mut hu);
         let mut ud = ubar.clone();
         for a in 0..m {
@@ -513,7 +512,7 @@ impl<P: Plant> HamiltonianSystem<P> {
             }
             ud[a].eps = du;
         }
-        let mut od: Buf<Dual<f64>> = buf!(2 * nz, Dual::from_re(0.0));
+        buf!(od: Dual<f64> = [Dual::from_re(0.0); 2 * nz]);
         self.field_with_control(t, &yd, &ud, &mut od);
         for (o, d) in out.iter_mut().zip(&od) {
             *o = d.eps;
@@ -618,9 +617,9 @@ impl<P: Plant> HamiltonianSystem<P> {
             zdd[a].eps.re = 0.0;
         }
         // First-order blocks F_z and F_u.
-        let mut zd: Buf<Dual<f64>> = lift!(z);
-        let mut ud: Buf<Dual<f64>> = lift!(&cp.u);
-        let mut fd: Buf<Dual<f64>> = buf!(nz, Dual::from_re(0.0));
+        lift!(zd = z);
+        lift!(ud = &cp.u);
+        buf!(fd: Dual<f64> = [Dual::from_re(0.0); nz]);
         let mut fz = DMatrix::<f64>::zeros(nz, nz);
         for i in 0..nz {
             zd[i].eps = 1.0;
@@ -682,7 +681,7 @@ impl<P: Plant> HamiltonianSystem<P> {
 
     /// Gradient `∂φ/∂x` (length n).
     pub fn terminal_gradient(&self, x: &[f64]) -> DVector<f64> {
-        let mut xd = lift!(x);
+        lift!(xd = x);
         let mut g = DVector::zeros(self.n);
         for i in 0..self.n {
             xd[i].eps = 1.0;
