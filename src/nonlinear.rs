@@ -343,6 +343,11 @@ pub struct NonlinearOptions {
     pub line_search: bool,
     /// Newton: damping strategy when `line_search` is on. Default error-oriented.
     pub globalization: Globalization,
+    /// Newton (error-oriented): also converged when, after a full step, the simplified Newton
+    /// correction satisfies `‖Δx̄‖∞ ≤ correction_tolerance · (1 + ‖x‖∞)`; this is the relative
+    /// accuracy of the unknowns, reached even where rounding or integration noise keeps
+    /// `‖r‖∞` above `tolerance` (large costates). `0` disables it. Default `1e-11`.
+    pub correction_tolerance: f64,
     /// Newton: divergence threshold on `‖r‖∞ / ‖r₀‖∞`, finite and `> 1`. Default `1e12`.
     pub divergence_factor: f64,
     /// LM: `τ` in `μ₀ = τ·max diag(JᵀJ)`, finite and `> 0`. Default `1e-3`.
@@ -360,6 +365,7 @@ impl Default for NonlinearOptions {
             armijo: 1e-4,
             line_search: true,
             globalization: Globalization::ErrorOriented,
+            correction_tolerance: 1e-11,
             divergence_factor: 1e12,
             initial_damping: 1e-3,
         }
@@ -760,6 +766,8 @@ pub struct Newton<L = DenseLinearSolve> {
     armijo: f64,
     line_search: bool,
     globalization: Globalization,
+    correction_tolerance: f64,
+    correction_converged: bool,
     divergence_factor: f64,
     linear_solver: L,
     /// `(m, n)`, set by `init`.
@@ -781,6 +789,8 @@ impl Newton<DenseLinearSolve> {
             armijo: d.armijo,
             line_search: d.line_search,
             globalization: d.globalization,
+            correction_tolerance: d.correction_tolerance,
+            correction_converged: false,
             divergence_factor: d.divergence_factor,
             linear_solver: DenseLinearSolve,
             dims: None,
@@ -833,6 +843,20 @@ impl<L> Newton<L> {
         self
     }
 
+    /// Relative correction tolerance of the error-oriented damping (see
+    /// [`NonlinearOptions::correction_tolerance`]): finite, `≥ 0`.
+    pub fn with_correction_tolerance(mut self, tolerance: f64) -> Result<Self, NonlinearError> {
+        if !(tolerance.is_finite() && tolerance >= 0.0) {
+            return Err(NonlinearError::InvalidOption {
+                name: "correction_tolerance",
+                value: tolerance.to_string(),
+                reason: "must be finite and non-negative",
+            });
+        }
+        self.correction_tolerance = tolerance;
+        Ok(self)
+    }
+
     /// Chooses the damping strategy used when the line search is on.
     pub fn with_globalization(mut self, globalization: Globalization) -> Self {
         self.globalization = globalization;
@@ -848,6 +872,8 @@ impl<L> Newton<L> {
             armijo: self.armijo,
             line_search: self.line_search,
             globalization: self.globalization,
+            correction_tolerance: self.correction_tolerance,
+            correction_converged: false,
             divergence_factor: self.divergence_factor,
             linear_solver,
             dims: None,
@@ -995,6 +1021,12 @@ impl<L: LinearSolve> Newton<L> {
                 lambda = lambda_new;
                 continue;
             }
+            if lambda == 1.0
+                && self.correction_tolerance > 0.0
+                && inf_norm(&dxbar) <= self.correction_tolerance * (1.0 + inf_norm(&xt))
+            {
+                self.correction_converged = true;
+            }
             self.previous = Some((dx_norm, dxbar, lambda));
             return Ok(Some(Accepted {
                 alpha: lambda,
@@ -1054,6 +1086,7 @@ where
         }
         self.dims = Some((m, n));
         self.previous = None;
+        self.correction_converged = false;
         self.initial_residual_norm = inf_norm(&r);
         let kv = initial_kv(&r);
         let cost = merit(&r);
@@ -1158,6 +1191,9 @@ where
     }
 
     fn terminate(&mut self, state: &NonlinearState) -> TerminationStatus {
+        if self.correction_converged {
+            return TerminationStatus::Terminated(TerminationReason::SolverConverged);
+        }
         converged_status(state, self.tolerance)
     }
 }
@@ -1489,6 +1525,7 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
                 .with_divergence_factor(options.divergence_factor)?
                 .with_line_search(options.line_search)
                 .with_globalization(options.globalization)
+                .with_correction_tolerance(options.correction_tolerance)?
                 .with_linear_solver(linear_solver);
             run(problem, x0, solver, options.max_iterations)
         }

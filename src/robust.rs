@@ -87,7 +87,7 @@ pub fn embed_nominal<P: Plant>(
         y.rows_mut(n, nz - n).copy_from_slice(&s_carry);
         y.rows_mut(nz, n).copy_from(&yn.rows(n, n));
         x.rows_mut(k * d, d).copy_from(&y);
-        let flow = integrate(
+        let result = integrate(
             &field,
             nodes[k],
             nodes[k + 1],
@@ -95,17 +95,18 @@ pub fn embed_nominal<P: Plant>(
             None,
             false,
             &solver.options.integrator,
-        )
-        .map_err(|source| ShootingError::Integration {
-            interval: k,
-            source,
-        })?;
+        );
+        // A pointwise PMP failure is the root cause of any integration failure it provoked.
         if let Some(e) = field.failure.borrow_mut().take() {
             return Err(ShootingError::Pmp {
                 interval: k,
                 source: e,
             });
         }
+        let flow = result.map_err(|source| ShootingError::Integration {
+            interval: k,
+            source,
+        })?;
         s_carry.copy_from_slice(&flow.y_end.as_slice()[n..nz]);
     }
     let shooting = ShootingSystem::new(

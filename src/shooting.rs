@@ -147,19 +147,26 @@ impl Guess<'_> {
 }
 
 /// Adapter from the Hamiltonian system to the integrator's [`VectorField`], remembering the
-/// first pointwise failure so that it can be reported as a typed error.
-pub(crate) struct HamiltonianField<'a, P: Plant> {
+/// first pointwise failure (see [`HamiltonianField::take_failure`]) so that it can be reported as
+/// a typed error.
+pub struct HamiltonianField<'a, P: Plant> {
     pub(crate) system: &'a HamiltonianSystem<P>,
     pub(crate) failure: RefCell<Option<PmpError>>,
 }
 
 impl<'a, P: Plant> HamiltonianField<'a, P> {
-    pub(crate) fn new(system: &'a HamiltonianSystem<P>) -> Self {
+    /// Wraps a Hamiltonian system as an integrator vector field.
+    pub fn new(system: &'a HamiltonianSystem<P>) -> Self {
         Self {
             system,
             failure: RefCell::new(None),
         }
     }
+    /// The first pointwise failure since the last call, if any.
+    pub fn take_failure(&self) -> Option<PmpError> {
+        self.failure.borrow_mut().take()
+    }
+
     fn record(&self, e: PmpError, out: &mut [f64]) {
         out.fill(f64::NAN);
         let mut f = self.failure.borrow_mut();
@@ -622,13 +629,12 @@ impl MultipleShooting {
         Ok(Self { options })
     }
 
-    /// Solves `problem` from `guess`. Non-convergence is not an error: the returned solution
-    /// carries the last iterate and its [`crate::solution::Termination`].
-    pub fn solve<P: Plant>(
+    /// The shooting unknowns `[s_0, …, s_{K-1}]` (the guess sampled at the nodes).
+    pub fn unknowns<P: Plant>(
         &self,
         problem: &Problem<P>,
         guess: &Guess,
-    ) -> Result<Solution, ShootingError> {
+    ) -> Result<DVector<f64>, ShootingError> {
         let nodes = self.options.node_times(problem.t0(), problem.tf())?;
         let d = problem.dimension();
         let kk = nodes.len() - 1;
@@ -646,6 +652,44 @@ impl MultipleShooting {
             }
             x0.rows_mut(k * d, d).copy_from(&g);
         }
+        Ok(x0)
+    }
+
+    /// The shooting residual `R(s)` and, if asked, its Jacobian, exactly as the solver sees them.
+    pub fn residual<P: Plant>(
+        &self,
+        problem: &Problem<P>,
+        unknowns: &DVector<f64>,
+        with_jacobian: bool,
+    ) -> Result<(DVector<f64>, Option<DMatrix<f64>>), ShootingError> {
+        let nodes = self.options.node_times(problem.t0(), problem.tf())?;
+        let expected = problem.dimension() * (nodes.len() - 1);
+        if unknowns.len() != expected {
+            return Err(ShootingError::GuessDimension {
+                expected,
+                found: unknowns.len(),
+            });
+        }
+        let system = ShootingSystem::new(
+            problem,
+            nodes,
+            self.options.integrator.clone(),
+            self.options.jacobian_error_control,
+        );
+        system.evaluate(unknowns, with_jacobian)
+    }
+
+    /// Solves `problem` from `guess`. Non-convergence is not an error: the returned solution
+    /// carries the last iterate and its [`crate::solution::Termination`].
+    pub fn solve<P: Plant>(
+        &self,
+        problem: &Problem<P>,
+        guess: &Guess,
+    ) -> Result<Solution, ShootingError> {
+        let nodes = self.options.node_times(problem.t0(), problem.tf())?;
+        let d = problem.dimension();
+        let kk = nodes.len() - 1;
+        let x0 = self.unknowns(problem, guess)?;
         let system = ShootingSystem::new(
             problem,
             nodes,

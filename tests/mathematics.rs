@@ -210,10 +210,16 @@ fn fd_jacobian(
 /// in `u` (so `u*` comes from the pointwise Newton solve and `H_zu ≠ 0`), a running cost that
 /// depends on the state, and parameters entering through `sin`.
 ///
-/// `x = [q, v]`, `f = [v, -k sin q - c v³ + u + 0.05 k sin u]`, `L = u²/2 + u⁴/4 + q² v²/2`.
-/// `H_uu = 1 + 3u² - 0.05 k λ_v sin u > 0` for `k ≤ 2`, `|λ_v| ≤ 3`.
+/// `x = [q, v]`, `f = [v, -k sin q - c v³ + u + ε k sin u]`, `L = u²/2 + u⁴/4 + q² v²/2`.
+/// With `ε = 0.05`, `H_uu = 1 + 3u² - ε sin u (k λ_v + λ_{S_v})` is positive for moderate costates
+/// (e.g. `k ≤ 2`, `|λ_v| ≤ 3`, no desensitization); the robust problem of
+/// `non_quadratic_plant_costate_is_the_cost_gradient` stays in that region with tf = 3.
 #[derive(Clone)]
-struct Awkward;
+struct Awkward {
+    eps: f64,
+}
+
+const AWKWARD: Awkward = Awkward { eps: 0.05 };
 
 impl Plant for Awkward {
     fn state_names(&self) -> Vec<String> {
@@ -232,7 +238,7 @@ impl Plant for Awkward {
         let (q, v) = (x[0], x[1]);
         let (k, c) = (p[0], p[1]);
         dx[0] = v;
-        dx[1] = -k * q.sin() - c * v * v * v + u[0] + k * u[0].sin() * 0.05;
+        dx[1] = -k * q.sin() - c * v * v * v + u[0] + k * u[0].sin() * self.eps;
     }
     fn running_cost<T: Scalar>(&self, _t: f64, x: &[T], u: &[T]) -> T {
         u[0] * u[0] * 0.5 + u[0] * u[0] * u[0] * u[0] * 0.25 + x[0] * x[0] * x[1] * x[1] * 0.5
@@ -240,7 +246,7 @@ impl Plant for Awkward {
 }
 
 fn awkward_problem(desensitize: &[&str]) -> Problem<Awkward> {
-    ProblemBuilder::new(Awkward)
+    ProblemBuilder::new(AWKWARD)
         .horizon(0.0, 1.0)
         .initial_state(&[0.5, 0.0])
         .final_state(&[0.0, 0.0])
@@ -424,7 +430,7 @@ proptest! {
         // Sensitivity rows against FD of the plant itself, in x and in each parameter.
         for (name, params) in [
             ("mass-spring", vec![1.2, 0.9]),
-            ("awkward", Awkward.nominal_parameters()),
+            ("awkward", AWKWARD.nominal_parameters()),
         ] {
             let n = 2;
             let x = &z[..n];
@@ -907,4 +913,60 @@ fn transversality_and_terminal_cost() {
     let fd = (jp.cost - jm.cost) / (2.0 * h);
     println!("λ_q(t0) = {:.10}, ∂J*/∂q0 by FD = {fd:.10}", l0[0]);
     assert_close("λ_q(t0) = ∂J*/∂q0", &[l0[0]], &[fd], 1e-6);
+}
+
+/// End to end on the non-quadratic path (`u*` by pointwise Newton, state-dependent `L`):
+/// the awkward plant, nominal (tf = 1) and desensitized w.r.t. `k` (tf = 3, through
+/// `solve_robust`), solves, and `λ(t0) = ∂J*/∂x0` by central FD of re-solves.
+#[test]
+fn non_quadratic_plant_costate_is_the_cost_gradient() {
+    let solver = MultipleShooting::default();
+    for names in [&[][..], &["k"][..]] {
+        let build = |x0: [f64; 2]| {
+            ProblemBuilder::new(AWKWARD)
+                .horizon(0.0, if names.is_empty() { 1.0 } else { 3.0 })
+                .initial_state(&x0)
+                .final_state(&[0.0, 0.0])
+                .desensitize(names)
+                .build()
+                .unwrap()
+        };
+        let x0 = [0.2, 0.0];
+        // The desensitized problem goes through the σ-continuation of `solve_robust`.
+        let started = std::time::Instant::now();
+        let sol = if names.is_empty() {
+            solver.solve(&build(x0), &Guess::Default).unwrap()
+        } else {
+            desens::robust::solve_robust(&build(x0), &solver, &Default::default())
+                .unwrap()
+                .robust
+        };
+        assert!(sol.converged(), "{names:?}: {:?}", sol.termination);
+        println!(
+            "awkward {names:?}: solved in {:?}, λ(t0) = {:?}",
+            started.elapsed(),
+            sol.initial_costate().as_slice()
+        );
+        let l0 = sol.initial_costate();
+        let h = 1e-5;
+        for i in 0..2 {
+            let (mut xp, mut xm) = (x0, x0);
+            xp[i] += h;
+            xm[i] -= h;
+            let jp = solver.solve(&build(xp), &Guess::Solution(&sol)).unwrap();
+            let jm = solver.solve(&build(xm), &Guess::Solution(&sol)).unwrap();
+            assert!(jp.converged() && jm.converged());
+            let fd = (jp.cost - jm.cost) / (2.0 * h);
+            println!(
+                "awkward {names:?}: J = {:.8}, λ_{i}(t0) = {:.10}, FD = {fd:.10}",
+                sol.cost, l0[i]
+            );
+            assert_close(
+                &format!("awkward {names:?} λ_{i}(t0)"),
+                &[l0[i]],
+                &[fd],
+                1e-6,
+            );
+        }
+    }
 }
