@@ -45,6 +45,16 @@ pub enum ProblemError {
         /// Index of the entry.
         index: usize,
     },
+    /// A parameter value is outside its valid range.
+    #[error("parameter {name} = {value} is invalid: {reason}")]
+    InvalidParameter {
+        /// The parameter.
+        name: String,
+        /// Its value.
+        value: f64,
+        /// What it must satisfy.
+        reason: &'static str,
+    },
     /// A parameter to desensitize does not exist in the plant.
     #[error("unknown parameter {name:?}; the plant has {available:?}")]
     UnknownParameter {

@@ -257,9 +257,8 @@ pub fn peak_residual_vibration(trajectory: &Trajectory, tf: f64, c: f64) -> f64 
 /// The test-case-II problem: nominal when `robust` is false, desensitized w.r.t. `c` otherwise,
 /// with the friction model `friction`.
 ///
-/// A smoothing scale `ε` that is not finite is rejected as [`ProblemError::NonFinite`] (`what =
-/// "friction eps"`); a finite `ε <= 0` is rejected the same way, as there is no more specific
-/// variant yet.
+/// A smoothing scale `ε` that is not finite and positive is rejected as
+/// [`ProblemError::InvalidParameter`].
 pub fn problem(robust: bool, friction: Friction) -> Result<Problem<FlexibleLink>, ProblemError> {
     problem_with(
         FlexibleLink::new(friction),
@@ -277,9 +276,10 @@ pub fn problem_with(
     if let Some(eps) = plant.friction.eps()
         && !(eps.is_finite() && eps > 0.0)
     {
-        return Err(ProblemError::NonFinite {
-            what: "friction eps",
-            index: 0,
+        return Err(ProblemError::InvalidParameter {
+            name: "friction eps".into(),
+            value: eps,
+            reason: "must be finite and positive",
         });
     }
     ProblemBuilder::new(plant)
@@ -332,8 +332,8 @@ mod tests {
             assert_eq!(Friction::Exact.sigma(Dual::new(w, 1.0)).eps, 0.0);
         }
         // the smoothings tend to sign away from 0
-        assert!((Friction::Tanh { eps: 1e-3 }.sigma(0.1) - 1.0).abs() < 1e-12);
-        assert!((Friction::Sqrt { eps: 1e-3 }.sigma(-0.1) + 1.0).abs() < 1e-4);
+        assert!((Friction::Tanh { eps: 1e-3 }.sigma(0.1_f64) - 1.0).abs() < 1e-12);
+        assert!((Friction::Sqrt { eps: 1e-3 }.sigma(-0.1_f64) + 1.0).abs() < 1e-4);
     }
 
     #[test]
@@ -385,4 +385,5 @@ mod tests {
             Err(ProblemError::UnknownParameter { .. })
         ));
     }
+
 }

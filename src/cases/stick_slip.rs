@@ -689,7 +689,7 @@ fn run_method<U: Fn(f64) -> f64>(
         .map_err(|e| map_error(e, t_start, shared))?;
     problem.ode_options.max_number_timesteps = o.max_steps;
     let problem = &problem;
-    let mut run = Run {
+    let run = Run {
         shared,
         stops,
         guard: ChatterGuard {
@@ -819,9 +819,10 @@ impl<U: Fn(f64) -> f64> Run<'_, U> {
         Eqn: OdeEquations<T = f64, V = NalgebraVec<f64>> + 'a,
         S: OdeSolverMethod<'a, Eqn>,
     {
+        let tolerance = 4.0 * f64::EPSILON * (lo.abs().max(hi.abs()) + (hi - lo));
         for _ in 0..200 {
             let mid = 0.5 * (lo + hi);
-            if mid <= lo || mid >= hi {
+            if hi - lo <= tolerance || mid <= lo || mid >= hi {
                 break;
             }
             let y = solver
@@ -889,7 +890,9 @@ impl<U: Fn(f64) -> f64> Run<'_, U> {
                     let time = shared.first_nonfinite.get().unwrap_or(solver.state().t);
                     return Err(IntegrationError::NonFinite { time }.into());
                 }
-                if let OdeSolverStopReason::InternalTimestep = reason {
+                if let OdeSolverStopReason::InternalTimestep | OdeSolverStopReason::TstopReached =
+                    reason
+                {
                     let t = solver.state().t;
                     if !shared.consistent(t, as_slice(solver.state().y)) {
                         // A crossing diffsol could not see (its switching function started at
@@ -1020,7 +1023,7 @@ mod tests {
     #[test]
     fn coulomb_oscillator_loses_2f_over_k_per_half_period() {
         let p = coulomb_oscillator_parameters(0.02);
-        let (c, jm, n, k, mu) = (5.0, 2e-4, 50.0, 0.3, 0.02);
+        let (c, jm, n, k, mu): (f64, f64, f64, f64, f64) = (5.0, 2e-4, 50.0, 0.3, 0.02);
         let (big_m, f) = (jm * n * n, k * n * mu);
         let omega = (c / big_m).sqrt();
         let half_period = PI / omega;
@@ -1063,11 +1066,11 @@ mod tests {
         );
         assert!(max_time_error < 1e-8, "{max_time_error:e}");
         assert!(max_amplitude_error < 1e-8, "{max_amplitude_error:e}");
-        // between the events: θm = s F/c + (θk - s F/c) cos(ω (t - t_k)), checked at mid-arc on
+        // between the events: θm = -s F/c + (θk + s F/c) cos(ω (t - t_k)), checked at mid-arc on
         // the dense output
-        let t_mid = 2.5 * half_period; // on the arc from t_2 (θ = +0.76), sliding backward
-        let theta2 = a0 - 2.0 * drop;
-        let exact = -band + (theta2 + band) * (omega * (t_mid - 2.0 * half_period)).cos();
+        let t_mid = 2.5 * half_period; // on the arc from t_2 (θ = +0.76), sliding backward,
+        let theta2 = a0 - 2.0 * drop; // around the centre s F/c = +F/c
+        let exact = band + (theta2 - band) * (omega * (t_mid - 2.0 * half_period)).cos();
         let err_mid = (sim.trajectory.state(t_mid)[0] - exact).abs();
         println!("mid-arc dense-output error {err_mid:e}");
         assert!(err_mid < 1e-7, "{err_mid:e}");
@@ -1270,6 +1273,29 @@ mod tests {
         assert_eq!(sim.mode_at(0.1), Mode::Stuck);
         assert_eq!(sim.mode_at(first.time), Mode::SlidingForward);
         assert_eq!(sim.mode_at(3.9), Mode::Stuck);
+    }
+
+    #[test]
+    fn breakaway_from_the_edge_of_the_band() {
+        // u = μr + β t from rest: stuck at t = 0 (|d| = μr exactly), where diffsol's root
+        // function d - μr starts at 0 and cannot see the crossing; the consistency check must
+        // release the motor at once. Likewise backwards from d = -μr.
+        let p = nominal();
+        for (direction, u0) in [
+            (Mode::SlidingForward, 0.5_f64),
+            (Mode::SlidingBackward, -0.5),
+        ] {
+            let beta = 2.0 * u0.signum();
+            let sim =
+                simulate(&p, &[0.0; 4], 0.0, 0.5, |t| u0 + beta * t, &tight()).expect("simulate");
+            assert_eq!(sim.initial_mode, Mode::Stuck);
+            println!("edge of the band, {direction:?}: {:?}", sim.switches);
+            let first = sim.switches[0];
+            assert_eq!((first.from, first.to), (Mode::Stuck, direction));
+            assert!(first.time < 1e-12, "{}", first.time);
+            assert!(sim.final_state()[0] * u0 > 0.0);
+            assert_eq!(sim.final_mode, direction);
+        }
     }
 
     #[test]
