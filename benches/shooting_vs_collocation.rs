@@ -53,7 +53,12 @@ fn describe(name: &str, s: &Solution, j_ref: f64) -> f64 {
 }
 
 /// The loosest tolerance of `ladder` whose solve meets the target.
-fn matched<F: Fn(f64) -> Option<Solution>>(name: &str, ladder: &[f64], j_ref: f64, solve: F) -> f64 {
+fn matched<F: Fn(f64) -> Option<Solution>>(
+    name: &str,
+    ladder: &[f64],
+    j_ref: f64,
+    solve: F,
+) -> f64 {
     for &tol in ladder {
         if let Some(s) = solve(tol) {
             if describe(&format!("{name} tol {tol:.0e}"), &s, j_ref) <= TARGET {
@@ -76,12 +81,18 @@ fn case(c: &mut Criterion, label: &str, problem: &Problem<MassSpring>) {
         "\n{label}: J_ref = {j_ref:.13} (collocation 1e-11); shooting at 1e-12 differs by {:.1e}",
         (check.cost - j_ref).abs() / j_ref
     );
-    let shoot_tol = matched("shooting", &[1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11], j_ref, |t| {
-        shooting(t).solve(problem, &Guess::Default).ok()
-    });
-    let coll_tol = matched("collocation", &[1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10], j_ref, |t| {
-        collocation(t).solve(problem, &Guess::Default).ok()
-    });
+    let shoot_tol = matched(
+        "shooting",
+        &[1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11],
+        j_ref,
+        |t| shooting(t).solve(problem, &Guess::Default).ok(),
+    );
+    let coll_tol = matched(
+        "collocation",
+        &[1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10],
+        j_ref,
+        |t| collocation(t).solve(problem, &Guess::Default).ok(),
+    );
     let shoot = shooting(shoot_tol);
     let coll = collocation(coll_tol);
     let mut group = c.benchmark_group(format!("shooting_vs_collocation/{label}"));
@@ -95,7 +106,13 @@ fn case(c: &mut Criterion, label: &str, problem: &Problem<MassSpring>) {
     // The fixed-tolerance targets: collocation at 1e-8.
     let coll_default = collocation(1e-8);
     group.bench_function("collocation_tol_1e-8", |b| {
-        b.iter(|| black_box(coll_default.solve(problem, &Guess::Default).expect("solves")))
+        b.iter(|| {
+            black_box(
+                coll_default
+                    .solve(problem, &Guess::Default)
+                    .expect("solves"),
+            )
+        })
     });
     group.finish();
 }

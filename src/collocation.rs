@@ -70,13 +70,16 @@
 //!
 //! [`jacobian_pattern`] returns this pattern; a unit test compares it with the nonzeros of the
 //! assembled matrix. Row `r` of a collocation block has nonzeros only in two consecutive column
-//! blocks, so the matrix is banded with lower bandwidth `N + d - 1` and upper bandwidth
-//! `2d - N - 1`, the same band as the shooting Jacobian. The Newton systems are solved by an LU
-//! factorisation with partial pivoting confined to the band, stored compactly (only the
-//! `3(N + d) - N - 1` diagonals that pivoting can fill): `O(M d³)` time and `O(M d²)` memory,
-//! never a dense `dM × dM` matrix. One factorisation serves several solves (simplified Newton
-//! steps and the damping test below), which is why this module runs its own Newton iteration
-//! rather than [`crate::nonlinear::solve_with_linear_solver`], whose [`crate::nonlinear::LinearSolve`]
+//! blocks, so the matrix is banded (lower bandwidth `N + d - 1`, upper `2d - N - 1`, the band of
+//! the shooting Jacobian). The Newton systems are solved by Gaussian elimination with row
+//! partial pivoting by column blocks: the `N + d` rows that can be nonzero in the columns of
+//! `y_j` (`N` rows carried over from block `j - 1` and the `d` rows of `c_j`) are reduced
+//! together, which is exactly banded partial pivoting, but only the `(N + d) × 2d` panels are
+//! stored and touched: `O(M d³)` time, `O(M d²)` memory, never a dense `dM × dM` matrix (a
+//! singular Jacobian, i.e. a zero pivot, is a [`CollocationError::SingularJacobian`]). One
+//! factorisation serves several solves (simplified Newton steps and the damping test below),
+//! which is why this module runs its own damped Newton iteration rather than
+//! [`crate::nonlinear::solve_with_linear_solver`], whose [`crate::nonlinear::LinearSolve`]
 //! receives a dense matrix and refactorises it at every call.
 //!
 //! # Newton's method on a fixed mesh
@@ -85,9 +88,20 @@
 //! accepted with length `α` when the simplified correction at the trial point is small enough,
 //! `‖J⁻¹R(y + αΔ)‖₂² < (1 - 2ασ)‖Δ‖₂²` (σ = [`CollocationOptions::armijo`], default 0.2), else `α`
 //! is halved (quartered when the trial point cannot be evaluated, e.g. when the Legendre–Clebsch
-//! condition fails there). After a full step the factorised Jacobian is kept and the simplified
-//! correction is the next step (as in `BVP_SOLVER`); after a damped step, or when a step with a
-//! kept Jacobian is rejected, the Jacobian is re-evaluated. The iteration stops when the
+//! condition fails there). After a full step that contracts (`‖Δ_{k+1}‖ ≤ ½‖Δ_k‖`) the
+//! factorised Jacobian is kept and the simplified correction is the next step (as in
+//! `BVP_SOLVER` and `solve_bvp`); after a damped or poorly contracting step, or when a step with
+//! a kept Jacobian is rejected, `G_y` is evaluated afresh by AD at the current iterate.
+//!
+//! The AD Jacobians are kept on the mesh where they were evaluated (usually an early, coarse
+//! one). On a refined mesh the Newton matrix is first built from them by quadratic
+//! interpolation in time on each of their intervals (through the node, midpoint and node
+//! values): the iterate there is the previous solution interpolated, so a simplified Newton
+//! iteration with this matrix converges in a few steps without the `2M - 1` Jacobian
+//! evaluations of a fresh matrix; the rules above fall back to a fresh Jacobian when it does
+//! not. The fields `G` at the nodes and in the intervals that a refinement keeps are reused.
+//!
+//! The iteration stops when the
 //! collocation residuals satisfy `|c_i| < ⅔ h_i · 0.05 · tol · (1 + |f_{i+½}|)` component-wise
 //! (midpoint residuals `1.5 c_i / h_i` one and a half orders below the tolerance) and the
 //! boundary residuals are below the boundary tolerance, or when a full step is below `10⁻¹³`
@@ -100,7 +114,11 @@
 //! over the interval is computed by five-point Lobatto quadrature (`r` vanishes at the mesh
 //! points; its midpoint value is `1.5 c_i / h_i`; two more evaluations of `G` per interval at
 //! `t_{i+½} ± (h_i/2)√(3/7)`). Intervals whose RMS residual exceeds the tolerance get one new
-//! node (midpoint) if it is below `100 tol`, two (at the thirds) otherwise. Where two adjacent
+//! node (midpoint) if it is below `100 tol`, two (at the thirds) otherwise
+//! ([`NodeInsertion::SolveBvp`], the default); [`NodeInsertion::Predicted`] instead splits an
+//! interval into `⌈(2r/tol)^{1/3}⌉` parts, using the `h³` scaling of the residual, and reaches
+//! the final mesh in fewer refinements (on test case I, 25–33 % fewer evaluations of `G`, on a
+//! slightly different final mesh). Where two adjacent
 //! intervals both have RMS residuals below `removal_threshold · tol` (default 10⁻², 0 disables)
 //! their common node is removed while nodes are being added elsewhere: the residual scales as
 //! `h³`, so the merged interval stays below `0.08 tol`. The new mesh values come from the cubic
@@ -130,9 +148,14 @@
 //!   mesh points at the switches with [`InitialMesh::Times`].
 //! * `y'' = G_y G` neglects `∂G/∂t` (exact for autonomous plants); the dense output is then
 //!   still `O(h⁴)` at the mesh points but its second derivative is not.
-//! * The cost of a Newton Jacobian is `2M - 1` evaluations of the full field Jacobian. The
-//!   method shines with smooth solutions and good guesses (continuation, warm starts); for very
-//!   tight tolerances on long horizons shooting needs fewer unknowns.
+//! * The residual of a cubic is `O(h³)`, so tight tolerances need many mesh points: on test
+//!   case I at `tol = 1e-8`, 533 (nominal) and 1785 (robust) although the mesh-point values are
+//!   then accurate to about `1e-11`. The work is dominated by the evaluations of `G` (about
+//!   `(2 + 2)M` per refinement: a Newton trial point and the residual estimate).
+//! * A fresh Newton matrix costs `2M - 1` evaluations of the full field Jacobian; with the
+//!   reuse described above this happens mostly on the first, coarse mesh. The method shines
+//!   with smooth solutions and good guesses (continuation, warm starts from a solution, whose
+//!   mesh is reused when [`CollocationOptions::reuse_guess_mesh`] is set).
 //!
 //! # References
 //!
@@ -154,12 +177,16 @@ use crate::shooting::{Guess, quadrature_cost};
 use crate::solution::{Knot, Solution, SolveCounters};
 use nalgebra::DMatrix;
 use serde::{Deserialize, Serialize};
+use smallvec::SmallVec;
 use std::fmt;
 
 /// Fraction of the tolerance that the Newton iteration asks of the midpoint residuals.
 const NEWTON_RESIDUAL_FRACTION: f64 = 5e-2;
 /// A full Newton step below this (relative to `1 + |y|`) ends the iteration at rounding level.
 const NEWTON_STEP_TOLERANCE: f64 = 1e-13;
+/// A full Newton step whose next correction is larger than this fraction of it triggers a fresh
+/// Jacobian (otherwise the factorisation is kept: simplified Newton).
+const MAX_CONTRACTION: f64 = 0.5;
 /// Largest accepted `max_backtracks` (beyond it the step length underflows anyway).
 const MAX_BACKTRACKS_LIMIT: u32 = 60;
 
@@ -170,6 +197,21 @@ pub enum InitialMesh {
     Uniform(usize),
     /// Explicit mesh points, strictly increasing, from `t0` to `tf` inclusive.
     Times(Vec<f64>),
+}
+
+/// How many nodes are inserted into an interval whose RMS residual `r` exceeds the tolerance.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum NodeInsertion {
+    /// As `solve_bvp` and `bvp4c`: one node (the midpoint) if `r < 100 tol`, two (the thirds)
+    /// otherwise.
+    SolveBvp,
+    /// The interval is split into `k = ⌈(2r/tol)^{1/3}⌉` equal parts (the residual scales as
+    /// `h³`, so this aims at half the tolerance), at most `max_per_interval` new nodes and at
+    /// least one. Reaches the final mesh in fewer refinements.
+    Predicted {
+        /// Largest number of nodes inserted into one interval (at least 1).
+        max_per_interval: usize,
+    },
 }
 
 /// Options of the collocation method. Deserialisation fills missing fields with defaults;
@@ -189,9 +231,12 @@ pub struct CollocationOptions {
     /// `initial_mesh` (default `true`): a warm start then begins on a mesh already adapted to
     /// the solution.
     pub reuse_guess_mesh: bool,
+    /// How many nodes an interval above the tolerance gets (default: as `solve_bvp`).
+    pub insertion: NodeInsertion,
     /// Refine the mesh until the tolerance is met (default `true`). `false` solves the
-    /// collocation equations on the initial mesh only (a fixed-mesh solve; the residual
-    /// tolerance then only sets the Newton tolerance).
+    /// collocation equations on the initial mesh only (a fixed-mesh solve, e.g. for order
+    /// studies; the residual tolerance then only sets the Newton tolerance, and the initial
+    /// mesh is the guess's for a warm start with `reuse_guess_mesh`).
     pub adapt_mesh: bool,
     /// Largest number of mesh points (default 10 000); a refinement that would exceed it ends
     /// the solve with [`CollocationTermination::MeshLimit`].
@@ -217,6 +262,7 @@ impl Default for CollocationOptions {
             boundary_tolerance: None,
             initial_mesh: InitialMesh::Uniform(10),
             reuse_guess_mesh: true,
+            insertion: NodeInsertion::SolveBvp,
             adapt_mesh: true,
             max_mesh_nodes: 10_000,
             max_refinements: 30,
@@ -279,6 +325,15 @@ impl CollocationOptions {
             return Err(invalid(
                 "removal_threshold",
                 format!("{} is not in [0, 0.1]", self.removal_threshold),
+            ));
+        }
+        if let NodeInsertion::Predicted {
+            max_per_interval: 0,
+        } = self.insertion
+        {
+            return Err(invalid(
+                "insertion",
+                "max_per_interval must be at least 1".into(),
             ));
         }
         if self.max_newton_iterations == 0 {
@@ -555,143 +610,208 @@ pub fn jacobian_pattern(mesh_nodes: usize, b0: &DMatrix<f64>, bf: &DMatrix<f64>)
 }
 
 // ---------------------------------------------------------------------------------------------
-// Banded LU
+// Almost-block-diagonal LU
 // ---------------------------------------------------------------------------------------------
 
-/// LU factorisation with partial pivoting of a banded matrix (lower bandwidth `kl`, upper `ku`),
-/// in compact row storage: row `r` keeps columns `r - kl ..= r + kl + ku` (the upper part widens
-/// by `kl` through row interchanges), as LAPACK's `dgbtrf` does by columns.
-#[derive(Clone, Debug)]
-struct BandedLu {
-    n: usize,
-    kl: usize,
-    ku: usize,
-    width: usize,
-    data: Vec<f64>,
+/// LU factorisation with row partial pivoting of the almost-block-diagonal collocation
+/// Jacobian, stored by column blocks ("panels").
+///
+/// Panel `j` holds the rows that can have nonzeros in the columns of `y_j`: the `N` rows
+/// carried over from panel `j - 1` (for `j = 0` the conditions at `t0`) and the `d` rows of
+/// `c_j` (for the last panel, the `N` conditions at `tf`), each row with its `d` entries on
+/// `y_j` (left part) and `d` on `y_{j+1}` (right part). The left part is reduced by Gaussian
+/// elimination with partial pivoting over all the panel's rows, which also transforms the
+/// right part: the first `d` rows become block row `j` of `U`, the other `N` rows are carried
+/// to panel `j + 1`. This is exactly banded Gaussian elimination with partial pivoting (every
+/// row a pivot search could choose is in the panel), but only the `(N + d) × 2d` panels are
+/// stored and touched.
+#[derive(Clone, Debug, Default)]
+struct BlockLu {
+    d: usize,
+    half: usize,
+    blocks: usize,
+    /// Panels, `(N + d) × 2d` row-major each (the last panel has `d` rows and no right part).
+    panels: Vec<f64>,
+    /// Pivot row (within the panel) of each column.
     pivots: Vec<usize>,
 }
 
-impl BandedLu {
-    fn new(n: usize, kl: usize, ku: usize) -> Self {
-        let width = 2 * kl + ku + 1;
+impl BlockLu {
+    fn new(d: usize) -> Self {
         Self {
-            n,
-            kl,
-            ku,
-            width,
-            data: vec![0.0; n * width],
-            pivots: vec![0; n],
+            d,
+            half: d / 2,
+            ..Self::default()
         }
     }
 
-    /// Resizes to order `n` and zeroes the matrix.
-    fn reset(&mut self, n: usize) {
-        self.n = n;
-        self.data.clear();
-        self.data.resize(n * self.width, 0.0);
-        self.pivots.clear();
-        self.pivots.resize(n, 0);
+    fn panel_len(&self) -> usize {
+        (self.half + self.d) * 2 * self.d
     }
 
-    #[inline]
-    fn index(&self, r: usize, c: usize) -> usize {
-        debug_assert!(c + self.kl >= r && c <= r + self.kl + self.ku);
-        r * self.width + c + self.kl - r
+    /// Sizes the storage for `blocks` column blocks (mesh points). Entries are not meaningful
+    /// afterwards: assembly writes every entry that the factorisation reads.
+    fn resize(&mut self, blocks: usize) {
+        let p = self.panel_len();
+        self.blocks = blocks;
+        if self.panels.len() != blocks * p {
+            // Old contents are dead: clear first so that growing does not copy them.
+            self.panels.clear();
+            self.panels.resize(blocks * p, 0.0);
+        }
+        self.pivots.resize(blocks * self.d, 0);
     }
 
-    /// Sets entry `(r, c)`, which must lie within the band `c ∈ [r - kl, r + ku]`.
-    #[inline]
-    fn set(&mut self, r: usize, c: usize, v: f64) {
-        let k = self.index(r, c);
-        self.data[k] = v;
+    /// Panel `j` (rows × `2d`, row-major).
+    fn panel_mut(&mut self, j: usize) -> &mut [f64] {
+        let p = self.panel_len();
+        &mut self.panels[j * p..(j + 1) * p]
     }
 
-    /// Entry `(r, c)` of the (unfactorised) matrix; zero outside the band.
-    #[cfg(test)]
-    fn get(&self, r: usize, c: usize) -> f64 {
-        if c + self.kl < r || c > r + self.kl + self.ku {
-            0.0
+    /// Rows of panel `j`.
+    fn rows(&self, j: usize) -> usize {
+        if j + 1 < self.blocks {
+            self.half + self.d
         } else {
-            self.data[self.index(r, c)]
+            self.d
         }
     }
 
-    /// Factorises in place; `Err(column)` at a zero, non-finite or numerically negligible pivot.
+    /// The assembled (unfactorised) matrix in equation order, for tests.
+    #[cfg(test)]
+    fn to_dense(&self) -> DMatrix<f64> {
+        let (d, half, m) = (self.d, self.half, self.blocks);
+        let p = self.panel_len();
+        let n = d * m;
+        let mut a = DMatrix::zeros(n, n);
+        for j in 0..m {
+            let panel = &self.panels[j * p..(j + 1) * p];
+            // Rows of panel j that belong to it before elimination: B₀ for j = 0, then c_j or
+            // the conditions at tf.
+            let first = if j == 0 { 0 } else { half };
+            for r in first..self.rows(j) {
+                let row = if r < half {
+                    r
+                } else {
+                    half + j * d + (r - half)
+                };
+                let width = if j + 1 < m { 2 * d } else { d };
+                for c in 0..width {
+                    a[(row, j * d + c)] = panel[r * 2 * d + c];
+                }
+            }
+        }
+        a
+    }
+
+    /// Factorises in place; `Err(column)` at a zero or non-finite pivot. (No relative pivot
+    /// test: the rows of boundary conditions and of collocation residuals scale differently,
+    /// and a nearly singular step is rejected by the damping instead.)
     fn factor(&mut self) -> Result<(), usize> {
-        let (n, kl, ku, w) = (self.n, self.kl, self.ku, self.width);
-        let mut max_pivot = 0.0_f64;
-        for c in 0..n {
-            let r_end = (c + kl).min(n - 1);
-            let c_end = (c + kl + ku).min(n - 1);
-            let mut piv = c;
-            let mut best = self.data[c * w + kl].abs();
-            for r in c + 1..=r_end {
-                let v = self.data[r * w + c + kl - r].abs();
-                if v > best {
-                    best = v;
-                    piv = r;
+        let (d, half, m) = (self.d, self.half, self.blocks);
+        let p = self.panel_len();
+        let stride = 2 * d;
+        let mut pivot_row: SmallVec<[f64; 64]> = SmallVec::from_elem(0.0, stride);
+        for j in 0..m {
+            let rows = self.rows(j);
+            let width = if j + 1 < m { stride } else { d };
+            let (done, rest) = self.panels.split_at_mut((j + 1) * p);
+            let panel = &mut done[j * p..];
+            for k in 0..d {
+                let mut piv = k;
+                let mut best = panel[k * stride + k].abs();
+                for r in k + 1..rows {
+                    let v = panel[r * stride + k].abs();
+                    if v > best {
+                        best = v;
+                        piv = r;
+                    }
                 }
-            }
-            if !(best > 0.0 && best.is_finite()) {
-                return Err(c);
-            }
-            max_pivot = max_pivot.max(best);
-            self.pivots[c] = piv;
-            if piv != c {
-                for k in c..=c_end {
-                    self.data.swap(c * w + k + kl - c, piv * w + k + kl - piv);
+                if !(best > 0.0 && best.is_finite()) {
+                    return Err(j * d + k);
                 }
-            }
-            let inv = 1.0 / self.data[c * w + kl];
-            let len = c_end - c;
-            for r in c + 1..=r_end {
-                let (top, bottom) = self.data.split_at_mut(r * w);
-                let pivot_row = &top[c * w + kl + 1..c * w + kl + 1 + len];
-                let row = &mut bottom[..w];
-                let lc = c + kl - r;
-                let l = row[lc] * inv;
-                row[lc] = l;
-                if l != 0.0 {
-                    for (a, &b) in row[lc + 1..lc + 1 + len].iter_mut().zip(pivot_row) {
-                        *a -= l * b;
+                self.pivots[j * d + k] = piv;
+                if piv != k {
+                    // The multipliers left of column k stay with their rows (they are applied
+                    // in sequence by the forward substitution).
+                    for c in k..width {
+                        panel.swap(k * stride + c, piv * stride + c);
+                    }
+                }
+                let pivot = &mut pivot_row[..width - k];
+                pivot.copy_from_slice(&panel[k * stride + k..k * stride + width]);
+                let inv = 1.0 / pivot[0];
+                for row in panel[(k + 1) * stride..rows * stride].chunks_exact_mut(stride) {
+                    let l = row[k] * inv;
+                    row[k] = l;
+                    if l != 0.0 {
+                        for (a, b) in row[k + 1..width].iter_mut().zip(&pivot[1..]) {
+                            *a -= l * b;
+                        }
                     }
                 }
             }
-        }
-        // Reject a factorisation whose smallest pivot is at rounding level of the largest.
-        let tiny = n as f64 * f64::EPSILON * max_pivot;
-        for c in 0..n {
-            let u = self.data[c * w + kl].abs();
-            if u <= tiny {
-                return Err(c);
+            if j + 1 < m {
+                // The rows below the pivots carry over to the next panel's left part.
+                let next = &mut rest[..half * stride];
+                for (dst, src) in next
+                    .chunks_exact_mut(stride)
+                    .zip(panel[d * stride..(d + half) * stride].chunks_exact(stride))
+                {
+                    dst[..d].copy_from_slice(&src[d..]);
+                }
             }
         }
         Ok(())
     }
 
-    /// Solves `A x = b` in place with the factorisation.
+    /// Solves `A x = b` in place: `b` in equation order on entry, `x` by mesh point on exit.
     fn solve_in_place(&self, b: &mut [f64]) {
-        let (n, kl, ku, w) = (self.n, self.kl, self.ku, self.width);
-        for c in 0..n {
-            let p = self.pivots[c];
-            if p != c {
-                b.swap(c, p);
-            }
-            let bc = b[c];
-            if bc != 0.0 {
-                for r in c + 1..=(c + kl).min(n - 1) {
-                    b[r] -= self.data[r * w + c + kl - r] * bc;
+        let (d, half, m) = (self.d, self.half, self.blocks);
+        let p = self.panel_len();
+        let stride = 2 * d;
+        let mut z: SmallVec<[f64; 64]> = SmallVec::from_elem(0.0, half + d);
+        z[..half].copy_from_slice(&b[..half]);
+        for j in 0..m {
+            let rows = self.rows(j);
+            let start = half + j * d;
+            z[half..rows].copy_from_slice(&b[start..start + rows - half]);
+            let panel = &self.panels[j * p..(j + 1) * p];
+            for k in 0..d {
+                let piv = self.pivots[j * d + k];
+                if piv != k {
+                    z.swap(k, piv);
+                }
+                let zk = z[k];
+                if zk != 0.0 {
+                    for (zr, row) in z[k + 1..rows]
+                        .iter_mut()
+                        .zip(panel[(k + 1) * stride..].chunks_exact(stride))
+                    {
+                        *zr -= row[k] * zk;
+                    }
                 }
             }
-        }
-        for c in (0..n).rev() {
-            let c_end = (c + kl + ku).min(n - 1);
-            let row = &self.data[c * w + kl - c..];
-            let mut s = b[c];
-            for k in c + 1..=c_end {
-                s -= row[k] * b[k];
+            b[j * d..(j + 1) * d].copy_from_slice(&z[..d]);
+            if j + 1 < m {
+                z.copy_within(d..d + half, 0);
             }
-            b[c] = s / row[c];
+        }
+        for j in (0..m).rev() {
+            let panel = &self.panels[j * p..(j + 1) * p];
+            let (head, tail) = b.split_at_mut((j + 1) * d);
+            let x = &mut head[j * d..];
+            if j + 1 < m {
+                let next = &tail[..d];
+                for (xk, row) in x.iter_mut().zip(panel.chunks_exact(stride)) {
+                    *xk -= dot(&row[d..], next);
+                }
+            }
+            for k in (0..d).rev() {
+                let row = &panel[k * stride..k * stride + d];
+                let s = x[k] - dot(&row[k + 1..], &x[k + 1..]);
+                x[k] = s / row[k];
+            }
         }
     }
 }
@@ -723,7 +843,17 @@ struct Iterate {
 }
 
 impl Iterate {
+    /// Sizes the buffers for `nodes` mesh points; their contents are dead afterwards.
     fn resize(&mut self, nodes: usize, d: usize) {
+        for v in [
+            &mut self.y,
+            &mut self.f,
+            &mut self.y_mid,
+            &mut self.f_mid,
+            &mut self.residual,
+        ] {
+            v.clear();
+        }
         self.y.resize(nodes * d, 0.0);
         self.f.resize(nodes * d, 0.0);
         self.y_mid.resize((nodes - 1) * d, 0.0);
@@ -776,11 +906,70 @@ struct CollocationSystem<'a, P: Plant> {
     step: Vec<f64>,
     step_trial: Vec<f64>,
     bc: Vec<f64>,
-    lu: BandedLu,
-    ca: DMatrix<f64>,
-    cb: DMatrix<f64>,
+    lu: BlockLu,
+    /// `G_y` from the last AD evaluation, on the mesh where it was evaluated.
+    jacobians: JacobianSource,
+    /// Scratch `d × d` blocks `A`, `B`, `C` of one interval.
+    block_a: Vec<f64>,
+    block_b: Vec<f64>,
+    block_c: Vec<f64>,
+    block_ca: Vec<f64>,
+    block_cb: Vec<f64>,
     work: Work,
     log: Vec<IterationRecord>,
+}
+
+/// The field Jacobians `G_y` (`d × d` column-major each) at the nodes and midpoints of the mesh
+/// on which they were last evaluated by AD. On that mesh they are used as they are; on a
+/// refined mesh they are interpolated in time (quadratically on each source interval through
+/// its node, midpoint and node values), which gives the simplified-Newton matrix.
+#[derive(Clone, Debug, Default)]
+struct JacobianSource {
+    t: Vec<f64>,
+    nodes: Vec<f64>,
+    midpoints: Vec<f64>,
+    /// The source mesh is the current mesh.
+    on_current_mesh: bool,
+}
+
+impl JacobianSource {
+    fn is_empty(&self) -> bool {
+        self.t.len() < 2
+    }
+
+    /// `G_y` at time `time` into `out`; `cursor` is the source interval to start the search
+    /// from (times are visited in increasing order).
+    fn interpolate(&self, time: f64, cursor: &mut usize, out: &mut [f64]) {
+        let dd = out.len();
+        let last = self.t.len() - 2;
+        while *cursor < last && time > self.t[*cursor + 1] {
+            *cursor += 1;
+        }
+        let i = *cursor;
+        let theta = (time - self.t[i]) / (self.t[i + 1] - self.t[i]);
+        let a = &self.nodes[i * dd..(i + 1) * dd];
+        let mid = &self.midpoints[i * dd..(i + 1) * dd];
+        let b = &self.nodes[(i + 1) * dd..(i + 2) * dd];
+        let l0 = 2.0 * (theta - 0.5) * (theta - 1.0);
+        let lm = -4.0 * theta * (theta - 1.0);
+        let l1 = 2.0 * theta * (theta - 0.5);
+        for (((o, x), y), z) in out.iter_mut().zip(a).zip(mid).zip(b) {
+            *o = l0 * x + lm * y + l1 * z;
+        }
+    }
+}
+
+/// A planned refinement of the mesh.
+#[derive(Clone, Debug)]
+struct Refinement {
+    t: Vec<f64>,
+    y: Vec<f64>,
+    /// For each new node, its index on the previous mesh if it was a node there.
+    old_node: Vec<Option<usize>>,
+    /// For each new interval, its index on the previous mesh if it was an interval there.
+    old_interval: Vec<Option<usize>>,
+    added: usize,
+    removed: usize,
 }
 
 impl<'a, P: Plant> CollocationSystem<'a, P> {
@@ -804,13 +993,19 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             step: Vec::new(),
             step_trial: Vec::new(),
             bc: vec![0.0; d],
-            lu: BandedLu::new(0, half + d - 1, (2 * d).saturating_sub(half + 1)),
-            ca: DMatrix::zeros(d, d),
-            cb: DMatrix::zeros(d, d),
+            lu: BlockLu::new(d),
+            jacobians: JacobianSource::default(),
+            block_a: vec![0.0; d * d],
+            block_b: vec![0.0; d * d],
+            block_c: vec![0.0; d * d],
+            block_ca: vec![0.0; d * d],
+            block_cb: vec![0.0; d * d],
             work: Work::default(),
             log: Vec::new(),
         };
         s.set_mesh(t, y);
+        let m = s.nodes();
+        s.trial.resize(m, d);
         s
     }
 
@@ -822,21 +1017,24 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
         self.nodes() * self.d
     }
 
-    /// Installs a new mesh with values `y` (length `M d`).
+    /// Installs a new mesh with values `y` (length `M d`). The trial iterate is not resized (a refinement still reads the old values from it).
     fn set_mesh(&mut self, t: Vec<f64>, y: Vec<f64>) {
         let (m, d) = (t.len(), self.d);
         self.h.clear();
         self.h.extend(t.windows(2).map(|w| w[1] - w[0]));
         self.t = t;
         self.current.resize(m, d);
-        self.trial.resize(m, d);
         self.current.y.copy_from_slice(&y);
         self.step.resize(m * d, 0.0);
         self.step_trial.resize(m * d, 0.0);
+        self.jacobians.on_current_mesh = false;
     }
 
-    /// Evaluates `f`, the midpoint values and the residual of `iterate.y`; `Err((t, e))` at the
-    /// first failed evaluation of the field.
+    /// Evaluates `f`, the midpoint values and the residual of `it.y`; `Err((t, e))` at the
+    /// first failed evaluation of the field. Nodes with `known_nodes[i]` already hold their
+    /// `f`, intervals with `known_midpoints[i]` their midpoint value and field (empty slices:
+    /// nothing known).
+    #[allow(clippy::too_many_arguments)]
     fn evaluate(
         problem: &Problem<P>,
         t: &[f64],
@@ -844,34 +1042,37 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
         it: &mut Iterate,
         bc: &mut [f64],
         work: &mut Work,
+        known_nodes: &[bool],
+        known_midpoints: &[bool],
     ) -> Result<(), (f64, PmpError)> {
         let system = problem.system();
         let d = problem.dimension();
         let half = d / 2;
         let m = t.len();
         work.residual_evaluations += 1;
-        for i in 0..m {
+        for (i, &ti) in t.iter().enumerate() {
+            if known_nodes.get(i) == Some(&true) {
+                continue;
+            }
             work.rhs_evaluations += 1;
             system
-                .field(
-                    t[i],
-                    &it.y[i * d..(i + 1) * d],
-                    &mut it.f[i * d..(i + 1) * d],
-                )
-                .map_err(|e| (t[i], e))?;
+                .field(ti, &it.y[i * d..(i + 1) * d], &mut it.f[i * d..(i + 1) * d])
+                .map_err(|e| (ti, e))?;
         }
         for i in 0..m - 1 {
             let hi = h[i];
             let (y0, y1) = (&it.y[i * d..(i + 1) * d], &it.y[(i + 1) * d..(i + 2) * d]);
             let (f0, f1) = (&it.f[i * d..(i + 1) * d], &it.f[(i + 1) * d..(i + 2) * d]);
-            let ym = &mut it.y_mid[i * d..(i + 1) * d];
-            for k in 0..d {
-                ym[k] = 0.5 * (y0[k] + y1[k]) - 0.125 * hi * (f1[k] - f0[k]);
-            }
-            let tm = t[i] + 0.5 * hi;
-            work.rhs_evaluations += 1;
             let fm = &mut it.f_mid[i * d..(i + 1) * d];
-            system.field(tm, ym, fm).map_err(|e| (tm, e))?;
+            if known_midpoints.get(i) != Some(&true) {
+                let ym = &mut it.y_mid[i * d..(i + 1) * d];
+                for k in 0..d {
+                    ym[k] = 0.5 * (y0[k] + y1[k]) - 0.125 * hi * (f1[k] - f0[k]);
+                }
+                let tm = t[i] + 0.5 * hi;
+                work.rhs_evaluations += 1;
+                system.field(tm, ym, fm).map_err(|e| (tm, e))?;
+            }
             let row = &mut it.residual[half + i * d..half + (i + 1) * d];
             for k in 0..d {
                 row[k] = y1[k] - y0[k] - hi / 6.0 * (f0[k] + 4.0 * fm[k] + f1[k]);
@@ -895,69 +1096,115 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             &mut self.current,
             &mut self.bc,
             &mut self.work,
+            &[],
+            &[],
         )
         .map_err(|(time, source)| CollocationError::Pmp { time, source })
     }
 
-    /// The field Jacobian at one point.
-    fn field_jacobian(&mut self, t: f64, y: &[f64]) -> Result<DMatrix<f64>, CollocationError> {
-        self.work.field_jacobians += 1;
-        self.problem
-            .system()
-            .field_jacobian(t, y)
-            .map_err(|source| CollocationError::Pmp { time: t, source })
+    /// Evaluates `G_y` by AD at the nodes and midpoints of the current iterate; the current
+    /// mesh becomes the Jacobian source.
+    fn evaluate_jacobians(&mut self) -> Result<(), CollocationError> {
+        let (d, m) = (self.d, self.nodes());
+        let dd = d * d;
+        let system = self.problem.system();
+        let source = &mut self.jacobians;
+        source.t.clear();
+        source.t.extend_from_slice(&self.t);
+        source.nodes.resize(m * dd, 0.0);
+        source.midpoints.resize((m - 1) * dd, 0.0);
+        for i in 0..m {
+            let time = self.t[i];
+            self.work.field_jacobians += 1;
+            let j = system
+                .field_jacobian(time, &self.current.y[i * d..(i + 1) * d])
+                .map_err(|source| CollocationError::Pmp { time, source })?;
+            source.nodes[i * dd..(i + 1) * dd].copy_from_slice(j.as_slice());
+        }
+        for i in 0..m - 1 {
+            let time = self.t[i] + 0.5 * self.h[i];
+            self.work.field_jacobians += 1;
+            let j = system
+                .field_jacobian(time, &self.current.y_mid[i * d..(i + 1) * d])
+                .map_err(|source| CollocationError::Pmp { time, source })?;
+            source.midpoints[i * dd..(i + 1) * dd].copy_from_slice(j.as_slice());
+        }
+        source.on_current_mesh = true;
+        Ok(())
     }
 
-    /// Writes the Jacobian at the current iterate into the band storage.
-    fn assemble(&mut self) -> Result<(), CollocationError> {
+    /// Writes the collocation Jacobian built from the Jacobian source into the block storage.
+    fn assemble(&mut self) {
         let (d, half, m) = (self.d, self.half, self.nodes());
-        let size = self.size();
-        self.lu.reset(size);
+        let dd = d * d;
+        let stride = 2 * d;
+        self.lu.resize(m);
         self.work.jacobian_evaluations += 1;
         let (b0, bf) = self
             .problem
             .boundary_jacobians(&self.current.y[(m - 1) * d..]);
+        let first = self.lu.panel_mut(0);
         for r in 0..half {
             for c in 0..d {
-                self.lu.set(r, c, b0[(r, c)]);
+                first[r * stride + c] = b0[(r, c)];
             }
         }
-        let y0 = self.current.y[..d].to_vec();
-        let mut ja = self.field_jacobian(self.t[0], &y0)?;
-        let mut y_node = vec![0.0; d];
-        let mut y_mid = vec![0.0; d];
+        let source = &self.jacobians;
+        let direct = source.on_current_mesh;
+        let mut cursor = 0;
+        if direct {
+            self.block_b.copy_from_slice(&source.nodes[..dd]);
+        } else {
+            source.interpolate(self.t[0], &mut cursor, &mut self.block_b);
+        }
         for i in 0..m - 1 {
             let hi = self.h[i];
-            y_node.copy_from_slice(&self.current.y[(i + 1) * d..(i + 2) * d]);
-            y_mid.copy_from_slice(&self.current.y_mid[i * d..(i + 1) * d]);
-            let jb = self.field_jacobian(self.t[i + 1], &y_node)?;
-            let jm = self.field_jacobian(self.t[i] + 0.5 * hi, &y_mid)?;
-            self.ca.gemm(1.0, &jm, &ja, 0.0);
-            self.cb.gemm(1.0, &jm, &jb, 0.0);
-            let row = half + i * d;
+            std::mem::swap(&mut self.block_a, &mut self.block_b);
+            if direct {
+                self.block_b
+                    .copy_from_slice(&source.nodes[(i + 1) * dd..(i + 2) * dd]);
+                self.block_c
+                    .copy_from_slice(&source.midpoints[i * dd..(i + 1) * dd]);
+            } else {
+                source.interpolate(self.t[i] + 0.5 * hi, &mut cursor, &mut self.block_c);
+                source.interpolate(self.t[i + 1], &mut cursor, &mut self.block_b);
+            }
+            // Column-major d × d blocks: A (node i), B (node i+1), C (midpoint).
+            let (a, b, c) = (&self.block_a, &self.block_b, &self.block_c);
+            multiply(c, a, &mut self.block_ca, d);
+            multiply(c, b, &mut self.block_cb, d);
+            let (ca, cb) = (&self.block_ca, &self.block_cb);
             let (h6, h3, h12) = (hi / 6.0, hi / 3.0, hi * hi / 12.0);
-            for r in 0..d {
-                for c in 0..d {
-                    let delta = if r == c { 1.0 } else { 0.0 };
-                    let left = -delta - h6 * ja[(r, c)] - h3 * jm[(r, c)] - h12 * self.ca[(r, c)];
-                    let right = delta - h6 * jb[(r, c)] - h3 * jm[(r, c)] + h12 * self.cb[(r, c)];
-                    self.lu.set(row + r, i * d + c, left);
-                    self.lu.set(row + r, (i + 1) * d + c, right);
+            // Rows N … N+d of panel i: [L_i  R_i]; the carried rows' right part starts at zero.
+            let panel = self.lu.panel_mut(i);
+            for row in panel[..half * stride].chunks_exact_mut(stride) {
+                row[d..].fill(0.0);
+            }
+            for (r, row) in panel[half * stride..].chunks_exact_mut(stride).enumerate() {
+                for col in 0..d {
+                    let k = col * d + r;
+                    let delta = if r == col { 1.0 } else { 0.0 };
+                    row[col] = -delta - h6 * a[k] - h3 * c[k] - h12 * ca[k];
+                    row[d + col] = delta - h6 * b[k] - h3 * c[k] + h12 * cb[k];
                 }
             }
-            ja = jb;
         }
-        let (row, col) = (size - half, size - d);
+        let last = self.lu.panel_mut(m - 1);
         for r in 0..half {
             for c in 0..d {
-                self.lu.set(row + r, col + c, bf[(half + r, c)]);
+                last[(half + r) * stride + c] = bf[(half + r, c)];
             }
         }
-        Ok(())
     }
 
-    fn assemble_and_factor(&mut self) -> Result<(), CollocationError> {
-        self.assemble()?;
+    /// Assembles and factorises the Jacobian, with `G_y` evaluated afresh at the current
+    /// iterate if `fresh` (or if there is no Jacobian source yet); returns whether it was.
+    fn assemble_and_factor(&mut self, fresh: bool) -> Result<bool, CollocationError> {
+        let fresh = fresh || self.jacobians.is_empty();
+        if fresh {
+            self.evaluate_jacobians()?;
+        }
+        self.assemble();
         let (mesh_nodes, size) = (self.nodes(), self.size());
         self.lu
             .factor()
@@ -965,7 +1212,8 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
                 mesh_nodes,
                 column,
                 size,
-            })
+            })?;
+        Ok(fresh)
     }
 
     /// The Newton tolerances at an iterate.
@@ -973,10 +1221,11 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
         let (d, half) = (self.d, self.half);
         let n = self.size();
         let bc_tol = self.options.effective_boundary_tolerance();
-        if it.residual[..half]
+        // Written with `all(… < …)` so that NaN fails.
+        if !it.residual[..half]
             .iter()
             .chain(&it.residual[n - half..])
-            .any(|v| !(v.abs() < bc_tol))
+            .all(|v| v.abs() < bc_tol)
         {
             return false;
         }
@@ -985,10 +1234,10 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             let tol = scale * hi;
             let row = &it.residual[half + i * d..half + (i + 1) * d];
             let fm = &it.f_mid[i * d..(i + 1) * d];
-            if row
+            if !row
                 .iter()
                 .zip(fm)
-                .any(|(r, f)| !(r.abs() < tol * (1.0 + f.abs())))
+                .all(|(r, f)| r.abs() < tol * (1.0 + f.abs()))
             {
                 return false;
             }
@@ -1004,13 +1253,18 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
         }
         let sigma = self.options.armijo;
         let mut iterations = 0;
-        let mut have_step = false;
-        let mut fresh = false;
+        // `factorised`: the LU belongs to this mesh; `fresh`: its G_y were evaluated at the
+        // current iterate; `have_step`: `step` holds the correction at the current iterate.
+        let (mut factorised, mut fresh, mut want_fresh, mut have_step) =
+            (false, false, false, false);
         let mut cost = 0.0;
         while iterations < self.options.max_newton_iterations {
             if !have_step {
-                self.assemble_and_factor()?;
-                fresh = true;
+                if !factorised || want_fresh {
+                    fresh = self.assemble_and_factor(want_fresh)?;
+                    factorised = true;
+                    want_fresh = false;
+                }
                 for (s, r) in self.step.iter_mut().zip(&self.current.residual) {
                     *s = -r;
                 }
@@ -1038,6 +1292,8 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
                     &mut self.trial,
                     &mut self.bc,
                     &mut self.work,
+                    &[],
+                    &[],
                 )
                 .is_ok();
                 if !ok {
@@ -1057,7 +1313,8 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             }
             let Some(cost_trial) = accepted else {
                 if !fresh {
-                    // The kept Jacobian is too old: evaluate it afresh and retry.
+                    // The Jacobian is not the current one: evaluate it afresh and retry.
+                    want_fresh = true;
                     have_step = false;
                     continue;
                 }
@@ -1066,12 +1323,11 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             std::mem::swap(&mut self.current, &mut self.trial);
             iterations += 1;
             self.work.newton_iterations += 1;
-            let step_norm = alpha * cost.sqrt();
             self.log.push(IterationRecord {
                 iteration: iterations,
                 residual_norm: max_abs(&self.current.residual),
                 step_length: alpha,
-                step_norm,
+                step_norm: alpha * cost.sqrt(),
                 damping: None,
             });
             let full = alpha == 1.0;
@@ -1084,12 +1340,14 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             if tiny_step || self.meets_newton_tolerance(&self.current) {
                 return Ok((NewtonStatus::Converged, iterations));
             }
-            if full {
-                // Simplified Newton: keep the factorisation, the next step is already solved.
+            let contraction = (cost_trial / cost).sqrt();
+            if full && contraction <= MAX_CONTRACTION {
+                // Simplified Newton: keep the factorisation; the next step is already solved.
                 std::mem::swap(&mut self.step, &mut self.step_trial);
                 cost = cost_trial;
                 fresh = false;
             } else {
+                want_fresh = true;
                 have_step = false;
             }
         }
@@ -1135,8 +1393,8 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
         Ok(out)
     }
 
-    /// Plans the next mesh from the RMS residuals: `(new mesh, new values, added, removed)`.
-    fn refined_mesh(&self, rms: &[f64]) -> (Vec<f64>, Vec<f64>, usize, usize) {
+    /// Plans the next mesh from the RMS residuals.
+    fn refined_mesh(&self, rms: &[f64]) -> Refinement {
         let (d, m) = (self.d, self.nodes());
         let tol = self.options.tolerance;
         let low = self.options.removal_threshold * tol;
@@ -1154,30 +1412,51 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
                 }
             }
         }
-        let mut t = Vec::with_capacity(m + 2 * rms.len());
-        let mut y = Vec::with_capacity(t.capacity() * d);
+        let capacity = m + 2 * rms.len();
+        let mut plan = Refinement {
+            t: Vec::with_capacity(capacity),
+            y: Vec::with_capacity(capacity * d),
+            old_node: Vec::with_capacity(capacity),
+            old_interval: Vec::with_capacity(capacity),
+            added: 0,
+            removed: 0,
+        };
         let mut value = vec![0.0; d];
-        let (mut added, mut removed) = (0, 0);
         let it = &self.current;
         for i in 0..m {
             if remove[i] {
-                removed += 1;
+                plan.removed += 1;
             } else {
-                t.push(self.t[i]);
-                y.extend_from_slice(&it.y[i * d..(i + 1) * d]);
+                plan.t.push(self.t[i]);
+                plan.y.extend_from_slice(&it.y[i * d..(i + 1) * d]);
+                plan.old_node.push(Some(i));
             }
             if i + 1 == m {
                 break;
             }
-            let inserts: &[f64] = if rms[i] >= 100.0 * tol {
-                &[1.0 / 3.0, 2.0 / 3.0]
-            } else if rms[i] > tol {
-                &[0.5]
-            } else {
-                &[]
+            let parts = match self.options.insertion {
+                NodeInsertion::SolveBvp => {
+                    if rms[i] >= 100.0 * tol {
+                        3
+                    } else if rms[i] > tol {
+                        2
+                    } else {
+                        1
+                    }
+                }
+                NodeInsertion::Predicted { max_per_interval } => {
+                    if rms[i] > tol {
+                        // The residual scales as h³: aim at half the tolerance.
+                        let k = (2.0 * rms[i] / tol).cbrt().ceil();
+                        (k as usize).clamp(2, max_per_interval + 1)
+                    } else {
+                        1
+                    }
+                }
             };
             let hi = self.h[i];
-            for &theta in inserts {
+            for p in 1..parts {
+                let theta = p as f64 / parts as f64;
                 cubic_hermite(
                     theta,
                     hi,
@@ -1188,12 +1467,64 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
                     &mut value,
                     None,
                 );
-                t.push(self.t[i] + theta * hi);
-                y.extend_from_slice(&value);
-                added += 1;
+                plan.t.push(self.t[i] + theta * hi);
+                plan.y.extend_from_slice(&value);
+                plan.old_node.push(None);
+                plan.added += 1;
             }
         }
-        (t, y, added, removed)
+        plan.old_interval
+            .extend(plan.old_node.windows(2).map(|w| match (w[0], w[1]) {
+                (Some(a), Some(b)) if b == a + 1 => Some(a),
+                _ => None,
+            }));
+        plan
+    }
+
+    /// Moves to a refined mesh: values from the cubic interpolant, fields reused where the
+    /// nodes or intervals are unchanged. The Jacobian source stays (it is interpolated).
+    fn apply_refinement(&mut self, plan: Refinement) -> Result<(), CollocationError> {
+        let d = self.d;
+        // The old values move to the trial iterate, whose memory the new mesh then reuses.
+        std::mem::swap(&mut self.current, &mut self.trial);
+        let Refinement {
+            t,
+            y,
+            old_node,
+            old_interval,
+            ..
+        } = plan;
+        self.set_mesh(t, y);
+        let m = self.nodes();
+        let old = &self.trial;
+        let known_nodes: Vec<bool> = old_node.iter().map(Option::is_some).collect();
+        for (k, o) in old_node.iter().enumerate() {
+            if let Some(i) = *o {
+                self.current.f[k * d..(k + 1) * d].copy_from_slice(&old.f[i * d..(i + 1) * d]);
+            }
+        }
+        let known_midpoints: Vec<bool> = old_interval.iter().map(Option::is_some).collect();
+        for (k, o) in old_interval.iter().enumerate() {
+            if let Some(i) = *o {
+                self.current.y_mid[k * d..(k + 1) * d]
+                    .copy_from_slice(&old.y_mid[i * d..(i + 1) * d]);
+                self.current.f_mid[k * d..(k + 1) * d]
+                    .copy_from_slice(&old.f_mid[i * d..(i + 1) * d]);
+            }
+        }
+        Self::evaluate(
+            self.problem,
+            &self.t,
+            &self.h,
+            &mut self.current,
+            &mut self.bc,
+            &mut self.work,
+            &known_nodes,
+            &known_midpoints,
+        )
+        .map_err(|(time, source)| CollocationError::Pmp { time, source })?;
+        self.trial.resize(m, d);
+        Ok(())
     }
 
     /// Dense-output solution at the current iterate.
@@ -1250,6 +1581,18 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
     }
 }
 
+/// `out = x y` for column-major `d × d` matrices.
+fn multiply(x: &[f64], y: &[f64], out: &mut [f64], d: usize) {
+    for (out_col, y_col) in out.chunks_exact_mut(d).zip(y.chunks_exact(d)) {
+        out_col.fill(0.0);
+        for (x_col, &ykc) in x.chunks_exact(d).zip(y_col) {
+            for (o, xv) in out_col.iter_mut().zip(x_col) {
+                *o += xv * ykc;
+            }
+        }
+    }
+}
+
 fn dot(a: &[f64], b: &[f64]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
@@ -1303,10 +1646,12 @@ impl Collocation {
             let mut times: Vec<f64> = Vec::with_capacity(s.knots.len());
             for k in &s.knots {
                 let t = k.t;
-                if t.is_finite() && t > t0 + gap && t < tf - gap {
-                    if times.last().is_none_or(|&last| t > last + gap) {
-                        times.push(t);
-                    }
+                if t.is_finite()
+                    && t > t0 + gap
+                    && t < tf - gap
+                    && times.last().is_none_or(|&last| t > last + gap)
+                {
+                    times.push(t);
                 }
             }
             if times.len() + 2 <= self.options.max_mesh_nodes {
@@ -1372,7 +1717,8 @@ impl Collocation {
                 stages.push(stage);
                 break (newton_end, rms);
             }
-            let (t, y, added, removed) = system.refined_mesh(&rms);
+            let plan = system.refined_mesh(&rms);
+            let (added, removed) = (plan.added, plan.removed);
             if added == 0 {
                 stages.push(stage);
                 break (newton_end, rms);
@@ -1381,7 +1727,7 @@ impl Collocation {
                 stages.push(stage);
                 break (CollocationTermination::RefinementLimit, rms);
             }
-            if t.len() > options.max_mesh_nodes {
+            if plan.t.len() > options.max_mesh_nodes {
                 stages.push(stage);
                 break (CollocationTermination::MeshLimit, rms);
             }
@@ -1391,8 +1737,7 @@ impl Collocation {
             refinements += 1;
             total_added += added;
             total_removed += removed;
-            system.set_mesh(t, y);
-            system.evaluate_current()?;
+            system.apply_refinement(plan)?;
         };
         let method = format!("collocation (Lobatto IIIA, {} nodes)", system.nodes());
         let mut solution = system.build_solution(method)?;
@@ -1465,8 +1810,7 @@ mod tests {
     }
 
     fn dense_jacobian(s: &CollocationSystem<'_, mass_spring::MassSpring>) -> DMatrix<f64> {
-        let n = s.size();
-        DMatrix::from_fn(n, n, |r, c| s.lu.get(r, c))
+        s.lu.to_dense()
     }
 
     #[test]
@@ -1474,7 +1818,8 @@ mod tests {
         for robust in [false, true] {
             let nodes = 5;
             let mut s = make_system(robust, nodes);
-            s.assemble().expect("assembles");
+            s.evaluate_jacobians().expect("evaluates");
+            s.assemble();
             let jac = dense_jacobian(&s);
             let d = s.d;
             let (b0, bf) = s
@@ -1507,17 +1852,6 @@ mod tests {
                     assert!(jac[(r, i * d + k)] != 0.0 && jac[(r, (i + 1) * d + k)] != 0.0);
                 }
             }
-            // And the pattern fits the band of the factorisation.
-            for r in 0..pattern.nrows() {
-                for c in 0..pattern.ncols() {
-                    if pattern[(r, c)] {
-                        assert!(
-                            c + s.lu.kl >= r && c <= r + s.lu.ku,
-                            "({r}, {c}) outside the band"
-                        );
-                    }
-                }
-            }
         }
     }
 
@@ -1526,7 +1860,8 @@ mod tests {
         for robust in [false, true] {
             let nodes = 4;
             let mut s = make_system(robust, nodes);
-            s.assemble().expect("assembles");
+            s.evaluate_jacobians().expect("evaluates");
+            s.assemble();
             let jac = dense_jacobian(&s);
             let n = s.size();
             let base = s.current.clone();
@@ -1539,10 +1874,19 @@ mod tests {
                 minus.y[c] -= eps;
                 let mut work = Work::default();
                 let mut bc = vec![0.0; s.d];
-                CollocationSystem::evaluate(s.problem, &s.t, &s.h, &mut plus, &mut bc, &mut work)
+                for point in [&mut plus, &mut minus] {
+                    CollocationSystem::evaluate(
+                        s.problem,
+                        &s.t,
+                        &s.h,
+                        point,
+                        &mut bc,
+                        &mut work,
+                        &[],
+                        &[],
+                    )
                     .expect("evaluates");
-                CollocationSystem::evaluate(s.problem, &s.t, &s.h, &mut minus, &mut bc, &mut work)
-                    .expect("evaluates");
+                }
                 for r in 0..n {
                     fd[(r, c)] = (plus.residual[r] - minus.residual[r]) / (2.0 * eps);
                 }
@@ -1556,8 +1900,9 @@ mod tests {
     }
 
     #[test]
-    fn banded_lu_solves_like_dense_lu() {
-        // Random banded matrices in the collocation layout, including row interchanges.
+    fn block_lu_solves_like_dense_lu() {
+        // Random almost-block-diagonal matrices in the collocation layout, with weak diagonals
+        // so that rows are interchanged (also across the carried rows).
         let mut state = 12345_u64;
         let mut rand = move || {
             state = state
@@ -1565,30 +1910,98 @@ mod tests {
                 .wrapping_add(1442695040888963407);
             ((state >> 11) as f64 / (1u64 << 53) as f64) - 0.5
         };
-        for &(n, kl, ku) in &[(1, 0, 0), (7, 2, 3), (24, 11, 11), (40, 5, 1), (30, 0, 4)] {
-            let mut lu = BandedLu::new(n, kl, ku);
-            let mut dense = DMatrix::zeros(n, n);
-            for r in 0..n {
-                for c in r.saturating_sub(kl)..=(r + ku).min(n - 1) {
-                    // Weak diagonal so that pivoting happens.
-                    let v = rand() + if r == c { 0.01 } else { 0.0 };
-                    lu.set(r, c, v);
-                    dense[(r, c)] = v;
+        for &(d, m) in &[(2, 1), (2, 2), (4, 5), (8, 7), (6, 3)] {
+            let half = d / 2;
+            let mut lu = BlockLu::new(d);
+            lu.resize(m);
+            for j in 0..m {
+                let rows = lu.rows(j);
+                let has_right = j + 1 < m;
+                let panel = lu.panel_mut(j);
+                for r in 0..rows {
+                    for c in 0..d {
+                        panel[r * 2 * d + c] = rand() + if r == c + half { 0.01 } else { 0.0 };
+                        if has_right {
+                            panel[r * 2 * d + d + c] = if r < half { 0.0 } else { rand() };
+                        }
+                    }
                 }
             }
-            let b = DVector::from_fn(n, |_, _| rand());
+            let dense = lu.to_dense();
+            let b = DVector::from_fn(m * d, |_, _| rand());
             lu.factor().expect("nonsingular");
             let mut x = b.as_slice().to_vec();
             lu.solve_in_place(&mut x);
             let reference = dense.clone().lu().solve(&b).expect("nonsingular");
             let err = (DVector::from_vec(x) - &reference).amax();
-            assert!(err < 1e-9 * (1.0 + reference.amax()), "n = {n}: {err:e}");
+            assert!(
+                err < 1e-9 * (1.0 + reference.amax()),
+                "d = {d}, M = {m}: {err:e}"
+            );
         }
         // A singular matrix is reported with its column.
-        let mut lu = BandedLu::new(3, 1, 1);
-        lu.set(0, 0, 1.0);
-        lu.set(1, 1, 1.0);
-        assert_eq!(lu.factor(), Err(2));
+        let mut lu = BlockLu::new(2);
+        lu.resize(2);
+        lu.panel_mut(0).copy_from_slice(&[
+            1.0, 0.0, 0.0, 0.0, // B₀
+            0.0, 0.0, 1.0, 0.0, // c₀
+            0.0, 1.0, 0.0, 1.0,
+        ]);
+        lu.panel_mut(1)[4..6].copy_from_slice(&[0.0, 0.0]); // B_f
+        assert_eq!(lu.factor(), Err(3));
+    }
+
+    #[test]
+    fn refinement_reuses_fields_and_carries_jacobians() {
+        let mut s = make_system(true, 9);
+        s.evaluate_jacobians().expect("evaluates");
+        // Refine some intervals by one or two nodes, remove one node, keep the rest.
+        let tol = s.options.tolerance;
+        let rms = [
+            1e3 * tol,
+            0.5 * tol,
+            2.0 * tol,
+            1e-4 * tol,
+            1e-4 * tol,
+            0.5 * tol,
+            0.5 * tol,
+            1e4 * tol,
+        ];
+        let plan = s.refined_mesh(&rms);
+        assert_eq!((plan.added, plan.removed), (2 + 1 + 2, 1));
+        let t = plan.t.clone();
+        assert!(t.windows(2).all(|w| w[1] > w[0]) && t[0] == 0.0 && t[t.len() - 1] == 2.0);
+        s.apply_refinement(plan).expect("refines");
+        // The partially reused evaluation equals a full one.
+        let mut full = s.current.clone();
+        let mut work = Work::default();
+        let mut bc = vec![0.0; s.d];
+        CollocationSystem::evaluate(
+            s.problem,
+            &s.t,
+            &s.h,
+            &mut full,
+            &mut bc,
+            &mut work,
+            &[],
+            &[],
+        )
+        .expect("evaluates");
+        let err = full
+            .residual
+            .iter()
+            .zip(&s.current.residual)
+            .fold(0.0_f64, |a, (x, y)| a.max((x - y).abs()));
+        assert!(err < 1e-14, "reused fields differ: {err:e}");
+        // Interpolated Jacobians approximate the AD ones at the new points.
+        assert!(!s.jacobians.on_current_mesh);
+        s.assemble();
+        let carried = s.lu.to_dense();
+        s.evaluate_jacobians().expect("evaluates");
+        s.assemble();
+        let fresh = s.lu.to_dense();
+        let err = (&carried - &fresh).amax();
+        assert!(err < 5e-2 * fresh.amax(), "carried Jacobian error {err:e}");
     }
 
     #[test]

@@ -11,7 +11,7 @@
 //! smoothing parameter) uses the same driver with its own step closure.
 
 use crate::shooting::Guess;
-use crate::solution::{SolveCounters, Solution};
+use crate::solution::{Solution, SolveCounters};
 use serde::{Deserialize, Serialize};
 
 /// Step-size control of the continuation.
@@ -279,16 +279,20 @@ mod tests {
     fn a_failing_step_returns_the_last_good_solution() {
         let start = converged_solution();
         let mut last_converged = 0.0;
-        let err = continuation(&ContinuationOptions::default(), start.clone(), |sigma, _| {
-            if sigma <= 0.3 {
-                last_converged = sigma;
-                let mut s = start.clone();
-                s.cost = sigma; // tag the solution with its σ
-                Ok(s)
-            } else {
-                Err(format!("cannot solve at {sigma}"))
-            }
-        })
+        let err = continuation(
+            &ContinuationOptions::default(),
+            start.clone(),
+            |sigma, _| {
+                if sigma <= 0.3 {
+                    last_converged = sigma;
+                    let mut s = start.clone();
+                    s.cost = sigma; // tag the solution with its σ
+                    Ok(s)
+                } else {
+                    Err(format!("cannot solve at {sigma}"))
+                }
+            },
+        )
         .expect_err("must stall");
         match &err {
             ContinuationError::StepTooSmall {

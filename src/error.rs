@@ -4,6 +4,7 @@
 //! whose [`crate::solution::Termination`] says so. Errors are reserved for invalid input and
 //! numerical breakdown, and every variant carries the context needed to act on it.
 
+pub use crate::collocation::CollocationError;
 pub use crate::continuation::ContinuationError;
 pub use crate::integrate::IntegrationError;
 pub use crate::nonlinear::NonlinearError;
@@ -139,6 +140,9 @@ pub enum Error {
     /// Shooting.
     #[error(transparent)]
     Shooting(#[from] ShootingError),
+    /// Collocation.
+    #[error(transparent)]
+    Collocation(#[from] CollocationError),
     /// Continuation.
     #[error(transparent)]
     Continuation(#[from] Box<ContinuationError>),

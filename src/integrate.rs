@@ -1362,7 +1362,6 @@ mod tests {
         }
     }
 
-
     /// y' = -k y (stiff for large k).
     struct Decay {
         k: f64,

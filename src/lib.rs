@@ -22,6 +22,7 @@
 //! | [`robust`] | nominal solve, embedding, and the σ-ramp of `S(tf)` to the robust plan |
 //! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde |
 //! | [`simulate`] | feed-forward evaluation of a plan on a perturbed plant |
+//! | [`analysis`] | robustness analysis: residual vibration, energy sensitivity (forward and adjoint), spectra, parallel sweeps, Monte Carlo, ZV/ZVD shapers |
 //! | [`cases`] | the paper's test cases as ready-made plants |
 //! | [`error`] | one typed error enum per layer |
 //!
@@ -64,6 +65,7 @@
 //! # Ok::<(), desens::error::Error>(())
 //! ```
 
+pub mod analysis;
 pub mod cases;
 pub mod collocation;
 pub mod continuation;

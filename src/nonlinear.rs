@@ -1710,13 +1710,23 @@ mod tests {
             assert!((x - y).abs() < 1e-9, "{a:?} vs {b:?}");
         }
         // The Armijo search is not invariant: it behaves differently on the scaled system.
-        let armijo = solve(&scaled_rosenbrock(1e4), dvector![-1.2, 1.0], &opts(NonlinearMethod::Newton)).unwrap();
+        let armijo = solve(
+            &scaled_rosenbrock(1e4),
+            dvector![-1.2, 1.0],
+            &opts(NonlinearMethod::Newton),
+        )
+        .unwrap();
         assert_ne!(lengths(&armijo), b);
     }
 
     #[test]
     fn error_oriented_newton_converges_quadratically_on_circle_line() {
-        let out = solve(&circle_line(), dvector![1.0, 0.5], &NonlinearOptions::default()).unwrap();
+        let out = solve(
+            &circle_line(),
+            dvector![1.0, 0.5],
+            &NonlinearOptions::default(),
+        )
+        .unwrap();
         assert_eq!(out.termination, Termination::Converged);
         assert_abs_diff_eq!(out.x[0], S2, epsilon = 1e-12);
         assert_abs_diff_eq!(out.x[1], S2, epsilon = 1e-12);
@@ -2486,7 +2496,9 @@ mod tests {
                         prop_assert_eq!(out.log.len() as u64, out.iterations);
                         prop_assert!(out.x.iter().all(|v| v.is_finite()));
                         if out.termination == Termination::Converged {
-                            prop_assert!(out.residual_norm <= 1e-10);
+                            // Converged by ‖r‖∞ ≤ 1e-10, or by the relative correction test
+                            // (‖Δx̄‖∞ ≤ 1e-11 (1 + ‖x‖∞)), which bounds ‖r‖∞ by about 1e-9 here.
+                            prop_assert!(out.residual_norm <= 1e-9, "{}", out.residual_norm);
                             prop_assert!((out.x[0].abs() - S2).abs() < 1e-9);
                             prop_assert!((out.x[0] - out.x[1]).abs() < 1e-9);
                         }

@@ -60,7 +60,9 @@ pub enum PmpError {
         time: f64,
     },
     /// The pointwise Newton solve of `∂H/∂u = 0` did not converge.
-    #[error("∂H/∂u = 0 not solved at t = {time}: |∂H/∂u| = {residual:e} after {iterations} Newton steps")]
+    #[error(
+        "∂H/∂u = 0 not solved at t = {time}: |∂H/∂u| = {residual:e} after {iterations} Newton steps"
+    )]
     ControlNotConverged {
         /// Time of the evaluation.
         time: f64,
@@ -121,7 +123,6 @@ impl<P: Plant + Clone> Clone for HamiltonianSystem<P> {
         }
     }
 }
-
 
 /// Solves the small dense system `A x = b` (row-major `A`, `k × k`) in place; `false` if singular.
 fn solve_small(a: &mut [f64], b: &mut [f64], k: usize) -> bool {
@@ -322,11 +323,19 @@ impl<P: Plant> HamiltonianSystem<P> {
     }
 
     /// `H_uu` (row-major `m × m`) at a point, in `f64`.
-    fn hamiltonian_control_hessian(&self, t: f64, z: &[f64], lambda: &[f64], u: &[f64]) -> Buf<f64> {
+    fn hamiltonian_control_hessian(
+        &self,
+        t: f64,
+        z: &[f64],
+        lambda: &[f64],
+        u: &[f64],
+    ) -> Buf<f64> {
         let m = self.m;
         let zd: Buf<Dual<Dual<f64>>> = z.iter().map(|&a| Dual::from_re(Dual::from_re(a))).collect();
-        let ld: Buf<Dual<Dual<f64>>> =
-            lambda.iter().map(|&a| Dual::from_re(Dual::from_re(a))).collect();
+        let ld: Buf<Dual<Dual<f64>>> = lambda
+            .iter()
+            .map(|&a| Dual::from_re(Dual::from_re(a)))
+            .collect();
         buf!(hess: f64 = [0.0; m * m]);
         for a in 0..m {
             for b in a..m {
@@ -370,12 +379,14 @@ impl<P: Plant> HamiltonianSystem<P> {
 
     /// The optimal control `u*(t, y)` with `H_uu⁻¹`, cached for the last point.
     fn control_point(&self, t: f64, y: &[f64]) -> Result<Ref<'_, ControlPoint>, PmpError> {
-        let hit = matches!(self.cache.borrow().as_ref(), Some(cp) if cp.t == t && cp.y.as_slice() == y);
+        let hit =
+            matches!(self.cache.borrow().as_ref(), Some(cp) if cp.t == t && cp.y.as_slice() == y);
         if !hit {
             let cp = self.solve_control(t, y)?;
             *self.cache.borrow_mut() = Some(cp);
         }
-        Ref::filter_map(self.cache.borrow(), |c| c.as_ref()).map_err(|_| PmpError::NonFinite { time: t })
+        Ref::filter_map(self.cache.borrow(), |c| c.as_ref())
+            .map_err(|_| PmpError::NonFinite { time: t })
     }
 
     fn solve_control(&self, t: f64, y: &[f64]) -> Result<ControlPoint, PmpError> {
@@ -427,7 +438,9 @@ impl<P: Plant> HamiltonianSystem<P> {
                 break;
             }
         }
-        if !self.quadratic && residual > 1e-8 * (1.0 + u.iter().fold(0.0_f64, |a, v| a.max(v.abs()))) {
+        if !self.quadratic
+            && residual > 1e-8 * (1.0 + u.iter().fold(0.0_f64, |a, v| a.max(v.abs())))
+        {
             return Err(PmpError::ControlNotConverged {
                 time: t,
                 residual,

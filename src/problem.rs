@@ -137,7 +137,10 @@ impl<P: Plant> ProblemBuilder<P> {
         }
         let initial = self.initial.unwrap_or_else(|| vec![Boundary::Free; n]);
         let terminal = self.terminal.unwrap_or_else(|| vec![Boundary::Free; n]);
-        for (what, bc) in [("initial conditions", &initial), ("terminal conditions", &terminal)] {
+        for (what, bc) in [
+            ("initial conditions", &initial),
+            ("terminal conditions", &terminal),
+        ] {
             if bc.len() != n {
                 return Err(ProblemError::DimensionMismatch {
                     what,

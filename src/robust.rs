@@ -12,13 +12,13 @@
 //!
 //! A failed ramp returns [`crate::continuation::ContinuationError`] with the last good solution.
 
-use crate::continuation::{continuation, ContinuationOptions, ContinuationRecord};
+use crate::continuation::{ContinuationOptions, ContinuationRecord, continuation};
 use crate::error::{Error, ShootingError};
 use crate::integrate::integrate;
 use crate::plant::Plant;
 use crate::problem::Problem;
 use crate::shooting::{Guess, HamiltonianField, MultipleShooting, ShootingSystem};
-use crate::solution::{SolveCounters, Solution};
+use crate::solution::{Solution, SolveCounters};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
@@ -115,7 +115,8 @@ pub fn embed_nominal<P: Plant>(
         solver.options.integrator.clone(),
         solver.options.jacobian_error_control,
     );
-    let embedded = shooting.build_solution(&x, "nominal plan embedded in the augmented problem".into())?;
+    let embedded =
+        shooting.build_solution(&x, "nominal plan embedded in the augmented problem".into())?;
     Ok((embedded, s_carry))
 }
 
@@ -139,10 +140,9 @@ pub fn solve_robust<P: Plant + Clone>(
     let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
         let mut p = robust.clone();
         let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
-        p.set_sensitivity_target(&target).map_err(|e| e.to_string())?;
-        solver
-            .solve(&p, guess)
-            .map_err(|e| e.to_string())
+        p.set_sensitivity_target(&target)
+            .map_err(|e| e.to_string())?;
+        solver.solve(&p, guess).map_err(|e| e.to_string())
     };
     let outcome = continuation(&options.continuation, embedded, solve_at)
         .map_err(|e| Error::Continuation(Box::new(e)))?;

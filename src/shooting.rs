@@ -43,12 +43,12 @@
 //! [`crate::integrate::Method::Bdf`] or [`crate::integrate::Method::Esdirk34`].
 
 use crate::error::ShootingError;
-use crate::integrate::{integrate, IntegratorOptions, VectorField, WorkCounters};
+use crate::integrate::{IntegratorOptions, VectorField, WorkCounters, integrate};
 use crate::nonlinear::{self, LinearSolve, NonlinearOptions};
 use crate::plant::Plant;
 use crate::pmp::{HamiltonianSystem, PmpError};
 use crate::problem::Problem;
-use crate::solution::{Knot, SolveCounters, Solution, GAUSS5};
+use crate::solution::{GAUSS5, Knot, Solution, SolveCounters};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};
@@ -491,7 +491,9 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
                 system
                     .field_jacobian_vector(*t, y.as_slice(), &dy, &mut ddy)
                     .map_err(pmp)?;
-                system.optimal_control(*t, y.as_slice(), &mut u).map_err(pmp)?;
+                system
+                    .optimal_control(*t, y.as_slice(), &mut u)
+                    .map_err(pmp)?;
                 knots.push(Knot {
                     t: *t,
                     y: y.as_slice().to_vec(),
@@ -579,7 +581,8 @@ impl<P: Plant> argmin::core::Operator for ShootingSystem<'_, P> {
     type Param = DVector<f64>;
     type Output = DVector<f64>;
     fn apply(&self, x: &Self::Param) -> Result<Self::Output, argmin::core::Error> {
-        self.residual_evaluations.set(self.residual_evaluations.get() + 1);
+        self.residual_evaluations
+            .set(self.residual_evaluations.get() + 1);
         match self.evaluate(x, false) {
             Ok((r, _)) => Ok(r),
             Err(e) => {
@@ -596,7 +599,8 @@ impl<P: Plant> argmin::core::Jacobian for ShootingSystem<'_, P> {
     type Param = DVector<f64>;
     type Jacobian = DMatrix<f64>;
     fn jacobian(&self, x: &Self::Param) -> Result<Self::Jacobian, argmin::core::Error> {
-        self.jacobian_evaluations.set(self.jacobian_evaluations.get() + 1);
+        self.jacobian_evaluations
+            .set(self.jacobian_evaluations.get() + 1);
         match self.evaluate(x, true) {
             Ok((_, Some(j))) => Ok(j),
             Ok((_, None)) => Err(argmin::core::Error::msg("no Jacobian")),
@@ -615,10 +619,13 @@ pub struct MultipleShooting {
 impl MultipleShooting {
     /// A solver with validated options.
     pub fn new(options: ShootingOptions) -> Result<Self, ShootingError> {
-        options.integrator.validate().map_err(|e| ShootingError::InvalidOption {
-            name: "integrator",
-            reason: e.to_string(),
-        })?;
+        options
+            .integrator
+            .validate()
+            .map_err(|e| ShootingError::InvalidOption {
+                name: "integrator",
+                reason: e.to_string(),
+            })?;
         options.nonlinear.validate()?;
         if let Nodes::Uniform(0) = options.nodes {
             return Err(ShootingError::InvalidOption {
@@ -733,8 +740,7 @@ mod tests {
                 .node_times(problem.t0(), problem.tf())
                 .expect("valid");
             let kk = nodes.len() - 1;
-            let system =
-                ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
+            let system = ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
             let x = DVector::from_fn(d * kk, |i, _| 0.3 * ((i as f64) * 0.7).sin());
             let (r, j) = system.evaluate(&x, true).expect("integrates");
             let j = j.expect("jacobian");
@@ -747,7 +753,10 @@ mod tests {
             for rr in 0..j.nrows() {
                 for cc in 0..j.ncols() {
                     if j[(rr, cc)] != 0.0 {
-                        assert!(cc + band.lower >= rr && cc <= rr + band.upper, "({rr},{cc})");
+                        assert!(
+                            cc + band.lower >= rr && cc <= rr + band.upper,
+                            "({rr},{cc})"
+                        );
                     }
                 }
             }

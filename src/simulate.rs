@@ -7,7 +7,7 @@
 //! boundary. A [`Trajectory`] has cubic Hermite dense output and peak search.
 
 use crate::error::Error;
-use crate::integrate::{integrate, IntegrationError, IntegratorOptions, VectorField};
+use crate::integrate::{IntegrationError, IntegratorOptions, VectorField, integrate};
 use crate::plant::Plant;
 use crate::pmp::Buf;
 use crate::problem::Problem;
@@ -181,7 +181,15 @@ pub fn feed_forward<P: Plant>(
             failure.borrow_mut().get_or_insert(e);
         }
     };
-    let first = simulate(plant, parameters, x0.as_slice(), plan.t0, plan.tf, control, options);
+    let first = simulate(
+        plant,
+        parameters,
+        x0.as_slice(),
+        plan.t0,
+        plan.tf,
+        control,
+        options,
+    );
     if let Some(e) = failure.borrow_mut().take() {
         return Err(e.into());
     }

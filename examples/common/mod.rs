@@ -107,3 +107,172 @@ pub fn line_plot(
     root.present()?;
     Ok(())
 }
+
+/// Like [`line_plot`], with a logarithmic ordinate (non-positive values are clipped to `floor`).
+pub fn line_plot_log(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    x: &[f64],
+    series: &[(&str, Vec<f64>)],
+    floor: f64,
+) -> Result<(), Box<dyn Error>> {
+    let root = SVGBackend::new(path, (800, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut hi = floor * 10.0;
+    for (_, ys) in series {
+        for &y in ys.iter().filter(|y| y.is_finite()) {
+            hi = hi.max(y);
+        }
+    }
+    let (x0, x1) = (x[0], x[x.len() - 1]);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(80)
+        .build_cartesian_2d(x0..x1, (floor..hi * 2.0).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .y_label_formatter(&|v| format!("{v:.0e}"))
+        .draw()?;
+    for (i, (name, ys)) in series.iter().enumerate() {
+        let color = PALETTE[i % PALETTE.len()];
+        let style = ShapeStyle::from(&color).stroke_width(if i % 2 == 0 { 2 } else { 3 });
+        let points: Vec<(f64, f64)> = x
+            .iter()
+            .copied()
+            .zip(ys.iter().map(|&y| if y > floor { y } else { floor }))
+            .collect();
+        if i % 2 == 1 {
+            chart
+                .draw_series(DashedLineSeries::new(points, 8, 5, style))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        } else {
+            chart
+                .draw_series(LineSeries::new(points, style))?
+                .label(*name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        }
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// Eight distinguishable colours (the first four are those of [`line_plot`]).
+const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(23, 190, 207),
+    RGBColor(140, 86, 75),
+    RGBColor(127, 127, 127),
+];
+
+/// A colour map close to matplotlib's viridis, `s ∈ [0, 1]`.
+fn viridis(s: f64) -> RGBColor {
+    const STOPS: [(f64, f64, f64); 5] = [
+        (68.0, 1.0, 84.0),
+        (59.0, 82.0, 139.0),
+        (33.0, 145.0, 140.0),
+        (94.0, 201.0, 98.0),
+        (253.0, 231.0, 37.0),
+    ];
+    let s = if s.is_finite() {
+        s.clamp(0.0, 1.0)
+    } else {
+        0.0
+    };
+    let x = s * (STOPS.len() - 1) as f64;
+    let i = (x.floor() as usize).min(STOPS.len() - 2);
+    let f = x - i as f64;
+    let lerp = |a: f64, b: f64| (a + f * (b - a)).round() as u8;
+    let (a, b) = (STOPS[i], STOPS[i + 1]);
+    RGBColor(lerp(a.0, b.0), lerp(a.1, b.1), lerp(a.2, b.2))
+}
+
+/// An SVG heat map: `z[i][j]` at abscissa `x[i]` and ordinate `y[j]` (cell centres, uniform
+/// grids), coloured on `[0, z_max]` with a labelled colour bar.
+#[allow(clippy::too_many_arguments)]
+pub fn heat_map(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    z_label: &str,
+    x: &[f64],
+    y: &[f64],
+    z: &[Vec<f64>],
+    z_max: f64,
+) -> Result<(), Box<dyn Error>> {
+    let root = SVGBackend::new(path, (860, 520)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (main, bar) = root.split_horizontally(740);
+    let half = |v: &[f64]| {
+        if v.len() > 1 {
+            0.5 * (v[1] - v[0])
+        } else {
+            0.5
+        }
+    };
+    let (hx, hy) = (half(x), half(y));
+    let mut chart = ChartBuilder::on(&main)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(45)
+        .y_label_area_size(70)
+        .build_cartesian_2d(
+            (x[0] - hx)..(x[x.len() - 1] + hx),
+            (y[0] - hy)..(y[y.len() - 1] + hy),
+        )?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_desc(x_label)
+        .y_desc(y_label)
+        .draw()?;
+    let z_max = if z_max > 0.0 { z_max } else { 1.0 };
+    chart.draw_series(x.iter().enumerate().flat_map(|(i, &xi)| {
+        y.iter().enumerate().map(move |(j, &yj)| {
+            Rectangle::new(
+                [(xi - hx, yj - hy), (xi + hx, yj + hy)],
+                viridis(z[i][j] / z_max).filled(),
+            )
+        })
+    }))?;
+    let mut colour_bar = ChartBuilder::on(&bar)
+        .margin_top(40)
+        .margin_bottom(57)
+        .margin_right(10)
+        .y_label_area_size(60)
+        .caption(z_label, ("sans-serif", 14))
+        .build_cartesian_2d(0.0..1.0, 0.0..z_max)?;
+    colour_bar
+        .configure_mesh()
+        .disable_mesh()
+        .disable_x_axis()
+        .y_label_formatter(&|v| format!("{v:.2}"))
+        .draw()?;
+    let steps = 100;
+    colour_bar.draw_series((0..steps).map(|k| {
+        let (a, b) = (k as f64 / steps as f64, (k + 1) as f64 / steps as f64);
+        Rectangle::new(
+            [(0.0, a * z_max), (1.0, b * z_max)],
+            viridis(0.5 * (a + b)).filled(),
+        )
+    }))?;
+    root.present()?;
+    Ok(())
+}

@@ -385,5 +385,4 @@ mod tests {
             Err(ProblemError::UnknownParameter { .. })
         ));
     }
-
 }

@@ -8,9 +8,9 @@
 //! q(0) = 1, q'(0) = 0, q(tf) = 0, q'(tf) = 0, tf = 2 s.
 //! ```
 
+use crate::error::ProblemError;
 use crate::plant::{Plant, Scalar};
 use crate::problem::{Problem, ProblemBuilder};
-use crate::error::ProblemError;
 
 /// The Duffing spring–mass plant.
 #[derive(Clone, Debug, PartialEq)]
@@ -78,7 +78,11 @@ pub const FINAL_TIME: f64 = 2.0;
 
 /// The test-case-I problem: nominal when `robust` is false, desensitized w.r.t. `k` otherwise.
 pub fn problem(robust: bool) -> Result<Problem<MassSpring>, ProblemError> {
-    problem_with(MassSpring::default(), FINAL_TIME, if robust { &["k"] } else { &[] })
+    problem_with(
+        MassSpring::default(),
+        FINAL_TIME,
+        if robust { &["k"] } else { &[] },
+    )
 }
 
 /// Test case I with a given plant, final time and desensitized parameters.
