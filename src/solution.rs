@@ -81,7 +81,8 @@ pub struct Solution {
     pub cost: f64,
     /// Max-norm of the boundary conditions at the returned solution.
     pub boundary_residual: f64,
-    /// Max-norm of the continuity defect of each shooting interval's end.
+    /// Per-interval residual measure: the max-norm continuity defect at each shooting
+    /// interval's end (shooting), or the RMS relative collocation residual (collocation).
     pub interval_defects: Vec<f64>,
     /// Max-norm of the whole nonlinear residual (boundary conditions and continuity).
     pub residual_norm: f64,
