@@ -372,6 +372,16 @@ impl CollocationOptions {
                         "at least one mesh interval is needed".into(),
                     ));
                 }
+                if k.saturating_add(1) > self.max_mesh_nodes {
+                    return Err(invalid(
+                        "initial_mesh",
+                        format!(
+                            "{} mesh points exceed max_mesh_nodes = {}",
+                            k.saturating_add(1),
+                            self.max_mesh_nodes
+                        ),
+                    ));
+                }
                 uniform_mesh(t0, tf, *k)
             }
             InitialMesh::Times(times) => {

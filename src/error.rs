@@ -70,6 +70,71 @@ pub enum ProblemError {
         /// The repeated name.
         name: String,
     },
+    /// A setting was given that the chosen plant does not have (e.g. a friction model for the
+    /// spring–mass case).
+    #[error("{setting} does not apply to the {case} case")]
+    NotApplicable {
+        /// The setting.
+        setting: &'static str,
+        /// The case it was given for.
+        case: &'static str,
+    },
+}
+
+/// Failures to read, parse or write a file: a problem file, a saved solution, an output
+/// (the I/O layer). Every variant names the file.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum FileError {
+    /// The file could not be read.
+    #[error("cannot read {path}: {source}")]
+    Read {
+        /// The file.
+        path: String,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file could not be written (or renamed into place).
+    #[error("cannot write {path}: {source}")]
+    Write {
+        /// The file.
+        path: String,
+        /// The underlying error.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The file is not valid JSON, or does not have the expected shape: an unknown field, a
+    /// wrong type, a missing field. `field` is the path of the offending field, e.g.
+    /// `solver.shooting.nonlinear.tolerance` (`.` for the top level).
+    #[error("{path}: {}{source}", field_prefix(field))]
+    Parse {
+        /// The file.
+        path: String,
+        /// Path of the field where parsing failed.
+        field: String,
+        /// serde_json's error (with line and column).
+        #[source]
+        source: serde_json::Error,
+    },
+    /// A saved solution is well-formed JSON but not a usable solution.
+    #[error("{path}: not a valid solution: knot {knot}: {defect}")]
+    InvalidSolution {
+        /// The file.
+        path: String,
+        /// Index of the first defective knot (0 when the defect is global).
+        knot: usize,
+        /// What is wrong.
+        defect: &'static str,
+    },
+}
+
+fn field_prefix(field: &str) -> String {
+    if field.is_empty() || field == "." {
+        String::new()
+    } else {
+        format!("field `{field}`: ")
+    }
 }
 
 /// Failures of the shooting method, found while solving.
@@ -146,6 +211,9 @@ pub enum Error {
     /// Continuation.
     #[error(transparent)]
     Continuation(#[from] Box<ContinuationError>),
+    /// Robustness analysis (simulation of a plan, sweeps).
+    #[error(transparent)]
+    Analysis(#[from] crate::analysis::AnalysisError),
     /// A stage of a multi-stage solve did not converge; its last iterate is attached.
     #[error("{stage} did not converge ({termination:?}, residual {residual_norm:e})")]
     NotConverged {
@@ -158,6 +226,9 @@ pub enum Error {
         /// The last iterate.
         last: Box<crate::solution::Solution>,
     },
+    /// Problem files, saved solutions and outputs.
+    #[error(transparent)]
+    File(#[from] FileError),
     /// File input/output.
     #[error("I/O error on {path}: {source}")]
     Io {

@@ -14,9 +14,12 @@
 //! | [`plant`] | the [`plant::Plant`] trait: dynamics and cost, generic over an AD scalar |
 //! | [`pmp`] | automatic sensitivity augmentation, Hamiltonian, `u*`, costates, field Jacobian |
 //! | [`problem`] | [`problem::ProblemBuilder`]: horizon, boundary conditions, parameters to desensitize |
+//! | [`problem_file`] | the built-in cases as JSON problem files (strict serde, errors name the field); checked loading of saved solutions |
+//! | [`free_time`] | free-duration arcs: a plant on scaled time with its duration as a state (`H ≡ 0`) |
 //! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities |
 //! | [`nonlinear`] | Newton (line search) and Levenberg–Marquardt as argmin solvers on nalgebra 0.35 |
 //! | [`shooting`] | multiple shooting for the TPBVP, with the block-structured Jacobian |
+//! | [`multi_arc`] | multi-arc shooting: smooth arcs joined at unknown switching times, with junction conditions |
 //! | [`collocation`] | Lobatto IIIA collocation with residual control and mesh refinement (as `solve_bvp`) |
 //! | [`continuation`] | adaptive homotopy driver that keeps the last good solution |
 //! | [`robust`] | nominal solve, embedding, and the σ-ramp of `S(tf)` to the robust plan |
@@ -70,11 +73,14 @@ pub mod cases;
 pub mod collocation;
 pub mod continuation;
 pub mod error;
+pub mod free_time;
 pub mod integrate;
+pub mod multi_arc;
 pub mod nonlinear;
 pub mod plant;
 pub mod pmp;
 pub mod problem;
+pub mod problem_file;
 pub mod robust;
 pub mod shooting;
 pub mod simulate;

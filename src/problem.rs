@@ -196,6 +196,7 @@ impl<P: Plant> ProblemBuilder<P> {
             tf: self.tf,
             initial: initial_z,
             terminal: terminal_z,
+            linear: None,
             parameter_names: names,
         })
     }
@@ -209,7 +210,21 @@ pub struct Problem<P: Plant> {
     tf: f64,
     initial: Vec<Boundary>,
     terminal: Vec<Boundary>,
+    linear: Option<LinearCondition>,
     parameter_names: Vec<String>,
+}
+
+/// A linear terminal condition on some sensitivities, `A (S_I(tf) - target_I) = 0`, set by
+/// [`Problem::set_sensitivity_linear`]. Its transversality condition is `λ_{S_I}(tf) ∈ range(Aᵀ)`,
+/// written as `Nᵀ λ_{S_I}(tf) = 0` with `N` a basis of the null space of `A`, so the conditions
+/// still take one row per component.
+#[derive(Clone, Debug)]
+struct LinearCondition {
+    /// Augmented-state indices of the constrained components.
+    components: Vec<usize>,
+    matrix: DMatrix<f64>,
+    null: DMatrix<f64>,
+    target: Vec<f64>,
 }
 
 impl<P: Plant + Clone> Clone for Problem<P> {
@@ -220,6 +235,7 @@ impl<P: Plant + Clone> Clone for Problem<P> {
             tf: self.tf,
             initial: self.initial.clone(),
             terminal: self.terminal.clone(),
+            linear: self.linear.clone(),
             parameter_names: self.parameter_names.clone(),
         }
     }
@@ -239,6 +255,7 @@ impl<P: Plant + Clone> Problem<P> {
             tf: self.tf,
             initial: self.initial[..n].to_vec(),
             terminal: self.terminal[..n].to_vec(),
+            linear: None,
             parameter_names: self.parameter_names.clone(),
         }
     }
@@ -286,7 +303,8 @@ impl<P: Plant> Problem<P> {
             .collect()
     }
 
-    /// Sets the terminal target of all sensitivities, `S(tf) = target` (length `n·q`).
+    /// Sets the terminal target of the fixed sensitivities, `S(tf) = target` (length `n·q`; entries
+    /// of sensitivities left free by [`Self::set_sensitivity_conditions`] are ignored).
     pub fn set_sensitivity_target(&mut self, target: &[f64]) -> Result<(), ProblemError> {
         let n = self.system.states();
         let expected = self.system.augmented_states() - n;
@@ -304,8 +322,101 @@ impl<P: Plant> Problem<P> {
             });
         }
         for (b, &v) in self.terminal[n..].iter_mut().zip(target) {
-            *b = Boundary::Fixed(v);
+            if let Boundary::Fixed(_) = b {
+                *b = Boundary::Fixed(v);
+            }
         }
+        if let Some(lin) = &mut self.linear {
+            for (t, &i) in lin.target.iter_mut().zip(&lin.components) {
+                *t = target[i - n];
+            }
+        }
+        Ok(())
+    }
+
+    /// Replaces the terminal conditions of the sensitivities `components` (indices into the
+    /// sensitivity block, `0..n·q`) by the linear conditions `A (S_I(tf) - target_I) = 0`, with
+    /// `A` of full row rank `r < |I|` and the target `0` until [`Self::set_sensitivity_target`]
+    /// moves it. The `|I| - r` remaining degrees of freedom are free, with the matching
+    /// transversality conditions. Example: a motion that ends by sticking only needs `S(tf)`
+    /// parallel to the arrival velocity, not zero.
+    pub fn set_sensitivity_linear(
+        &mut self,
+        components: &[usize],
+        matrix: DMatrix<f64>,
+    ) -> Result<(), ProblemError> {
+        let n = self.system.states();
+        let ns = self.system.augmented_states() - n;
+        let m = components.len();
+        if matrix.ncols() != m || matrix.nrows() == 0 || matrix.nrows() >= m {
+            return Err(ProblemError::DimensionMismatch {
+                what: "linear sensitivity condition (columns; rows must be fewer)",
+                expected: m,
+                found: matrix.ncols(),
+            });
+        }
+        if let Some(&bad) = components.iter().find(|&&i| i >= ns) {
+            return Err(ProblemError::DimensionMismatch {
+                what: "linear sensitivity condition component",
+                expected: ns,
+                found: bad,
+            });
+        }
+        if let Some(i) = matrix.iter().position(|v| !v.is_finite()) {
+            return Err(ProblemError::NonFinite {
+                what: "linear sensitivity condition",
+                index: i,
+            });
+        }
+        let r = matrix.nrows();
+        let eig = (matrix.transpose() * &matrix).symmetric_eigen();
+        let scale = eig.eigenvalues.amax().max(f64::MIN_POSITIVE);
+        let mut order: Vec<usize> = (0..m).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]));
+        if eig.eigenvalues[order[m - r]] <= 1e-12 * scale {
+            return Err(ProblemError::InvalidParameter {
+                name: "linear sensitivity condition".into(),
+                value: eig.eigenvalues[order[m - r]],
+                reason: "the matrix must have full row rank",
+            });
+        }
+        let mut null = DMatrix::zeros(m, m - r);
+        for (j, &k) in order[..m - r].iter().enumerate() {
+            null.set_column(j, &eig.eigenvectors.column(k));
+        }
+        self.linear = Some(LinearCondition {
+            components: components.iter().map(|&i| n + i).collect(),
+            matrix,
+            null,
+            target: vec![0.0; m],
+        });
+        Ok(())
+    }
+
+    /// Replaces the terminal conditions of the sensitivities (length `n·q`, in the order of the
+    /// augmented state `[S₁, …, S_q]`). A free sensitivity gets `λ_S(tf) = 0`; a fixed one keeps
+    /// its target until [`Self::set_sensitivity_target`] moves it. This is how a component whose
+    /// sensitivity vanishes identically (the duration of a free-time arc) is left out.
+    pub fn set_sensitivity_conditions(&mut self, conditions: &[Boundary]) -> Result<(), ProblemError> {
+        let n = self.system.states();
+        let expected = self.system.augmented_states() - n;
+        if conditions.len() != expected {
+            return Err(ProblemError::DimensionMismatch {
+                what: "sensitivity conditions",
+                expected,
+                found: conditions.len(),
+            });
+        }
+        if let Some(i) = conditions
+            .iter()
+            .position(|b| matches!(b, Boundary::Fixed(v) if !v.is_finite()))
+        {
+            return Err(ProblemError::NonFinite {
+                what: "sensitivity conditions",
+                index: i,
+            });
+        }
+        self.terminal[n..].copy_from_slice(conditions);
         Ok(())
     }
 
@@ -323,6 +434,20 @@ impl<P: Plant> Problem<P> {
                 Boundary::Fixed(b) => yf[i] - b,
                 Boundary::Free => yf[nz + i] - if i < n { grad[i] } else { 0.0 },
             };
+        }
+        if let Some(lin) = &self.linear {
+            let r = lin.matrix.nrows();
+            for (row, &c) in lin.components.iter().enumerate() {
+                out[nz + c] = if row < r {
+                    (0..lin.components.len())
+                        .map(|j| lin.matrix[(row, j)] * (yf[lin.components[j]] - lin.target[j]))
+                        .sum()
+                } else {
+                    (0..lin.components.len())
+                        .map(|j| lin.null[(j, row - r)] * yf[nz + lin.components[j]])
+                        .sum()
+                };
+            }
         }
     }
 
@@ -347,6 +472,21 @@ impl<P: Plant> Problem<P> {
                         for j in 0..n {
                             bf[(nz + i, j)] -= hess[(i, j)];
                         }
+                    }
+                }
+            }
+        }
+        if let Some(lin) = &self.linear {
+            let r = lin.matrix.nrows();
+            for (row, &c) in lin.components.iter().enumerate() {
+                for k in 0..d {
+                    bf[(nz + c, k)] = 0.0;
+                }
+                for (j, &cj) in lin.components.iter().enumerate() {
+                    if row < r {
+                        bf[(nz + c, cj)] = lin.matrix[(row, j)];
+                    } else {
+                        bf[(nz + c, nz + cj)] = lin.null[(j, row - r)];
                     }
                 }
             }

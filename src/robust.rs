@@ -135,6 +135,22 @@ pub fn solve_robust<P: Plant + Clone>(
         "nominal solve",
         solver.solve(&nominal_problem, &Guess::Default)?,
     )?;
+    ramp_from_nominal(robust, nominal, solver, options)
+}
+
+/// Steps 2 and 3 of [`solve_robust`] from a given converged nominal plan (for problems whose
+/// nominal solve needs its own guess or continuation, such as a free-time arc).
+pub fn ramp_from_nominal<P: Plant + Clone>(
+    robust: &Problem<P>,
+    nominal: Solution,
+    solver: &MultipleShooting,
+    options: &RobustOptions,
+) -> Result<RobustPlan, Error> {
+    options
+        .continuation
+        .validate()
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    let nominal = require_converged("nominal plan", nominal)?;
     let mut counters = nominal.counters;
     let (embedded, s_nominal) = embed_nominal(robust, &nominal, solver)?;
     let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {

@@ -62,6 +62,13 @@ pub enum Nodes {
     Times(Vec<f64>),
 }
 
+/// Largest number of shooting intervals [`ShootingOptions::node_times`] accepts.
+pub const MAX_INTERVALS: usize = 100_000;
+
+/// Largest number of shooting unknowns `dK` a solve accepts: the dense shooting Jacobian then
+/// takes at most 512 MiB.
+pub const MAX_UNKNOWNS: usize = 8192;
+
 /// Options of the multiple-shooting method.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -97,6 +104,12 @@ impl ShootingOptions {
                     return Err(ShootingError::InvalidOption {
                         name: "nodes",
                         reason: "at least one shooting interval is needed".into(),
+                    });
+                }
+                if *k > MAX_INTERVALS {
+                    return Err(ShootingError::InvalidOption {
+                        name: "nodes",
+                        reason: format!("{k} intervals exceed the limit of {MAX_INTERVALS}"),
                     });
                 }
                 let h = (tf - t0) / *k as f64;
@@ -340,7 +353,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         }
     }
 
-    fn intervals(&self) -> usize {
+    pub(crate) fn intervals(&self) -> usize {
         self.nodes.len() - 1
     }
 
@@ -351,7 +364,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
     }
 
     /// Integrates interval `k` from `s`; optionally with Φ.
-    fn flow(
+    pub(crate) fn flow(
         &self,
         k: usize,
         s: &[f64],
@@ -645,6 +658,15 @@ impl MultipleShooting {
         let nodes = self.options.node_times(problem.t0(), problem.tf())?;
         let d = problem.dimension();
         let kk = nodes.len() - 1;
+        if d.saturating_mul(kk) > MAX_UNKNOWNS {
+            return Err(ShootingError::InvalidOption {
+                name: "nodes",
+                reason: format!(
+                    "{kk} intervals of dimension {d} exceed the limit of {MAX_UNKNOWNS} unknowns \
+                     (the shooting Jacobian is dense)"
+                ),
+            });
+        }
         let mut x0 = DVector::zeros(d * kk);
         for k in 0..kk {
             let g = guess.at(problem, nodes[k]);

@@ -52,6 +52,17 @@ pub enum Friction {
     /// a simulation that stops on `θm' = 0`. The real plant with stiction is
     /// [`crate::cases::stick_slip`].
     Exact,
+    /// The exact Coulomb torque on an arc where the motor slides in one direction:
+    /// `σ ≡ sign` (`+1` forward, `-1` backward). This is one mode of the exact model, smooth
+    /// inside its arc, and what a multi-arc exact-friction plan is solved with. Values inside
+    /// `(-1, 1)` scale the friction down, for a homotopy between the modes.
+    Sliding {
+        /// The direction of motion, `+1` or `-1` (in `[-1, 1]`).
+        sign: f64,
+    },
+    /// The motor held by stiction: `θm'' = 0`, so `Γ'' = -(c/(m L²)) Γ` and `u` has no effect.
+    /// The stuck mode of the exact model, for a rest arc of a multi-arc plan.
+    Held,
 }
 
 impl Friction {
@@ -70,14 +81,37 @@ impl Friction {
                     0.0
                 })
             }
+            Friction::Sliding { sign } => T::from(sign),
+            Friction::Held => T::from(0.0),
         }
     }
 
-    /// The smoothing scale `ε`, `None` for [`Friction::Exact`].
+    /// Checks `ε` (finite, positive) or the sliding sign (±1).
+    pub fn validate(&self) -> Result<(), ProblemError> {
+        match *self {
+            Friction::Tanh { eps } | Friction::Sqrt { eps } if !(eps.is_finite() && eps > 0.0) => {
+                Err(ProblemError::InvalidParameter {
+                    name: "friction eps".into(),
+                    value: eps,
+                    reason: "must be finite and positive",
+                })
+            }
+            Friction::Sliding { sign } if !(sign.abs() <= 1.0) => {
+                Err(ProblemError::InvalidParameter {
+                    name: "sliding sign".into(),
+                    value: sign,
+                    reason: "must lie in [-1, 1]",
+                })
+            }
+            _ => Ok(()),
+        }
+    }
+
+    /// The smoothing scale `ε`, `None` for the exact and sliding models.
     pub fn eps(&self) -> Option<f64> {
         match *self {
             Friction::Tanh { eps } | Friction::Sqrt { eps } => Some(eps),
-            Friction::Exact => None,
+            Friction::Exact | Friction::Sliding { .. } | Friction::Held => None,
         }
     }
 }
@@ -228,8 +262,11 @@ impl Plant for FlexibleLink {
     }
     fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]) {
         let q = Parameters::from_slice(p);
-        let s = self.friction.sigma(x[1]);
-        let acc = Self::motor_acceleration(&q, x, u[0], s);
+        let acc = if self.friction == Friction::Held {
+            T::from(0.0)
+        } else {
+            Self::motor_acceleration(&q, x, u[0], self.friction.sigma(x[1]))
+        };
         dx[0] = x[1];
         dx[1] = acc;
         dx[2] = x[3];
@@ -273,15 +310,7 @@ pub fn problem_with(
     tf: f64,
     desensitize: &[&str],
 ) -> Result<Problem<FlexibleLink>, ProblemError> {
-    if let Some(eps) = plant.friction.eps()
-        && !(eps.is_finite() && eps > 0.0)
-    {
-        return Err(ProblemError::InvalidParameter {
-            name: "friction eps".into(),
-            value: eps,
-            reason: "must be finite and positive",
-        });
-    }
+    plant.friction.validate()?;
     ProblemBuilder::new(plant)
         .horizon(0.0, tf)
         .initial_state(&[0.0, 0.0, 0.0, 0.0])

@@ -3,9 +3,12 @@
 //! * [`mass_spring`]: test case I, a Duffing spring–mass, `m q'' = -k q - k q³ + u`.
 //! * [`flexible_link`]: test case II, a flexible link on a geared motor with (smoothed or exact)
 //!   Coulomb friction.
+//! * [`exact_friction`]: test case II planned with exact friction, as multi-arc problems of
+//!   sliding arcs and rest.
 //! * [`stick_slip`]: test case II's real plant, exact Coulomb friction with stiction, simulated
 //!   with events.
 
+pub mod exact_friction;
 pub mod flexible_link;
 pub mod mass_spring;
 pub mod stick_slip;

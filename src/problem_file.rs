@@ -1,0 +1,782 @@
+//! Problem files: the built-in cases described in JSON, loaded and validated into a solvable
+//! [`Problem`] with its solver, and saved solutions read back with checks.
+//!
+//! A [`ProblemFile`] names a built-in [`Case`] and its parameter values, the horizon and the
+//! boundary conditions, the parameters to desensitize, and the solver settings. Everything but
+//! `plant.case` and `tf` has a default, so the smallest file is
+//!
+//! ```json
+//! { "plant": { "case": "mass-spring" }, "tf": 2.0 }
+//! ```
+//!
+//! and a fuller one
+//!
+//! ```json
+//! {
+//!   "plant": { "case": "flexible-link", "parameters": { "c": 4.0 },
+//!              "friction": { "tanh": { "eps": 2.0 } } },
+//!   "t0": 0.0,
+//!   "tf": 2.0,
+//!   "initial": [0.0, 0.0, 0.0, 0.0],
+//!   "terminal": [1.5707963267948966, 0.0, "free", 0.0],
+//!   "desensitize": ["c"],
+//!   "solver": { "method": "shooting",
+//!               "shooting": { "nodes": { "Uniform": 8 },
+//!                             "integrator": { "method": "Tsit45", "rtol": 1e-10 },
+//!                             "nonlinear": { "max_iterations": 80 } },
+//!               "continuation": { "min_step": 1e-4 } }
+//! }
+//! ```
+//!
+//! Reading is strict: unknown fields, wrong types and missing required fields are
+//! [`FileError::Parse`] errors that name the file and the path of the field
+//! (`solver.shooting.nonlinear.tolerance`), with serde_json's line and column. Building
+//! ([`ProblemFile::build`]) then validates the values with [`crate::problem::ProblemBuilder`] and
+//! the solvers' option checks, so a file is either a solvable problem or a typed error.
+//!
+//! A boundary condition is a number (the component is fixed) or the string `"free"`. Parameters
+//! are given by name (see [`Case::parameter_names`]); those not given keep their nominal values.
+//!
+//! [`load_solution`] reads a [`Solution`] saved with [`Solution::to_json`] and checks that its
+//! knots are consistent (lengths, finite values, increasing times) before anything evaluates it.
+
+use crate::cases::flexible_link::{self, FlexibleLink, Friction};
+use crate::cases::mass_spring::{self, MassSpring};
+use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
+use crate::continuation::ContinuationOptions;
+use crate::error::{Error, FileError, ProblemError};
+use crate::integrate::{IntegratorOptions, Method};
+use crate::nonlinear::NonlinearOptions;
+use crate::plant::Plant;
+use crate::problem::{Boundary, Problem, ProblemBuilder};
+use crate::robust::RobustOptions;
+use crate::shooting::{MultipleShooting, Nodes, ShootingOptions};
+use crate::solution::Solution;
+use serde::de::{self, Deserializer, Visitor};
+use serde::{Deserialize, Serialize, Serializer};
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::Path;
+
+/// The built-in plants a problem file can name.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Case {
+    /// Test case I, [`crate::cases::mass_spring`]: the Duffing spring–mass.
+    MassSpring,
+    /// Test case II, [`crate::cases::flexible_link`], with smoothed Coulomb friction.
+    FlexibleLink,
+}
+
+impl Case {
+    /// Every case.
+    pub const ALL: [Case; 2] = [Case::MassSpring, Case::FlexibleLink];
+
+    /// The name used in files and on the command line (`"mass-spring"`, `"flexible-link"`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Case::MassSpring => "mass-spring",
+            Case::FlexibleLink => "flexible-link",
+        }
+    }
+
+    /// The plant's parameter names, in the order of its parameter vector.
+    pub fn parameter_names(self) -> Vec<String> {
+        match self {
+            Case::MassSpring => MassSpring::default().parameter_names(),
+            Case::FlexibleLink => flexible_link::PARAMETER_NAMES.map(String::from).to_vec(),
+        }
+    }
+
+    /// The paper's uncertain parameter: `k` for the spring–mass, `c` for the flexible link.
+    pub fn uncertain_parameter(self) -> &'static str {
+        match self {
+            Case::MassSpring => "k",
+            Case::FlexibleLink => "c",
+        }
+    }
+
+    /// The paper's final time (2 s for both cases).
+    pub fn final_time(self) -> f64 {
+        match self {
+            Case::MassSpring => mass_spring::FINAL_TIME,
+            Case::FlexibleLink => flexible_link::FINAL_TIME,
+        }
+    }
+
+    /// The paper's window after `tf` in which residual vibration is measured: 15 s for the
+    /// spring–mass, [`flexible_link::RESIDUAL_WINDOW`] for the flexible link.
+    pub fn residual_window(self) -> f64 {
+        match self {
+            Case::MassSpring => 15.0,
+            Case::FlexibleLink => flexible_link::RESIDUAL_WINDOW,
+        }
+    }
+
+    /// The paper's boundary conditions `(x(t0), x(tf))`, all fixed.
+    pub fn boundary_states(self) -> (Vec<f64>, Vec<f64>) {
+        match self {
+            Case::MassSpring => (vec![0.0, 1.0], vec![0.0, 0.0]),
+            Case::FlexibleLink => (
+                vec![0.0; 4],
+                vec![std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0],
+            ),
+        }
+    }
+}
+
+impl fmt::Display for Case {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A smoothed friction characteristic for the flexible link (see [`Friction`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase", deny_unknown_fields)]
+pub enum FrictionSpec {
+    /// `tanh(θm'/ε)`.
+    Tanh {
+        /// Velocity scale `ε > 0`.
+        eps: f64,
+    },
+    /// `θm'/√(θm'² + ε²)`.
+    Sqrt {
+        /// Velocity scale `ε > 0`.
+        eps: f64,
+    },
+}
+
+impl Default for FrictionSpec {
+    /// `tanh(θm'/ε)` with `ε = 2`: of the smoothings tried (`ε = 1, 2`, 10 and 20 shooting
+    /// intervals), the only one from which both the nominal solve and the σ-ramp to the robust
+    /// plan converge from the default guess. Smaller `ε` need a continuation in `ε`
+    /// (`docs/test-cases.md`).
+    fn default() -> Self {
+        FrictionSpec::Tanh { eps: 2.0 }
+    }
+}
+
+impl FrictionSpec {
+    /// The velocity scale `ε`.
+    pub fn eps(&self) -> f64 {
+        match *self {
+            FrictionSpec::Tanh { eps } | FrictionSpec::Sqrt { eps } => eps,
+        }
+    }
+}
+
+impl From<FrictionSpec> for Friction {
+    fn from(f: FrictionSpec) -> Self {
+        match f {
+            FrictionSpec::Tanh { eps } => Friction::Tanh { eps },
+            FrictionSpec::Sqrt { eps } => Friction::Sqrt { eps },
+        }
+    }
+}
+
+/// The plant of a problem file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSpec {
+    /// Which built-in plant.
+    pub case: Case,
+    /// Parameter values by name; the others keep their nominal values.
+    #[serde(default)]
+    pub parameters: BTreeMap<String, f64>,
+    /// Friction model (flexible link only; default [`FrictionSpec::default`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub friction: Option<FrictionSpec>,
+}
+
+/// One boundary condition: a number fixes the component, `"free"` leaves it free.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BoundarySpec(pub Boundary);
+
+impl Serialize for BoundarySpec {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match self.0 {
+            Boundary::Fixed(v) => serializer.serialize_f64(v),
+            Boundary::Free => serializer.serialize_str("free"),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for BoundarySpec {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct BoundaryVisitor;
+        impl Visitor<'_> for BoundaryVisitor {
+            type Value = BoundarySpec;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("a number or \"free\"")
+            }
+            fn visit_f64<E: de::Error>(self, v: f64) -> Result<Self::Value, E> {
+                Ok(BoundarySpec(Boundary::Fixed(v)))
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<Self::Value, E> {
+                Ok(BoundarySpec(Boundary::Fixed(v as f64)))
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<Self::Value, E> {
+                Ok(BoundarySpec(Boundary::Fixed(v as f64)))
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<Self::Value, E> {
+                if v == "free" {
+                    Ok(BoundarySpec(Boundary::Free))
+                } else {
+                    Err(E::invalid_value(de::Unexpected::Str(v), &self))
+                }
+            }
+        }
+        deserializer.deserialize_any(BoundaryVisitor)
+    }
+}
+
+impl std::str::FromStr for BoundarySpec {
+    type Err = std::num::ParseFloatError;
+    /// `"free"` or a number.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s.trim() == "free" {
+            Ok(BoundarySpec(Boundary::Free))
+        } else {
+            s.trim().parse().map(|v| BoundarySpec(Boundary::Fixed(v)))
+        }
+    }
+}
+
+/// Which method solves the problem.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SolverMethod {
+    /// [`MultipleShooting`]; a desensitized problem is reached from the nominal one by the
+    /// σ-continuation of [`crate::robust::solve_robust`].
+    #[default]
+    Shooting,
+    /// [`Collocation`], solving the (possibly desensitized) problem directly.
+    Collocation,
+}
+
+/// Integrator settings of a problem file (the fields of [`IntegratorOptions`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IntegratorSpec {
+    /// `"Tsit45"`, `"Bdf"`, `"Esdirk34"` or `"TrBdf2"`.
+    pub method: Method,
+    /// Relative tolerance.
+    pub rtol: f64,
+    /// Absolute tolerance.
+    pub atol: f64,
+    /// Step budget per integration.
+    pub max_steps: usize,
+    /// Include the sensitivities in the error control.
+    pub sensitivity_error_control: bool,
+    /// First step size (`null`: estimated).
+    pub initial_step: Option<f64>,
+}
+
+impl Default for IntegratorSpec {
+    fn default() -> Self {
+        IntegratorOptions::default().into()
+    }
+}
+
+impl From<IntegratorOptions> for IntegratorSpec {
+    fn from(o: IntegratorOptions) -> Self {
+        Self {
+            method: o.method,
+            rtol: o.rtol,
+            atol: o.atol,
+            max_steps: o.max_steps,
+            sensitivity_error_control: o.sensitivity_error_control,
+            initial_step: o.initial_step,
+        }
+    }
+}
+
+impl From<&IntegratorSpec> for IntegratorOptions {
+    fn from(s: &IntegratorSpec) -> Self {
+        Self {
+            method: s.method,
+            rtol: s.rtol,
+            atol: s.atol,
+            max_steps: s.max_steps,
+            sensitivity_error_control: s.sensitivity_error_control,
+            initial_step: s.initial_step,
+        }
+    }
+}
+
+/// Multiple-shooting settings of a problem file (the fields of [`ShootingOptions`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ShootingSpec {
+    /// `{"Uniform": K}` or `{"Times": [t0, …, tf]}`.
+    pub nodes: Nodes,
+    /// Integrator.
+    pub integrator: IntegratorSpec,
+    /// Newton / Levenberg–Marquardt settings.
+    pub nonlinear: NonlinearOptions,
+    /// Error control of the variational equations too.
+    pub jacobian_error_control: bool,
+}
+
+impl Default for ShootingSpec {
+    fn default() -> Self {
+        let o = ShootingOptions::default();
+        Self {
+            nodes: o.nodes,
+            integrator: o.integrator.into(),
+            nonlinear: o.nonlinear,
+            jacobian_error_control: o.jacobian_error_control,
+        }
+    }
+}
+
+impl From<&ShootingSpec> for ShootingOptions {
+    fn from(s: &ShootingSpec) -> Self {
+        Self {
+            nodes: s.nodes.clone(),
+            integrator: (&s.integrator).into(),
+            nonlinear: s.nonlinear.clone(),
+            jacobian_error_control: s.jacobian_error_control,
+        }
+    }
+}
+
+/// σ-continuation settings of a problem file (the fields of [`ContinuationOptions`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ContinuationSpec {
+    /// First step in σ.
+    pub initial_step: f64,
+    /// Smallest step before giving up.
+    pub min_step: f64,
+    /// Largest step.
+    pub max_step: f64,
+    /// Step growth after an easy success (≥ 1).
+    pub growth: f64,
+    /// Step reduction after a failure, in (0, 1).
+    pub shrink: f64,
+    /// Newton iterations that count as easy.
+    pub easy_iterations: u64,
+    /// Bound on attempted steps.
+    pub max_steps: usize,
+    /// Secant predictor.
+    pub secant_predictor: bool,
+}
+
+impl Default for ContinuationSpec {
+    fn default() -> Self {
+        let o = ContinuationOptions::default();
+        Self {
+            initial_step: o.initial_step,
+            min_step: o.min_step,
+            max_step: o.max_step,
+            growth: o.growth,
+            shrink: o.shrink,
+            easy_iterations: o.easy_iterations,
+            max_steps: o.max_steps,
+            secant_predictor: o.secant_predictor,
+        }
+    }
+}
+
+impl From<&ContinuationSpec> for ContinuationOptions {
+    fn from(s: &ContinuationSpec) -> Self {
+        Self {
+            initial_step: s.initial_step,
+            min_step: s.min_step,
+            max_step: s.max_step,
+            growth: s.growth,
+            shrink: s.shrink,
+            easy_iterations: s.easy_iterations,
+            max_steps: s.max_steps,
+            secant_predictor: s.secant_predictor,
+        }
+    }
+}
+
+/// Solver settings of a problem file.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SolverSpec {
+    /// `"shooting"` (default) or `"collocation"`.
+    pub method: SolverMethod,
+    /// Used when `method` is shooting.
+    pub shooting: ShootingSpec,
+    /// Used when `method` is collocation (the fields of [`CollocationOptions`]).
+    pub collocation: CollocationOptions,
+    /// The σ-ramp to the robust plan (shooting with a desensitized problem).
+    pub continuation: ContinuationSpec,
+}
+
+/// A problem file: a built-in plant, its horizon and boundary conditions, the parameters to
+/// desensitize and the solver (see the module docs for the format).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProblemFile {
+    /// The plant.
+    pub plant: PlantSpec,
+    /// Initial time (default 0).
+    #[serde(default)]
+    pub t0: f64,
+    /// Final time (required).
+    pub tf: f64,
+    /// Conditions on the state at `t0`, one per state (default: the case's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial: Option<Vec<BoundarySpec>>,
+    /// Conditions on the state at `tf`, one per state (default: the case's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminal: Option<Vec<BoundarySpec>>,
+    /// Parameters whose sensitivities are driven to zero (default none: the nominal problem).
+    #[serde(default)]
+    pub desensitize: Vec<String>,
+    /// Solver settings.
+    #[serde(default)]
+    pub solver: SolverSpec,
+}
+
+/// A built problem of one of the [`Case`]s.
+#[derive(Clone, Debug)]
+pub enum CaseProblem {
+    /// Test case I.
+    MassSpring(Problem<MassSpring>),
+    /// Test case II (smoothed friction).
+    FlexibleLink(Problem<FlexibleLink>),
+}
+
+impl CaseProblem {
+    /// Which case.
+    pub fn case(&self) -> Case {
+        match self {
+            CaseProblem::MassSpring(_) => Case::MassSpring,
+            CaseProblem::FlexibleLink(_) => Case::FlexibleLink,
+        }
+    }
+    /// Names of the desensitized parameters.
+    pub fn desensitized_names(&self) -> Vec<String> {
+        match self {
+            CaseProblem::MassSpring(p) => p.desensitized_names(),
+            CaseProblem::FlexibleLink(p) => p.desensitized_names(),
+        }
+    }
+    /// Dimension `2N` of the Hamiltonian state.
+    pub fn dimension(&self) -> usize {
+        match self {
+            CaseProblem::MassSpring(p) => p.dimension(),
+            CaseProblem::FlexibleLink(p) => p.dimension(),
+        }
+    }
+}
+
+/// The solver of a problem file, with validated options.
+#[derive(Clone, Debug)]
+pub enum Solver {
+    /// Multiple shooting.
+    Shooting(MultipleShooting),
+    /// Collocation.
+    Collocation(Collocation),
+}
+
+/// What [`ProblemFile::build`] returns: everything needed to solve.
+#[derive(Clone, Debug)]
+pub struct BuiltProblem {
+    /// The validated problem.
+    pub problem: CaseProblem,
+    /// The solver.
+    pub solver: Solver,
+    /// The σ-ramp settings (validated).
+    pub robust: RobustOptions,
+}
+
+/// Deserializes `text` as JSON, naming the field of any error.
+fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &str) -> Result<T, FileError> {
+    let mut deserializer = serde_json::Deserializer::from_str(text);
+    let value = serde_path_to_error::deserialize(&mut deserializer).map_err(|e| {
+        let field = e.path().to_string();
+        FileError::Parse {
+            path: path.to_string(),
+            field,
+            source: e.into_inner(),
+        }
+    })?;
+    deserializer.end().map_err(|source| FileError::Parse {
+        path: path.to_string(),
+        field: ".".into(),
+        source,
+    })?;
+    Ok(value)
+}
+
+fn read(path: &Path) -> Result<String, FileError> {
+    std::fs::read_to_string(path).map_err(|source| FileError::Read {
+        path: path.display().to_string(),
+        source,
+    })
+}
+
+impl ProblemFile {
+    /// The paper's problem for `case`: nominal parameters, its `tf` and boundary conditions,
+    /// nothing desensitized, the default solver (multiple shooting on 4 intervals for the
+    /// spring–mass, 20 for the flexible link).
+    pub fn for_case(case: Case) -> Self {
+        Self {
+            plant: PlantSpec {
+                case,
+                parameters: BTreeMap::new(),
+                friction: match case {
+                    Case::MassSpring => None,
+                    Case::FlexibleLink => Some(FrictionSpec::default()),
+                },
+            },
+            t0: 0.0,
+            tf: case.final_time(),
+            initial: None,
+            terminal: None,
+            desensitize: Vec::new(),
+            solver: SolverSpec {
+                shooting: ShootingSpec {
+                    nodes: Nodes::Uniform(match case {
+                        Case::MassSpring => 4,
+                        // From the default guess shooting needs more than 4 intervals here.
+                        Case::FlexibleLink => 20,
+                    }),
+                    ..Default::default()
+                },
+                ..Default::default()
+            },
+        }
+    }
+
+    /// Parses a problem file from JSON text; `origin` names it in errors.
+    pub fn from_json(text: &str, origin: &str) -> Result<Self, FileError> {
+        parse_json(text, origin)
+    }
+
+    /// Reads and parses a problem file (no validation of the values: see [`Self::build`]).
+    pub fn load(path: &Path) -> Result<Self, FileError> {
+        Self::from_json(&read(path)?, &path.display().to_string())
+    }
+
+    /// Pretty-printed JSON, which [`Self::from_json`] reads back.
+    pub fn to_json(&self) -> String {
+        // Serializing plain data with string keys cannot fail.
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// The full parameter vector: nominal values with the file's overrides, checked by name and
+    /// for finiteness, and the divisors of the dynamics (masses, inertias, lengths, the gear
+    /// ratio, the link stiffness) for positivity.
+    pub fn parameter_values(&self) -> Result<Vec<f64>, ProblemError> {
+        let case = self.plant.case;
+        let names = case.parameter_names();
+        let mut values = match case {
+            Case::MassSpring => MassSpring::default().nominal_parameters(),
+            Case::FlexibleLink => FlexibleLink::new(Friction::Exact).nominal_parameters(),
+        };
+        for (name, &value) in &self.plant.parameters {
+            let Some(i) = names.iter().position(|n| n == name) else {
+                return Err(ProblemError::UnknownParameter {
+                    name: name.clone(),
+                    available: names.clone(),
+                });
+            };
+            values[i] = value;
+        }
+        let positive: &[&str] = match case {
+            Case::MassSpring => &["m"],
+            Case::FlexibleLink => &["c", "m", "L", "Jm", "n"],
+        };
+        for (name, &value) in names.iter().zip(&values) {
+            if !value.is_finite() {
+                return Err(ProblemError::InvalidParameter {
+                    name: name.clone(),
+                    value,
+                    reason: "must be finite",
+                });
+            }
+            if positive.contains(&name.as_str()) && value <= 0.0 {
+                return Err(ProblemError::InvalidParameter {
+                    name: name.clone(),
+                    value,
+                    reason: "must be positive",
+                });
+            }
+        }
+        Ok(values)
+    }
+
+    fn builder<P: Plant>(&self, plant: P) -> ProblemBuilder<P> {
+        let (x0, xf) = self.plant.case.boundary_states();
+        let fixed = |x: Vec<f64>| x.into_iter().map(Boundary::Fixed).collect::<Vec<_>>();
+        let unwrap = |b: &Vec<BoundarySpec>| b.iter().map(|s| s.0).collect::<Vec<_>>();
+        let names: Vec<&str> = self.desensitize.iter().map(String::as_str).collect();
+        ProblemBuilder::new(plant)
+            .horizon(self.t0, self.tf)
+            .initial(self.initial.as_ref().map_or_else(|| fixed(x0), unwrap))
+            .terminal(self.terminal.as_ref().map_or_else(|| fixed(xf), unwrap))
+            .desensitize(&names)
+    }
+
+    /// The validated problem alone.
+    pub fn problem(&self) -> Result<CaseProblem, ProblemError> {
+        let p = self.parameter_values()?;
+        match self.plant.case {
+            Case::MassSpring => {
+                if self.plant.friction.is_some() {
+                    return Err(ProblemError::NotApplicable {
+                        setting: "friction",
+                        case: Case::MassSpring.name(),
+                    });
+                }
+                let plant = MassSpring { k: p[0], m: p[1] };
+                Ok(CaseProblem::MassSpring(self.builder(plant).build()?))
+            }
+            Case::FlexibleLink => {
+                let friction: Friction = self.plant.friction.unwrap_or_default().into();
+                friction.validate()?;
+                let plant = FlexibleLink {
+                    c: p[0],
+                    mu_r: p[1],
+                    m: p[2],
+                    length: p[3],
+                    jm: p[4],
+                    k: p[5],
+                    n: p[6],
+                    v: p[7],
+                    friction,
+                };
+                Ok(CaseProblem::FlexibleLink(self.builder(plant).build()?))
+            }
+        }
+    }
+
+    /// The validated solver of [`SolverSpec::method`].
+    pub fn solver(&self) -> Result<Solver, Error> {
+        Ok(match self.solver.method {
+            SolverMethod::Shooting => {
+                Solver::Shooting(MultipleShooting::new((&self.solver.shooting).into())?)
+            }
+            SolverMethod::Collocation => {
+                Solver::Collocation(Collocation::new(self.solver.collocation.clone())?)
+            }
+        })
+    }
+
+    /// Validates everything and returns the problem, its solver and the robust-chain options.
+    pub fn build(&self) -> Result<BuiltProblem, Error> {
+        let problem = self.problem()?;
+        let solver = self.solver()?;
+        let robust = RobustOptions {
+            continuation: (&self.solver.continuation).into(),
+        };
+        robust
+            .continuation
+            .validate()
+            .map_err(|e| Error::Continuation(Box::new(e)))?;
+        Ok(BuiltProblem {
+            problem,
+            solver,
+            robust,
+        })
+    }
+
+    /// Sets the number of shooting intervals and of initial collocation mesh intervals.
+    pub fn set_intervals(&mut self, intervals: usize) {
+        self.solver.shooting.nodes = Nodes::Uniform(intervals);
+        self.solver.collocation.initial_mesh = InitialMesh::Uniform(intervals);
+    }
+}
+
+/// Reads a solution saved with [`Solution::to_json`] and checks its knots: at least two, every
+/// `y`, `y'`, `y''` of the same length `2N = 2n(1+q)`, every `u` of length `m`, finite values,
+/// non-decreasing times inside `[t0, tf]`.
+pub fn load_solution(path: &Path) -> Result<Solution, FileError> {
+    let origin = path.display().to_string();
+    solution_from_json(&read(path)?, &origin)
+}
+
+/// Like [`load_solution`], from JSON text; `origin` names it in errors.
+pub fn solution_from_json(text: &str, origin: &str) -> Result<Solution, FileError> {
+    let solution: Solution = parse_json(text, origin)?;
+    check_solution(&solution).map_err(|(knot, defect)| FileError::InvalidSolution {
+        path: origin.to_string(),
+        knot,
+        defect,
+    })?;
+    Ok(solution)
+}
+
+/// The structural checks of [`load_solution`]: `Err((knot, defect))` for the first defect.
+pub fn check_solution(s: &Solution) -> Result<(), (usize, &'static str)> {
+    if !(s.t0.is_finite() && s.tf.is_finite() && s.tf > s.t0) {
+        return Err((0, "the horizon [t0, tf] is not finite and increasing"));
+    }
+    if s.states == 0 || s.controls == 0 {
+        return Err((0, "no states or no controls"));
+    }
+    if s.knots.len() < 2 {
+        return Err((0, "fewer than two knots"));
+    }
+    let d = s
+        .states
+        .checked_mul(1 + s.desensitized.len())
+        .and_then(|nz| nz.checked_mul(2))
+        .ok_or((0, "dimensions overflow"))?;
+    let slack = 1e-9 * (s.tf - s.t0);
+    let mut last = f64::NEG_INFINITY;
+    for (i, k) in s.knots.iter().enumerate() {
+        if k.y.len() != d || k.dy.len() != d || k.ddy.len() != d {
+            return Err((i, "y, y' and y'' must have length 2 n (1 + q)"));
+        }
+        if k.u.len() != s.controls {
+            return Err((i, "u must have one entry per control"));
+        }
+        let finite = k.t.is_finite()
+            && k.y
+                .iter()
+                .chain(&k.dy)
+                .chain(&k.ddy)
+                .chain(&k.u)
+                .all(|v| v.is_finite());
+        if !finite {
+            return Err((i, "non-finite value"));
+        }
+        if k.t < last || k.t < s.t0 - slack || k.t > s.tf + slack {
+            return Err((i, "knot times must increase within [t0, tf]"));
+        }
+        last = k.t;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_case_round_trips_through_its_file() {
+        for case in Case::ALL {
+            let file = ProblemFile::for_case(case);
+            let back = ProblemFile::from_json(&file.to_json(), "test").expect("parses");
+            assert_eq!(back, file);
+            let built = back.build().expect("valid");
+            assert_eq!(built.problem.case(), case);
+        }
+    }
+
+    #[test]
+    fn boundary_conditions_are_numbers_or_free() {
+        let text = r#"{"plant": {"case": "mass-spring"}, "tf": 2, "terminal": [0, "free"]}"#;
+        let file = ProblemFile::from_json(text, "t").expect("parses");
+        assert_eq!(
+            file.terminal,
+            Some(vec![
+                BoundarySpec(Boundary::Fixed(0.0)),
+                BoundarySpec(Boundary::Free)
+            ])
+        );
+        let bad = r#"{"plant": {"case": "mass-spring"}, "tf": 2, "terminal": [0, "loose"]}"#;
+        let err = ProblemFile::from_json(bad, "t").expect_err("invalid");
+        assert!(err.to_string().contains("terminal[1]"), "{err}");
+    }
+}

@@ -1,0 +1,613 @@
+//! A table of bad inputs across the library API, the problem file and the command line, each
+//! with the specific error it must give.
+
+use desens::cases::mass_spring::MassSpring;
+use desens::collocation::{Collocation, CollocationError, CollocationOptions, InitialMesh};
+use desens::continuation::{ContinuationError, ContinuationOptions};
+use desens::error::{Error, FileError, ProblemError, ShootingError};
+use desens::integrate::IntegratorOptions;
+use desens::nonlinear::{NonlinearError, NonlinearOptions};
+use desens::problem::{Boundary, ProblemBuilder};
+use desens::problem_file::{ProblemFile, solution_from_json};
+use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
+use nalgebra::DVector;
+use std::process::Command;
+
+/// The spring–mass problem with a twist applied to its builder.
+fn build(
+    f: impl FnOnce(ProblemBuilder<MassSpring>) -> ProblemBuilder<MassSpring>,
+) -> Result<(), ProblemError> {
+    let b = ProblemBuilder::new(MassSpring::default())
+        .horizon(0.0, 2.0)
+        .initial_state(&[0.0, 1.0])
+        .final_state(&[0.0, 0.0]);
+    f(b).build().map(|_| ())
+}
+
+fn shooting(options: ShootingOptions) -> Result<(), ShootingError> {
+    MultipleShooting::new(options).map(|_| ())
+}
+
+fn parse(text: &str) -> Result<ProblemFile, FileError> {
+    ProblemFile::from_json(text, "problem.json")
+}
+
+/// A problem file with `extra` spliced into its top-level object.
+fn file_with(extra: &str) -> String {
+    format!(r#"{{"plant": {{"case": "mass-spring"}}, "tf": 2.0{extra}}}"#)
+}
+
+fn build_file(text: &str) -> Result<(), Error> {
+    parse(text).map_err(Error::from)?.build().map(|_| ())
+}
+
+/// The CLI's status and stderr.
+fn cli(args: &[&str]) -> (Option<i32>, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_desens"))
+        .args(args)
+        .output()
+        .expect("runs");
+    (
+        o.status.code(),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+type Check = Box<dyn Fn() -> Result<(), String>>;
+
+/// Passes when `outcome` matches; otherwise describes what came instead.
+fn expect<T: std::fmt::Debug, E: std::fmt::Debug>(
+    outcome: Result<T, E>,
+    ok: impl Fn(&E) -> bool,
+) -> Result<(), String> {
+    match outcome {
+        Err(e) if ok(&e) => Ok(()),
+        other => Err(format!("got {other:?}")),
+    }
+}
+
+fn cli_says(args: &'static [&'static str], needle: &'static str) -> Check {
+    Box::new(move || {
+        let (code, err) = cli(args);
+        if code == Some(2) && err.contains(needle) && err.trim_end().lines().count() == 1 {
+            Ok(())
+        } else {
+            Err(format!("status {code:?}, stderr {err:?}"))
+        }
+    })
+}
+
+fn table() -> Vec<(&'static str, Check)> {
+    let problem = || desens::cases::mass_spring::problem(true).expect("valid");
+    vec![
+        // --- problem building -------------------------------------------------------------
+        (
+            "NaN in the initial state",
+            Box::new(|| {
+                expect(build(|b| b.initial_state(&[0.0, f64::NAN])), |e| {
+                    matches!(
+                        e,
+                        ProblemError::NonFinite {
+                            what: "initial conditions",
+                            index: 1
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "final state of the wrong dimension",
+            Box::new(|| {
+                expect(build(|b| b.final_state(&[0.0, 0.0, 0.0])), |e| {
+                    matches!(
+                        e,
+                        ProblemError::DimensionMismatch {
+                            what: "terminal conditions",
+                            expected: 2,
+                            found: 3
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "tf <= t0",
+            Box::new(|| {
+                expect(build(|b| b.horizon(1.0, 1.0)), |e| {
+                    matches!(e, ProblemError::EmptyHorizon { .. })
+                        && e.to_string().contains("tf must be greater than t0")
+                })
+            }),
+        ),
+        (
+            "infinite horizon",
+            Box::new(|| {
+                expect(build(|b| b.horizon(0.0, f64::INFINITY)), |e| {
+                    matches!(
+                        e,
+                        ProblemError::NonFinite {
+                            what: "horizon",
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "unknown parameter to desensitize",
+            Box::new(|| {
+                expect(
+                    build(|b| b.desensitize(&["stiffness"])),
+                    |e| matches!(e, ProblemError::UnknownParameter { name, .. } if name == "stiffness"),
+                )
+            }),
+        ),
+        (
+            "parameter desensitized twice",
+            Box::new(|| {
+                expect(build(|b| b.desensitize(&["k", "k"])), |e| {
+                    matches!(e, ProblemError::DuplicateParameter { .. })
+                })
+            }),
+        ),
+        (
+            "parameter vector of the wrong length",
+            Box::new(|| {
+                expect(build(|b| b.parameters(&[1.0])), |e| {
+                    matches!(
+                        e,
+                        ProblemError::DimensionMismatch {
+                            what: "parameters",
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "infinite parameter",
+            Box::new(|| {
+                expect(build(|b| b.parameters(&[1.0, f64::NEG_INFINITY])), |e| {
+                    matches!(
+                        e,
+                        ProblemError::NonFinite {
+                            what: "parameters",
+                            index: 1
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "zero mass: the dynamics are not finite",
+            Box::new(|| {
+                expect(
+                    build(|b| b.parameters(&[1.0, 0.0])),
+                    |e| matches!(e, ProblemError::NonFinite { what, .. } if what.contains("dynamics")),
+                )
+            }),
+        ),
+        (
+            "a free initial state given as NaN boundary list",
+            Box::new(|| {
+                expect(
+                    build(|b| b.initial(vec![Boundary::Free, Boundary::Fixed(f64::NAN)])),
+                    |e| matches!(e, ProblemError::NonFinite { index: 1, .. }),
+                )
+            }),
+        ),
+        // --- solver options ---------------------------------------------------------------
+        (
+            "nonpositive Newton tolerance",
+            Box::new(|| {
+                let options = ShootingOptions {
+                    nonlinear: NonlinearOptions {
+                        tolerance: 0.0,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                };
+                expect(shooting(options), |e| {
+                    matches!(
+                        e,
+                        ShootingError::Nonlinear(NonlinearError::InvalidOption {
+                            name: "tolerance",
+                            ..
+                        })
+                    )
+                })
+            }),
+        ),
+        (
+            "zero shooting intervals",
+            Box::new(|| {
+                let options = ShootingOptions {
+                    nodes: Nodes::Uniform(0),
+                    ..Default::default()
+                };
+                expect(shooting(options), |e| {
+                    matches!(e, ShootingError::InvalidOption { name: "nodes", .. })
+                })
+            }),
+        ),
+        (
+            "absurdly many shooting intervals",
+            Box::new(move || {
+                let solver = MultipleShooting {
+                    options: ShootingOptions {
+                        nodes: Nodes::Uniform(usize::MAX),
+                        ..Default::default()
+                    },
+                };
+                expect(solver.solve(&problem(), &Guess::Default), |e| {
+                    matches!(e, ShootingError::InvalidOption { name: "nodes", .. })
+                })
+            }),
+        ),
+        (
+            "negative integrator tolerance",
+            Box::new(|| {
+                let options = ShootingOptions {
+                    integrator: IntegratorOptions {
+                        rtol: -1e-8,
+                        ..Default::default()
+                    },
+                    ..Default::default()
+                };
+                expect(shooting(options), |e| {
+                    matches!(
+                        e,
+                        ShootingError::InvalidOption {
+                            name: "integrator",
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "empty collocation mesh",
+            Box::new(|| {
+                let options = CollocationOptions {
+                    initial_mesh: InitialMesh::Uniform(0),
+                    ..Default::default()
+                };
+                expect(Collocation::new(options), |e| {
+                    matches!(
+                        e,
+                        CollocationError::InvalidOption {
+                            name: "initial_mesh",
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "collocation mesh beyond the node limit",
+            Box::new(move || {
+                let solver = Collocation {
+                    options: CollocationOptions {
+                        initial_mesh: InitialMesh::Uniform(usize::MAX),
+                        ..Default::default()
+                    },
+                };
+                expect(solver.solve(&problem(), &Guess::Default), |e| {
+                    matches!(
+                        e,
+                        CollocationError::InvalidOption {
+                            name: "initial_mesh",
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "zero continuation step",
+            Box::new(|| {
+                let options = ContinuationOptions {
+                    min_step: 0.0,
+                    ..Default::default()
+                };
+                expect(options.validate(), |e| {
+                    matches!(
+                        e,
+                        ContinuationError::InvalidOption {
+                            name: "min_step",
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "guess of the wrong dimension",
+            Box::new(move || {
+                let g = |_t: f64| DVector::zeros(3);
+                expect(
+                    MultipleShooting::default().solve(&problem(), &Guess::Function(&g)),
+                    |e| {
+                        matches!(
+                            e,
+                            ShootingError::GuessDimension {
+                                expected: 8,
+                                found: 3
+                            }
+                        )
+                    },
+                )
+            }),
+        ),
+        (
+            "guess with an infinity",
+            Box::new(move || {
+                let g = |_t: f64| DVector::from_element(8, f64::INFINITY);
+                expect(
+                    Collocation::default().solve(&problem(), &Guess::Function(&g)),
+                    |e| matches!(e, CollocationError::GuessNonFinite { .. }),
+                )
+            }),
+        ),
+        // --- problem files ----------------------------------------------------------------
+        (
+            "unknown field in a problem file",
+            Box::new(|| {
+                expect(parse(&file_with(r#", "colour": "red""#)), |e| {
+                    matches!(e, FileError::Parse { path, field, .. }
+                        if path == "problem.json" && field == "colour")
+                        && e.to_string().contains("unknown field `colour`")
+                })
+            }),
+        ),
+        (
+            "unknown nested solver option",
+            Box::new(|| {
+                let text =
+                    file_with(r#", "solver": {"shooting": {"nonlinear": {"tolerence": 1}}}"#);
+                expect(parse(&text), |e| {
+                    matches!(e, FileError::Parse { field, .. }
+                        if field.starts_with("solver.shooting.nonlinear"))
+                        && e.to_string().contains("tolerence")
+                })
+            }),
+        ),
+        (
+            "wrong type in a problem file",
+            Box::new(|| {
+                let text =
+                    r#"{"plant": {"case": "mass-spring", "parameters": {"k": "stiff"}}, "tf": 2}"#;
+                expect(parse(text), |e| {
+                    matches!(e, FileError::Parse { field, .. } if field == "plant.parameters.k")
+                        && e.to_string().contains("invalid type")
+                })
+            }),
+        ),
+        (
+            "missing tf",
+            Box::new(|| {
+                expect(parse(r#"{"plant": {"case": "mass-spring"}}"#), |e| {
+                    e.to_string().contains("missing field `tf`")
+                })
+            }),
+        ),
+        (
+            "unknown case",
+            Box::new(|| {
+                expect(
+                    parse(r#"{"plant": {"case": "pendulum"}, "tf": 2}"#),
+                    |e| matches!(e, FileError::Parse { field, .. } if field == "plant.case"),
+                )
+            }),
+        ),
+        (
+            "a number out of range (no NaN or infinity in JSON)",
+            Box::new(|| {
+                expect(
+                    parse(r#"{"plant": {"case": "mass-spring"}, "tf": 1e999}"#),
+                    |e| matches!(e, FileError::Parse { field, .. } if field == "tf"),
+                )
+            }),
+        ),
+        (
+            "NaN literal",
+            Box::new(|| {
+                expect(
+                    parse(r#"{"plant": {"case": "mass-spring"}, "tf": NaN}"#),
+                    |e| matches!(e, FileError::Parse { .. }),
+                )
+            }),
+        ),
+        (
+            "a boundary condition that is neither a number nor free",
+            Box::new(|| {
+                expect(
+                    parse(&file_with(r#", "terminal": [0, "loose"]"#)),
+                    |e| matches!(e, FileError::Parse { field, .. } if field == "terminal[1]"),
+                )
+            }),
+        ),
+        (
+            "unknown parameter name in a problem file",
+            Box::new(|| {
+                let text = r#"{"plant": {"case": "mass-spring", "parameters": {"c": 1}}, "tf": 2}"#;
+                expect(
+                    build_file(text),
+                    |e| matches!(e, Error::Problem(ProblemError::UnknownParameter { name, .. }) if name == "c"),
+                )
+            }),
+        ),
+        (
+            "friction for the spring-mass",
+            Box::new(|| {
+                let text = r#"{"plant": {"case": "mass-spring", "friction": {"tanh": {"eps": 0.1}}}, "tf": 2}"#;
+                expect(build_file(text), |e| {
+                    matches!(
+                        e,
+                        Error::Problem(ProblemError::NotApplicable {
+                            setting: "friction",
+                            ..
+                        })
+                    )
+                })
+            }),
+        ),
+        (
+            "zero friction smoothing",
+            Box::new(|| {
+                let text = r#"{"plant": {"case": "flexible-link", "friction": {"sqrt": {"eps": 0}}}, "tf": 2}"#;
+                expect(build_file(text), |e| {
+                    matches!(e, Error::Problem(ProblemError::InvalidParameter { .. }))
+                })
+            }),
+        ),
+        (
+            "nonpositive tip mass of the flexible link",
+            Box::new(|| {
+                let text =
+                    r#"{"plant": {"case": "flexible-link", "parameters": {"m": -0.3}}, "tf": 2}"#;
+                expect(
+                    build_file(text),
+                    |e| matches!(e, Error::Problem(ProblemError::InvalidParameter { name, .. }) if name == "m"),
+                )
+            }),
+        ),
+        (
+            "negative collocation tolerance in a problem file",
+            Box::new(|| {
+                let text = file_with(
+                    r#", "solver": {"method": "collocation", "collocation": {"tolerance": -1}}"#,
+                );
+                expect(build_file(&text), |e| {
+                    matches!(
+                        e,
+                        Error::Collocation(CollocationError::InvalidOption {
+                            name: "tolerance",
+                            ..
+                        })
+                    )
+                })
+            }),
+        ),
+        (
+            "boundary list of the wrong length in a problem file",
+            Box::new(|| {
+                expect(build_file(&file_with(r#", "initial": [0]"#)), |e| {
+                    matches!(e, Error::Problem(ProblemError::DimensionMismatch { .. }))
+                })
+            }),
+        ),
+        (
+            "a saved solution with inconsistent knots",
+            Box::new(|| {
+                let mut s = desens::cases::mass_spring::problem(false)
+                    .map_err(|e| e.to_string())
+                    .and_then(|p| {
+                        MultipleShooting::default()
+                            .solve(&p, &Guess::Default)
+                            .map_err(|e| e.to_string())
+                    })?;
+                s.knots[3].dy.pop();
+                let text = s.to_json().map_err(|e| e.to_string())?;
+                expect(solution_from_json(&text, "plan.json"), |e| {
+                    matches!(e, FileError::InvalidSolution { knot: 3, .. })
+                })
+            }),
+        ),
+        (
+            "a problem file that does not exist",
+            Box::new(|| {
+                expect(
+                    ProblemFile::load(std::path::Path::new("/nonexistent/problem.json")),
+                    |e| matches!(e, FileError::Read { .. }),
+                )
+            }),
+        ),
+        // --- the command line -------------------------------------------------------------
+        (
+            "CLI: negative tf",
+            cli_says(
+                &["solve", "--case", "mass-spring", "--tf", "-1"],
+                "tf must be greater than t0",
+            ),
+        ),
+        (
+            "CLI: NaN parameter",
+            cli_says(
+                &["solve", "--case", "mass-spring", "--k", "NaN"],
+                "parameter k = NaN is invalid: must be finite",
+            ),
+        ),
+        (
+            "CLI: friction for the spring-mass",
+            cli_says(
+                &["solve", "--case", "mass-spring", "--eps", "0.1"],
+                "friction does not apply",
+            ),
+        ),
+        (
+            "CLI: zero sweep points",
+            cli_says(
+                &["sweep", "--case", "mass-spring", "--points", "0"],
+                "--points must be at least 1",
+            ),
+        ),
+        (
+            "CLI: sweep of an unknown parameter",
+            cli_says(
+                &["sweep", "--case", "mass-spring", "--parameter", "q"],
+                "unknown parameter \"q\"",
+            ),
+        ),
+        (
+            "CLI: a final state of the wrong length",
+            cli_says(
+                &["solve", "--case", "mass-spring", "--xf", "0,0,0"],
+                "terminal conditions: expected 2 values, found 3",
+            ),
+        ),
+        (
+            "CLI: nonpositive window",
+            cli_says(
+                &[
+                    "sweep",
+                    "--case",
+                    "mass-spring",
+                    "--window",
+                    "0",
+                    "--points",
+                    "2",
+                ],
+                "--window must be positive",
+            ),
+        ),
+        (
+            "CLI: unknown solver (clap)",
+            Box::new(|| {
+                let (code, err) = cli(&["solve", "--case", "mass-spring", "--solver", "bisection"]);
+                if code == Some(2) && err.contains("invalid value 'bisection'") {
+                    Ok(())
+                } else {
+                    Err(format!("status {code:?}, stderr {err:?}"))
+                }
+            }),
+        ),
+    ]
+}
+
+#[test]
+fn every_bad_input_gives_its_specific_error() {
+    let table = table();
+    assert!(table.len() >= 15);
+    let failures: Vec<String> = table
+        .iter()
+        .filter_map(|(name, check)| check().err().map(|why| format!("{name}: {why}")))
+        .collect();
+    assert!(
+        failures.is_empty(),
+        "{} of {} cases failed:\n{}",
+        failures.len(),
+        table.len(),
+        failures.join("\n")
+    );
+}
