@@ -409,3 +409,66 @@ impl MultiArc {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cases::exact_friction::arc_problem;
+    use crate::free_time::Duration;
+    use crate::integrate::IntegratorOptions;
+
+    #[test]
+    fn multi_arc_jacobian_matches_finite_differences() {
+        // Two robust sliding arcs (forward, then backward) joined by a reversal.
+        let arcs = [
+            arc_problem(1.0, Duration::Free, true).expect("valid"),
+            arc_problem(-1.0, Duration::Free, true).expect("valid"),
+        ];
+        let d = arcs[0].dimension();
+        let mut rules = vec![Junction::Continuous; d / 2];
+        rules[1] = Junction::Interior(0.0);
+        rules[4] = Junction::Restart;
+        rules[6] = Junction::Interior(0.01);
+        rules[9] = Junction::Reset(0.0);
+        let intervals = 2;
+        let nodes: Vec<f64> = vec![0.0, 0.5, 1.0];
+        let options = IntegratorOptions {
+            rtol: 1e-12,
+            atol: 1e-12,
+            ..Default::default()
+        };
+        let system = MultiArcSystem {
+            arcs: arcs
+                .iter()
+                .map(|p| ShootingSystem::new(p, nodes.clone(), options.clone(), true))
+                .collect(),
+            problems: &arcs,
+            junctions: vec![junction_rows(&rules)],
+            intervals,
+            d,
+            failure: std::cell::RefCell::new(None),
+        };
+        let size = system.size();
+        let x = DVector::from_fn(size, |i, _| {
+            let base = 0.05 * ((i as f64) * 0.37).sin();
+            // durations (state 4 of every node) must stay positive
+            if i % d == 4 { 0.8 + base } else { base }
+        });
+        let (r, j, _) = system.evaluate(&x, true).expect("integrates");
+        let j = j.expect("jacobian");
+        let mut worst = 0.0_f64;
+        for c in 0..size {
+            let h = 1e-6 * (1.0 + x[c].abs());
+            let mut xp = x.clone();
+            xp[c] += h;
+            let mut xm = x.clone();
+            xm[c] -= h;
+            let (rp, _, _) = system.evaluate(&xp, false).expect("integrates");
+            let (rm, _, _) = system.evaluate(&xm, false).expect("integrates");
+            let fd = (rp - rm) / (2.0 * h);
+            worst = worst.max((fd - j.column(c)).amax() / (1.0 + j.column(c).amax()));
+        }
+        assert!(r.iter().all(|v| v.is_finite()));
+        assert!(worst < 1e-6, "Jacobian vs central differences: {worst:e}");
+    }
+}

@@ -1,6 +1,7 @@
 //! Helpers shared by the examples: command line, CSV and SVG figures.
 #![allow(dead_code)]
 
+pub mod flexible_link;
 pub mod mass_spring;
 
 use plotters::prelude::*;

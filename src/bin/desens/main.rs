@@ -390,15 +390,18 @@ fn plan<P: Plant + Clone>(
             route,
             seconds: start.elapsed().as_secs_f64(),
         }),
-        Err(Error::Continuation(e)) if e.last_good().is_some() => Ok(Planned {
-            plan: e.last_good().cloned().unwrap_or_else(|| unreachable!()),
-            nominal: None,
-            path: Vec::new(),
-            converged: false,
-            failure: Some(format!("the robust solve did not converge: {e}")),
-            route,
-            seconds: start.elapsed().as_secs_f64(),
-        }),
+        Err(Error::Continuation(e)) => match e.last_good() {
+            Some(last) => Ok(Planned {
+                plan: last.clone(),
+                nominal: None,
+                path: Vec::new(),
+                converged: false,
+                failure: Some(format!("the robust solve did not converge: {e}")),
+                route,
+                seconds: start.elapsed().as_secs_f64(),
+            }),
+            None => Err(Error::Continuation(e)),
+        },
         Err(e) => Err(e),
     }
 }

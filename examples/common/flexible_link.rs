@@ -1,0 +1,419 @@
+//! Test case II (paper section 5): exact-friction plans for the flexible link, evaluated on the
+//! event-driven plant with stiction, with the sweeps, CSVs and SVG figures.
+
+use desens::analysis::{Output, Window, residual_spectrum};
+use desens::cases::exact_friction::{self, Arc, ExactFrictionError, ExactOptions, ExactPlan};
+use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration};
+use desens::cases::stick_slip::{Mode, StickSlipSimulation};
+use serde_json::{Value, json};
+use std::error::Error;
+use std::fmt::Write as _;
+use std::path::Path;
+use std::time::Instant;
+
+use super::{heat_map, line_plot, line_plot_log, write_sweep_csv};
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Runs `f` `runs` times; returns the last result and the median wall time [ms].
+fn timed<T>(
+    runs: usize,
+    mut f: impl FnMut() -> Result<T, ExactFrictionError>,
+) -> Result<(T, f64), ExactFrictionError> {
+    let mut times = Vec::with_capacity(runs);
+    let mut last = None;
+    for _ in 0..runs.max(1) {
+        let start = Instant::now();
+        last = Some(f()?);
+        times.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    Ok((last.expect("ran at least once"), median(times)))
+}
+
+fn mode_name(mode: Mode) -> &'static str {
+    match mode {
+        Mode::Stuck => "rest",
+        Mode::SlidingForward => "forward",
+        Mode::SlidingBackward => "backward",
+    }
+}
+
+fn arcs_json(arcs: &[Arc]) -> Value {
+    Value::Array(
+        arcs.iter()
+            .map(|a| json!({"mode": mode_name(a.mode), "t_start": a.t_start, "t_end": a.t_end}))
+            .collect(),
+    )
+}
+
+fn section(plan: &ExactPlan, solve_ms: f64, runs: usize) -> Value {
+    json!({
+        "cost": plan.cost,
+        "friction": "exact",
+        "eps": Value::Null,
+        "boundary_residual": plan.residual_norm,
+        "newton_iterations": plan.counters.newton_iterations,
+        "solve_ms": solve_ms,
+        "solve_runs": runs,
+        "arcs": arcs_json(&plan.structure()),
+        "motion_end": plan.motion_end(),
+        "u0": plan.control(0.0),
+        "mode_check": match plan.check_modes() { Ok(()) => "consistent with stiction".to_string(), Err(e) => e },
+        "counters": plan.counters,
+    })
+}
+
+/// Peak residual vibration and `E(tf)` of `plan` on the exact plant with stiffness `c`.
+fn evaluate(plan: &ExactPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
+    let sim = plan.simulate(c)?;
+    let peak = peak_residual_vibration(&sim.trajectory, plan.tf, c);
+    let p = FlexibleLink::default()
+        .parameters_with(&[("c", c)])
+        .map_err(ExactFrictionError::Problem)?;
+    let x = sim.trajectory.state(plan.tf);
+    let energy = FlexibleLink::default().energy(x.as_slice(), &p);
+    Ok((peak, energy, sim))
+}
+
+/// Evaluates `plan` at every `c` in `values` on two threads (each with its own copy of the plan,
+/// whose AD caches are not shared).
+fn sweep_c(plan: &ExactPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+    let half = values.len() / 2;
+    let (a, b) = values.split_at(half);
+    let run = |plan: ExactPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+        chunk
+            .iter()
+            .map(|&c| evaluate(&plan, c).map(|(p, e, _)| (p, e)))
+            .collect()
+    };
+    let (ra, rb) = std::thread::scope(|s| {
+        let pa = plan.clone();
+        let pb = plan.clone();
+        let ha = s.spawn(move || run(pa, a));
+        let hb = s.spawn(move || run(pb, b));
+        (ha.join(), hb.join())
+    });
+    let mut out = ra.map_err(|_| ExactFrictionError::Robust("sweep thread panicked".into()))??;
+    out.extend(rb.map_err(|_| ExactFrictionError::Robust("sweep thread panicked".into()))??);
+    Ok(out)
+}
+
+fn write_plan_csv(path: &Path, plan: &ExactPlan) -> Result<(), Box<dyn Error>> {
+    let mut text = String::from("t,theta_m,dtheta_m,Gamma,dGamma,u,S_theta_m,S_dtheta_m,S_Gamma,S_dGamma\n");
+    for i in 0..=800 {
+        let t = plan.tf * i as f64 / 800.0;
+        let x = plan.state(t);
+        let s = plan.sensitivity(t);
+        writeln!(
+            text,
+            "{t},{},{},{},{},{},{},{},{},{}",
+            x[0],
+            x[1],
+            x[2],
+            x[3],
+            plan.control(t),
+            s[0],
+            s[1],
+            s[2],
+            s[3]
+        )?;
+    }
+    std::fs::write(path, text)?;
+    Ok(())
+}
+
+/// Runs test case II and writes everything into `out`.
+pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
+    std::fs::create_dir_all(out)?;
+    let options = ExactOptions::default();
+    let runs = 5;
+
+    eprintln!("  exact-friction nominal plans");
+    let (nominal, nominal_ms) = timed(runs, || exact_friction::nominal(&options))?;
+    let (moving, moving_ms) = timed(runs, || exact_friction::nominal_moving(&options))?;
+    println!(
+        "nominal (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, median {:.1} ms",
+        nominal
+            .structure()
+            .iter()
+            .map(|a| mode_name(a.mode))
+            .collect::<Vec<_>>(),
+        nominal.cost,
+        nominal.motion_end(),
+        nominal.residual_norm,
+        nominal_ms
+    );
+    println!(
+        "nominal moving all the time (local extremal): J = {:.10}",
+        moving.cost
+    );
+
+    eprintln!("  exact-friction robust plan (friction homotopy)");
+    let start = Instant::now();
+    let robust_attempt = exact_friction::robust(&options);
+    let robust_ms = start.elapsed().as_secs_f64() * 1e3;
+    let (robust, robust_status) = match robust_attempt {
+        Ok(plan) => (Some(plan), json!({"status": "converged", "solve_ms": robust_ms})),
+        Err(ExactFrictionError::Stalled {
+            lambda,
+            step,
+            last_good,
+        }) => {
+            println!(
+                "robust exact-friction homotopy stalled at λ = {lambda:.4} (step {step:.1e}); last good plan J = {:.6}",
+                last_good.cost
+            );
+            (
+                None,
+                json!({
+                    "status": "stalled",
+                    "lambda": lambda,
+                    "step": step,
+                    "solve_ms": robust_ms,
+                    "last_good": {
+                        "cost": last_good.cost,
+                        "arcs": arcs_json(&last_good.structure()),
+                        "mode_check": last_good.check_modes().err(),
+                    },
+                }),
+            )
+        }
+        Err(e) => {
+            println!("robust exact-friction plan failed: {e}");
+            (None, json!({"status": "failed", "error": e.to_string()}))
+        }
+    };
+    let (one_mode, one_mode_ms) = timed(1, || exact_friction::robust_one_mode(&options))?;
+
+    // Sweep of the peak residual vibration over c on the exact plant.
+    eprintln!("  sweep over c on the exact plant with stiction");
+    let values: Vec<f64> = (0..=80).map(|i| 1.0 + 0.1 * i as f64).collect();
+    let mut plans: Vec<(&str, &ExactPlan)> = vec![("nominal", &nominal), ("moving", &moving)];
+    if let Some(r) = &robust {
+        plans.push(("robust", r));
+    }
+    plans.push(("robust one-mode", &one_mode));
+    let mut peaks = Vec::new();
+    let mut energies = Vec::new();
+    for (_, plan) in &plans {
+        let r = sweep_c(plan, &values)?;
+        peaks.push(r.iter().map(|v| v.0).collect::<Vec<_>>());
+        energies.push(r.iter().map(|v| v.1).collect::<Vec<_>>());
+    }
+    let robust_index = plans.iter().position(|(n, _)| *n == "robust");
+    let at = |series: &[f64], c: f64| {
+        let i = values
+            .iter()
+            .position(|&v| (v - c).abs() < 1e-9)
+            .expect("c on the grid");
+        series[i]
+    };
+    for ((name, _), p) in plans.iter().zip(&peaks) {
+        println!(
+            "peak residual on the exact plant, {name}: c=4 {:.3e}, c=5 {:.3e}, c=6 {:.3e} rad",
+            at(p, 4.0),
+            at(p, 5.0),
+            at(p, 6.0)
+        );
+    }
+
+    // ∂E/∂c at tf by central differences on the exact plant, c ∈ [2, 8].
+    let grad_values: Vec<f64> = (0..=60).map(|i| 2.0 + 0.1 * i as f64).collect();
+    let mut gradients = Vec::new();
+    for (_, plan) in &plans {
+        let h = 1e-4;
+        let plus: Vec<f64> = grad_values.iter().map(|c| c + h).collect();
+        let minus: Vec<f64> = grad_values.iter().map(|c| c - h).collect();
+        let ep = sweep_c(plan, &plus)?;
+        let em = sweep_c(plan, &minus)?;
+        gradients.push(
+            ep.iter()
+                .zip(&em)
+                .map(|(a, b)| (a.1 - b.1) / (2.0 * h))
+                .collect::<Vec<_>>(),
+        );
+    }
+
+    // Spectra of the residual deflection Γ/c over [tf, tf + 5 s] against c ∈ [2, 8].
+    let spectrum_c: Vec<f64> = (0..=24).map(|i| 2.0 + 0.25 * i as f64).collect();
+    let mut spectra: Vec<Vec<Vec<f64>>> = Vec::new();
+    let mut frequencies = Vec::new();
+    for (_, plan) in &plans {
+        let mut rows = Vec::new();
+        for &c in &spectrum_c {
+            let (_, _, sim) = evaluate(plan, c)?;
+            let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
+            let s = residual_spectrum(
+                &sim.trajectory,
+                &Output::Function(|x, p| x[2] / p[0]),
+                &p,
+                plan.tf,
+                RESIDUAL_WINDOW,
+                1000,
+                Window::Hann,
+                Some(8192),
+            )?;
+            let bins = s.frequencies.iter().take_while(|&&f| f <= 3.0).count();
+            frequencies = s.frequencies[..bins].to_vec();
+            rows.push(s.amplitudes[..bins].to_vec());
+        }
+        spectra.push(rows);
+    }
+
+    // CSVs.
+    for (name, plan) in &plans {
+        write_plan_csv(&out.join(format!("{}.csv", name.replace(' ', "_"))), plan)?;
+    }
+    let columns: Vec<(&str, &Vec<f64>)> = plans.iter().map(|(n, _)| *n).zip(peaks.iter()).collect();
+    write_sweep_csv(&out.join("sweep_c.csv"), "c", &values, &columns)?;
+    let gcols: Vec<(&str, &Vec<f64>)> = plans.iter().map(|(n, _)| *n).zip(gradients.iter()).collect();
+    write_sweep_csv(&out.join("dE_dc.csv"), "c", &grad_values, &gcols)?;
+
+    // Figures.
+    let times: Vec<f64> = (0..=800).map(|i| options.tf * i as f64 / 800.0).collect();
+    let series = |f: &dyn Fn(&ExactPlan, f64) -> f64| -> Vec<(&str, Vec<f64>)> {
+        plans
+            .iter()
+            .map(|(n, p)| (*n, times.iter().map(|&t| f(p, t)).collect()))
+            .collect()
+    };
+    line_plot(
+        &out.join("fig11_motor_angle.svg"),
+        "Test case II: planned motor angle θm(t)",
+        "t [s]",
+        "θm [rad]",
+        &times,
+        &series(&|p, t| p.state(t)[0]),
+    )?;
+    line_plot(
+        &out.join("fig11_motor_velocity.svg"),
+        "Test case II: planned motor velocity θm'(t) (arcs: sign changes and rest)",
+        "t [s]",
+        "θm' [rad/s]",
+        &times,
+        &series(&|p, t| p.state(t)[1]),
+    )?;
+    line_plot(
+        &out.join("fig12_control.svg"),
+        "Test case II: control u*(t) (0 on the final rest)",
+        "t [s]",
+        "u [V]",
+        &times,
+        &series(&|p, t| p.control(t)),
+    )?;
+    let late: Vec<f64> = (0..=1400).map(|i| 7.0 * i as f64 / 1400.0).collect();
+    for c in [4.0, 5.0, 6.0] {
+        let mut s = Vec::new();
+        for (name, plan) in &plans {
+            let sim = plan.simulate(c)?;
+            s.push((
+                *name,
+                late.iter()
+                    .map(|&t| sim.trajectory.state(t)[2] / c)
+                    .collect::<Vec<_>>(),
+            ));
+        }
+        line_plot(
+            &out.join(format!("fig13_deflection_c{c}.svg")),
+            &format!("Test case II: deflection θm - θt on the exact plant, c = {c} Nm/rad"),
+            "t [s]",
+            "θm - θt [rad]",
+            &late,
+            &s,
+        )?;
+    }
+    let peak_series: Vec<(&str, Vec<f64>)> = plans
+        .iter()
+        .map(|(n, _)| *n)
+        .zip(peaks.iter().cloned())
+        .collect();
+    line_plot(
+        &out.join("fig15_peak_residual.svg"),
+        "Test case II: peak residual vibration on the exact plant vs c",
+        "c [Nm/rad]",
+        "max |θm - θt| on [tf, tf + 5 s] [rad]",
+        &values,
+        &peak_series,
+    )?;
+    line_plot_log(
+        &out.join("fig15_peak_residual_log.svg"),
+        "Test case II: peak residual vibration (log scale)",
+        "c [Nm/rad]",
+        "max |θm - θt| [rad]",
+        &values,
+        &peak_series,
+        1e-10,
+    )?;
+    let grad_series: Vec<(&str, Vec<f64>)> = plans
+        .iter()
+        .map(|(n, _)| *n)
+        .zip(gradients.iter().cloned())
+        .collect();
+    line_plot(
+        &out.join("fig16_dE_dc.svg"),
+        "Test case II: ∂E/∂c at tf on the exact plant (central differences)",
+        "c [Nm/rad]",
+        "∂E/∂c [J/(Nm/rad)]",
+        &grad_values,
+        &grad_series,
+    )?;
+    let z_max = spectra
+        .iter()
+        .flatten()
+        .flatten()
+        .fold(0.0_f64, |a, &b| a.max(b));
+    for ((name, _), rows) in plans.iter().zip(&spectra) {
+        heat_map(
+            &out.join(format!("fig17_spectrum_{}.svg", name.replace(' ', "_"))),
+            &format!("Test case II: residual spectrum, {name} plan"),
+            "c [Nm/rad]",
+            "frequency [Hz]",
+            "|θm - θt| amplitude [rad]",
+            &spectrum_c,
+            &frequencies,
+            rows,
+            z_max,
+        )?;
+    }
+
+    let recommended_robust = robust_index.map(|i| plans[i].1);
+    let mut summary = json!({
+        "nominal": section(&nominal, nominal_ms, runs),
+        "robust": match recommended_robust {
+            Some(r) => section(r, robust_ms, 1),
+            None => Value::Null,
+        },
+        "robust_exact": robust_status,
+        "nominal_moving": section(&moving, moving_ms, runs),
+        "robust_one_mode": section(&one_mode, one_mode_ms, 1),
+        "smoothed": [],
+        "sweep": {
+            "parameter": "c",
+            "values": values,
+            "window_s": RESIDUAL_WINDOW,
+            "plant": "exact Coulomb friction with stiction (event-driven)",
+        },
+        "dE_dc": {"values": grad_values, "method": "central differences, h = 1e-4, on the exact plant"},
+        "spectrum": {"c": spectrum_c, "frequencies_hz": frequencies},
+    });
+    for (i, (name, _)) in plans.iter().enumerate() {
+        summary["sweep"][name] = json!(peaks[i]);
+        summary["dE_dc"][name] = json!(gradients[i]);
+    }
+    summary["acceptance"] = json!({
+        "nominal_peak_c5": at(&peaks[0], 5.0),
+        "nominal_peak_c5_ok": at(&peaks[0], 5.0) <= 1e-4,
+        "robust_peak_c5": robust_index.map(|i| at(&peaks[i], 5.0)),
+        "robust_over_nominal_c4": robust_index.map(|i| at(&peaks[i], 4.0) / at(&peaks[0], 4.0)),
+        "robust_over_nominal_c6": robust_index.map(|i| at(&peaks[i], 6.0) / at(&peaks[0], 6.0)),
+    });
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)?,
+    )?;
+    println!("wrote {}", out.display());
+    Ok(summary)
+}

@@ -1,0 +1,330 @@
+//! Test case II with exact friction, and the machinery it needs: free-time arcs, linear
+//! sensitivity conditions and multi-arc shooting with junction conditions.
+
+use desens::cases::exact_friction::{self, ExactOptions};
+use desens::cases::mass_spring;
+use desens::cases::stick_slip::Mode;
+use desens::free_time::{Duration, free_time_problem};
+use desens::multi_arc::{Junction, MultiArc};
+use desens::plant::{Plant, Scalar};
+use desens::problem::Boundary;
+use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
+use nalgebra::{DMatrix, DVector};
+
+/// A double integrator with a running cost `u²/2 + ρ` (time costs ρ per second).
+#[derive(Clone)]
+struct TimedDoubleIntegrator {
+    rho: f64,
+}
+
+impl Plant for TimedDoubleIntegrator {
+    fn state_names(&self) -> Vec<String> {
+        vec!["q".into(), "v".into()]
+    }
+    fn control_names(&self) -> Vec<String> {
+        vec!["u".into()]
+    }
+    fn parameter_names(&self) -> Vec<String> {
+        vec![]
+    }
+    fn nominal_parameters(&self) -> Vec<f64> {
+        vec![]
+    }
+    fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], _p: &[T], dx: &mut [T]) {
+        dx[0] = x[1];
+        dx[1] = u[0];
+    }
+    fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T {
+        u[0] * u[0] * 0.5 + self.rho
+    }
+    fn control_affine(&self) -> bool {
+        true
+    }
+    fn cost_quadratic_in_control(&self) -> bool {
+        true
+    }
+}
+
+/// Rest-to-rest over `d` with free time: `J(T) = 6 d²/T³ + ρ T`, minimal at
+/// `T* = (18 d²/ρ)^(1/4)` with `J* = (4/3) ρ T*`.
+fn closed_form(d: f64, rho: f64) -> (f64, f64) {
+    let t = (18.0 * d * d / rho).powf(0.25);
+    (t, 4.0 / 3.0 * rho * t)
+}
+
+fn line_guess(d: f64, duration: f64) -> impl Fn(f64) -> DVector<f64> {
+    move |s: f64| {
+        let mut y = DVector::zeros(6);
+        y[0] = s * d;
+        y[2] = duration;
+        y
+    }
+}
+
+#[test]
+fn free_time_matches_the_closed_form_optimal_duration() {
+    let (d, rho) = (2.0, 0.3);
+    let plant = TimedDoubleIntegrator { rho };
+    let problem = free_time_problem(plant, 0.0, Duration::Free, &[0.0, 0.0], &[d, 0.0], &[])
+        .expect("valid");
+    let guess = line_guess(d, 1.0);
+    let s = MultipleShooting::default()
+        .solve(&problem, &Guess::Function(&guess))
+        .expect("solves");
+    assert!(s.converged());
+    let (t_star, j_star) = closed_form(d, rho);
+    let t = s.state(0.0)[2];
+    assert!((t - t_star).abs() < 1e-9 * t_star, "T = {t} vs {t_star}");
+    assert!(
+        (s.cost - j_star).abs() < 1e-9 * j_star,
+        "J = {} vs {j_star}",
+        s.cost
+    );
+    // H ≡ 0 along the extremal: λ_T stays 0, not only at the ends.
+    for k in 0..=10 {
+        let y = s.evaluate(k as f64 / 10.0);
+        assert!(y[5].abs() < 1e-9, "λ_T({}) = {}", k as f64 / 10.0, y[5]);
+    }
+    // A fixed duration gives the fixed-time cost 6 d²/T³ + ρ T.
+    let fixed = free_time_problem(
+        TimedDoubleIntegrator { rho },
+        0.0,
+        Duration::Fixed(1.5),
+        &[0.0, 0.0],
+        &[d, 0.0],
+        &[],
+    )
+    .expect("valid");
+    let guess = line_guess(d, 1.5);
+    let s = MultipleShooting::default()
+        .solve(&fixed, &Guess::Function(&guess))
+        .expect("solves");
+    let expected = 6.0 * d * d / 1.5_f64.powi(3) + rho * 1.5;
+    assert!((s.cost - expected).abs() < 1e-9 * expected);
+    assert!(matches!(
+        free_time_problem(
+            TimedDoubleIntegrator { rho },
+            0.0,
+            Duration::Fixed(-1.0),
+            &[0.0, 0.0],
+            &[d, 0.0],
+            &[]
+        ),
+        Err(desens::error::ProblemError::InvalidParameter { .. })
+    ));
+}
+
+#[test]
+fn multi_arc_with_continuous_junctions_reproduces_the_single_arc() {
+    let (d, rho) = (2.0, 0.3);
+    let arc = || {
+        free_time_problem(
+            TimedDoubleIntegrator { rho },
+            0.0,
+            Duration::Free,
+            &[0.0, 0.0],
+            &[d, 0.0],
+            &[],
+        )
+        .expect("valid")
+    };
+    let arcs = vec![arc(), arc()];
+    let rules = vec![vec![
+        Junction::Continuous,
+        Junction::Continuous,
+        Junction::Restart,
+    ]];
+    let g0 = |s: f64| {
+        let mut y = DVector::zeros(6);
+        y[0] = 0.4 * s * d;
+        y[1] = 0.5;
+        y[2] = 0.8;
+        y
+    };
+    let g1 = |s: f64| {
+        let mut y = DVector::zeros(6);
+        y[0] = (0.4 + 0.6 * s) * d;
+        y[1] = 0.5;
+        y[2] = 1.2;
+        y
+    };
+    let solver = MultiArc::new(ShootingOptions {
+        nodes: Nodes::Uniform(3),
+        ..Default::default()
+    })
+    .expect("valid");
+    let s = solver
+        .solve(&arcs, &rules, &[Guess::Function(&g0), Guess::Function(&g1)])
+        .expect("solves");
+    assert!(s.converged(), "{:?}", s.termination);
+    let (t_star, j_star) = closed_form(d, rho);
+    let total: f64 = s.arcs.iter().map(|a| a.state(0.0)[2]).sum();
+    let cost: f64 = s.arcs.iter().map(|a| a.cost).sum();
+    assert!((total - t_star).abs() < 1e-8 * t_star, "{total} vs {t_star}");
+    assert!((cost - j_star).abs() < 1e-8 * j_star, "{cost} vs {j_star}");
+    assert!(s.junction_residual < 1e-9);
+    // Wrong numbers of junction rules are typed errors.
+    assert!(
+        solver
+            .solve(&arcs, &[], &[Guess::Function(&g0), Guess::Function(&g1)])
+            .is_err()
+    );
+    assert!(
+        solver
+            .solve(
+                &arcs,
+                &[vec![Junction::Continuous]],
+                &[Guess::Function(&g0), Guess::Function(&g1)]
+            )
+            .is_err()
+    );
+}
+
+#[test]
+fn interior_point_constraints_split_the_motion() {
+    // Passing x = d/2 at rest in between: two rest-to-rest motions of d/2, each with its own
+    // optimal duration (the Interior rows fix the state, λ jumps freely, H ≡ 0 on both arcs).
+    let (d, rho) = (2.0, 0.3);
+    let arc = || {
+        free_time_problem(
+            TimedDoubleIntegrator { rho },
+            0.0,
+            Duration::Free,
+            &[0.0, 0.0],
+            &[d, 0.0],
+            &[],
+        )
+        .expect("valid")
+    };
+    let rules = vec![vec![
+        Junction::Interior(d / 2.0),
+        Junction::Interior(0.0),
+        Junction::Restart,
+    ]];
+    let g0 = |s: f64| {
+        let mut y = DVector::zeros(6);
+        y[0] = 0.5 * s * d;
+        y[2] = 1.0;
+        y
+    };
+    let g1 = |s: f64| {
+        let mut y = DVector::zeros(6);
+        y[0] = (0.5 + 0.5 * s) * d;
+        y[2] = 1.0;
+        y
+    };
+    let s = MultiArc::default()
+        .solve(
+            &[arc(), arc()],
+            &rules,
+            &[Guess::Function(&g0), Guess::Function(&g1)],
+        )
+        .expect("solves");
+    assert!(s.converged());
+    let (t_half, j_half) = closed_form(d / 2.0, rho);
+    for a in &s.arcs {
+        let t = a.state(0.0)[2];
+        assert!((t - t_half).abs() < 1e-8 * t_half, "{t} vs {t_half}");
+        assert!((a.cost - j_half).abs() < 1e-8 * j_half);
+    }
+    // The costate of v jumps at the junction (the multiplier of v(τ) = 0).
+    let jump = s.arcs[1].evaluate(0.0)[4] - s.arcs[0].evaluate(1.0)[4];
+    assert!(jump.abs() > 1e-3, "λ_v should jump, jumped by {jump}");
+}
+
+#[test]
+fn a_linear_sensitivity_condition_equals_the_matching_fixed_and_free_conditions() {
+    // A = [1 0] on (S_q, S_v): S_q(tf) = 0 and S_v(tf) free, written two ways.
+    let mut linear = mass_spring::problem(true).expect("valid");
+    linear
+        .set_sensitivity_linear(&[0, 1], DMatrix::from_row_slice(1, 2, &[2.0, 0.0]))
+        .expect("valid");
+    let mut split = mass_spring::problem(true).expect("valid");
+    split
+        .set_sensitivity_conditions(&[Boundary::Fixed(0.0), Boundary::Free])
+        .expect("valid");
+    let solver = MultipleShooting::default();
+    let a = solver.solve(&linear, &Guess::Default).expect("solves");
+    let b = solver.solve(&split, &Guess::Default).expect("solves");
+    assert!(a.converged() && b.converged());
+    assert!((a.cost - b.cost).abs() < 1e-9 * b.cost, "{} vs {}", a.cost, b.cost);
+    let (ya, yb) = (a.evaluate(0.0), b.evaluate(0.0));
+    assert!((ya - yb).amax() < 1e-7);
+    // And it is a real relaxation of S(tf) = 0.
+    let full = solver
+        .solve(&mass_spring::problem(true).expect("valid"), &Guess::Default)
+        .expect("solves");
+    assert!(b.cost < full.cost);
+    // Rank-deficient or badly shaped matrices are errors.
+    let mut p = mass_spring::problem(true).expect("valid");
+    assert!(
+        p.set_sensitivity_linear(&[0, 1], DMatrix::zeros(1, 2))
+            .is_err()
+    );
+    assert!(
+        p.set_sensitivity_linear(&[0, 1], DMatrix::from_element(2, 2, 1.0))
+            .is_err()
+    );
+    assert!(
+        p.set_sensitivity_linear(&[0, 7], DMatrix::from_element(1, 2, 1.0))
+            .is_err()
+    );
+}
+
+#[test]
+fn exact_friction_nominal_plan_moves_then_rests() {
+    let options = ExactOptions::default();
+    let plan = exact_friction::nominal(&options).expect("solves");
+    let structure = plan.structure();
+    assert_eq!(structure.len(), 2);
+    assert_eq!(structure[0].mode, Mode::SlidingForward);
+    assert_eq!(structure[1].mode, Mode::Stuck);
+    let t_star = plan.motion_end();
+    assert!(t_star > 1.0 && t_star < 1.5, "T* = {t_star}");
+    plan.check_modes().expect("consistent with stiction");
+    // Independent check of the free-time condition H ≡ 0: the fixed-duration costs around T*
+    // lie above J*, and their parabola has its vertex at T*.
+    let h = 0.004;
+    let costs: Vec<f64> = [-h, 0.0, h]
+        .iter()
+        .map(|dt| {
+            let p = exact_friction::arc_problem(1.0, Duration::Fixed(t_star + dt), false)
+                .expect("valid");
+            let s = MultipleShooting::new(options.shooting.clone())
+                .expect("valid")
+                .solve(&p, &Guess::Solution(&plan.arcs[0].solution))
+                .expect("solves");
+            assert!(s.converged());
+            s.cost
+        })
+        .collect();
+    assert!((costs[1] - plan.cost).abs() < 1e-9);
+    assert!(costs[0] > plan.cost && costs[2] > plan.cost);
+    let vertex = t_star - h * (costs[2] - costs[0]) / (2.0 * (costs[2] - 2.0 * costs[1] + costs[0]));
+    assert!((vertex - t_star).abs() < 1e-4, "vertex {vertex} vs T* {t_star}");
+    // The plan that moves all the time is only a local extremal: it costs more.
+    let moving = exact_friction::nominal_moving(&options).expect("solves");
+    assert!(moving.cost > plan.cost + 0.05);
+    moving.check_modes().expect("consistent with stiction");
+}
+
+#[test]
+fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
+    let plan = exact_friction::nominal(&ExactOptions::default()).expect("solves");
+    // Acceptance: ≤ 1e-4 rad at c = 5 on the event-driven plant with stiction.
+    let peak = plan.peak_residual(5.0).expect("simulates");
+    assert!(peak <= 1e-4, "peak residual {peak:e}");
+    let sim = plan.simulate(5.0).expect("simulates");
+    // The plant ends held at the target, after exactly one breakaway and one stick.
+    assert_eq!(sim.final_mode, Mode::Stuck);
+    let xf = sim.final_state();
+    assert!((xf[0] - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "θm = {}", xf[0]);
+    let stick = sim
+        .switches
+        .iter()
+        .find(|s| s.to == Mode::Stuck)
+        .expect("sticks");
+    assert!((stick.time - plan.motion_end()).abs() < 1e-4);
+    // An off-nominal stiffness leaves a vibration that the plan does not remove.
+    assert!(plan.peak_residual(4.0).expect("simulates") > 1e-2);
+}
