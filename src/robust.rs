@@ -12,6 +12,7 @@
 //!
 //! A failed ramp returns [`crate::continuation::ContinuationError`] with the last good solution.
 
+use crate::collocation::Collocation;
 use crate::continuation::{ContinuationOptions, ContinuationRecord, continuation};
 use crate::error::{Error, ShootingError};
 use crate::integrate::integrate;
@@ -21,6 +22,64 @@ use crate::shooting::{Guess, HamiltonianField, MultipleShooting, ShootingSystem}
 use crate::solution::{Solution, SolveCounters};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
+
+/// A TPBVP method the robust chain can run on: multiple shooting or collocation. Both take the
+/// same [`Problem`] and [`Guess`], and return a [`Solution`] that warm-starts either of them.
+pub trait BvpSolver {
+    /// Solves `problem` from `guess`; non-convergence is a solution with its termination.
+    fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error>;
+}
+
+impl BvpSolver for MultipleShooting {
+    fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
+        Ok(self.solve(problem, guess)?)
+    }
+}
+
+impl BvpSolver for Collocation {
+    fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
+        Ok(self.solve(problem, guess)?)
+    }
+}
+
+/// The chain of [`solve_robust`] on any [`BvpSolver`]: the nominal solve and every σ-step run on
+/// `solver`; the embedding (step 2) integrates the sensitivities along the nominal plan on the
+/// nodes of `MultipleShooting::default()` and hands the result to `solver` as a warm start.
+pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver>(
+    robust: &Problem<P>,
+    solver: &S,
+    options: &RobustOptions,
+) -> Result<RobustPlan, Error> {
+    options
+        .continuation
+        .validate()
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    let nominal = require_converged(
+        "nominal solve",
+        solver.solve_bvp(&robust.nominal(), &Guess::Default)?,
+    )?;
+    let mut counters = nominal.counters;
+    let (embedded, s_nominal) = embed_nominal(robust, &nominal, &MultipleShooting::default())?;
+    let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
+        let mut p = robust.clone();
+        let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
+        p.set_sensitivity_target(&target)
+            .map_err(|e| e.to_string())?;
+        solver.solve_bvp(&p, guess).map_err(|e| e.to_string())
+    };
+    let outcome = continuation(&options.continuation, embedded, solve_at)
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    counters.add(&outcome.counters);
+    let mut robust_solution = outcome.solution;
+    robust_solution.counters = counters;
+    Ok(RobustPlan {
+        nominal,
+        robust: robust_solution,
+        nominal_sensitivity: s_nominal,
+        path: outcome.path,
+        counters,
+    })
+}
 
 /// Options of the robust chain.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
