@@ -190,6 +190,12 @@ const MAX_CONTRACTION: f64 = 0.5;
 /// Largest accepted `max_backtracks` (beyond it the step length underflows anyway).
 const MAX_BACKTRACKS_LIMIT: u32 = 60;
 
+/// Largest accepted [`CollocationOptions::max_mesh_nodes`]. The collocation system holds
+/// `O(M d²)` Jacobian blocks and a few `M d` vectors for `M` mesh points of dimension `d`; at
+/// this cap a problem with `d = 8` already needs about 1.5 GB, so a larger value is a mistake
+/// rather than a plan.
+pub const MAX_MESH_NODES: usize = 1_000_000;
+
 /// The initial mesh.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum InitialMesh {
@@ -238,8 +244,8 @@ pub struct CollocationOptions {
     /// studies; the residual tolerance then only sets the Newton tolerance, and the initial
     /// mesh is the guess's for a warm start with `reuse_guess_mesh`).
     pub adapt_mesh: bool,
-    /// Largest number of mesh points (default 10 000); a refinement that would exceed it ends
-    /// the solve with [`CollocationTermination::MeshLimit`].
+    /// Largest number of mesh points, in `[2, MAX_MESH_NODES]` (default 10 000); a refinement
+    /// that would exceed it ends the solve with [`CollocationTermination::MeshLimit`].
     pub max_mesh_nodes: usize,
     /// Largest number of mesh refinements (default 30), then
     /// [`CollocationTermination::RefinementLimit`].
@@ -319,6 +325,15 @@ impl CollocationOptions {
             return Err(invalid(
                 "max_mesh_nodes",
                 format!("{} < 2 (one interval needs two nodes)", self.max_mesh_nodes),
+            ));
+        }
+        if self.max_mesh_nodes > MAX_MESH_NODES {
+            return Err(invalid(
+                "max_mesh_nodes",
+                format!(
+                    "{} exceeds the limit of {MAX_MESH_NODES}",
+                    self.max_mesh_nodes
+                ),
             ));
         }
         if !(0.0..=0.1).contains(&self.removal_threshold) {

@@ -14,9 +14,10 @@ use crate::shooting::Guess;
 use crate::solution::{Solution, SolveCounters};
 use serde::{Deserialize, Serialize};
 
-/// Step-size control of the continuation.
+/// Step-size control of the continuation. Deserialisation is strict about field names and
+/// fills missing fields with their defaults; [`ContinuationOptions::validate`] checks values.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ContinuationOptions {
     /// First step in σ.
     pub initial_step: f64,

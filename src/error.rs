@@ -226,6 +226,9 @@ pub enum Error {
         /// The last iterate.
         last: Box<crate::solution::Solution>,
     },
+    /// A solution read with [`crate::solution::Solution::from_json`] is not valid.
+    #[error(transparent)]
+    Solution(#[from] crate::solution::SolutionError),
     /// Problem files, saved solutions and outputs.
     #[error(transparent)]
     File(#[from] FileError),

@@ -109,9 +109,10 @@ impl fmt::Display for Method {
 }
 
 /// Options of [`integrate`]. Check them with [`IntegratorOptions::validate`] (which
-/// [`integrate`] also calls).
+/// [`integrate`] also calls). Deserialisation rejects unknown fields and fills missing ones
+/// with their defaults.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct IntegratorOptions {
     /// The integrator (default [`Method::Tsit45`]).
     pub method: Method,

@@ -77,6 +77,30 @@ pub enum PmpError {
         /// Time of the evaluation.
         time: f64,
     },
+    /// A slice passed to an evaluation does not have the system's dimension, e.g. a `y` that
+    /// is not of length `2N`, or a solution of another problem.
+    #[error("{what}: expected {expected} values, found {found}")]
+    DimensionMismatch {
+        /// Which argument.
+        what: &'static str,
+        /// Required length.
+        expected: usize,
+        /// Given length.
+        found: usize,
+    },
+}
+
+/// `Ok` when `found == expected`, else [`PmpError::DimensionMismatch`].
+fn check_length(what: &'static str, expected: usize, found: usize) -> Result<(), PmpError> {
+    if found == expected {
+        Ok(())
+    } else {
+        Err(PmpError::DimensionMismatch {
+            what,
+            expected,
+            found,
+        })
+    }
 }
 
 /// Control solution at one point: `ū` and `H_uu⁻¹` there.
@@ -240,6 +264,15 @@ impl<P: Plant> HamiltonianSystem<P> {
     }
 
     /// Augmented dynamics `F(z, u)`: the plant and its sensitivity equations.
+    ///
+    /// # Panics
+    ///
+    /// This and the other generic building blocks ([`Self::hamiltonian`],
+    /// [`Self::hamiltonian_control_gradient`], [`Self::hamiltonian_state_gradient`]) run in the
+    /// innermost AD loops and index their slices directly: `z` and `lambda` of length `N`, `u`
+    /// of length `m`, `out` as documented. Shorter slices panic. The evaluations at a point `y`
+    /// ([`Self::optimal_control`], [`Self::field`], [`Self::field_jacobian`], …) check every
+    /// length and return [`PmpError::DimensionMismatch`] instead.
     pub fn augmented_dynamics<T: Scalar>(&self, t: f64, z: &[T], u: &[T], out: &mut [T]) {
         let n = self.n;
         let mut p: Buf<T> = Buf::new();
@@ -379,6 +412,9 @@ impl<P: Plant> HamiltonianSystem<P> {
 
     /// The optimal control `u*(t, y)` with `H_uu⁻¹`, cached for the last point.
     fn control_point(&self, t: f64, y: &[f64]) -> Result<Ref<'_, ControlPoint>, PmpError> {
+        // Every public evaluation at a point `y` comes through here (or through the Jacobian
+        // cache, which only holds points that came through here).
+        check_length("y = [z, λ]", self.dimension(), y.len())?;
         let hit =
             matches!(self.cache.borrow().as_ref(), Some(cp) if cp.t == t && cp.y.as_slice() == y);
         if !hit {
@@ -472,7 +508,11 @@ impl<P: Plant> HamiltonianSystem<P> {
     }
 
     /// The optimal control `u*(t, y)` into `u` (length `m`).
+    ///
+    /// Errors: [`PmpError::DimensionMismatch`] when `y` is not of length `2N` or `u` not of
+    /// length `m`; otherwise the failures of the pointwise solve of `∂H/∂u = 0`.
     pub fn optimal_control(&self, t: f64, y: &[f64], u: &mut [f64]) -> Result<(), PmpError> {
+        check_length("u", self.m, u.len())?;
         let cp = self.control_point(t, y)?;
         u.copy_from_slice(&cp.u);
         Ok(())
@@ -491,7 +531,10 @@ impl<P: Plant> HamiltonianSystem<P> {
     }
 
     /// The Hamiltonian vector field `y' = G(t, y) = [∂H/∂λ, -∂H/∂z]` at `u*(t, y)`.
+    ///
+    /// `y` and `out` must have length `2N` ([`PmpError::DimensionMismatch`] otherwise).
     pub fn field(&self, t: f64, y: &[f64], out: &mut [f64]) -> Result<(), PmpError> {
+        check_length("G(t, y)", self.dimension(), out.len())?;
         let cp = self.control_point(t, y)?;
         self.field_with_control(t, y, &cp.u, out);
         if out.iter().any(|v| !v.is_finite()) {
@@ -509,6 +552,8 @@ impl<P: Plant> HamiltonianSystem<P> {
         v: &[f64],
         out: &mut [f64],
     ) -> Result<(), PmpError> {
+        check_length("v", self.dimension(), v.len())?;
+        check_length("G_y v", self.dimension(), out.len())?;
         let cp = self.control_point(t, y)?;
         let nz = self.augmented_states();
         let m = self.m;
@@ -544,6 +589,8 @@ impl<P: Plant> HamiltonianSystem<P> {
         v: &[f64],
         out: &mut [f64],
     ) -> Result<(), PmpError> {
+        check_length("v", self.dimension(), v.len())?;
+        check_length("G_y v", self.dimension(), out.len())?;
         self.ensure_jacobian(t, y)?;
         let cache = self.jacobian_cache.borrow();
         let Some(jp) = cache.as_ref() else {
@@ -575,6 +622,7 @@ impl<P: Plant> HamiltonianSystem<P> {
     }
 
     fn ensure_jacobian(&self, t: f64, y: &[f64]) -> Result<(), PmpError> {
+        check_length("y = [z, λ]", self.dimension(), y.len())?;
         if let Some(jp) = self.jacobian_cache.borrow().as_ref() {
             if jp.t == t && jp.y.as_slice() == y {
                 return Ok(());
@@ -674,7 +722,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         jac
     }
 
-    /// Running cost `L(t, x, u*(t, y))` at a Hamiltonian state.
+    /// Running cost `L(t, x, u*(t, y))` at a Hamiltonian state (`y` of length `2N`).
     pub fn running_cost_at(&self, t: f64, y: &[f64]) -> Result<f64, PmpError> {
         let cp = self.control_point(t, y)?;
         Ok(self.plant.running_cost(t, &y[..self.n], &cp.u))
@@ -692,8 +740,11 @@ impl<P: Plant> HamiltonianSystem<P> {
         self.plant.terminal_cost(x)
     }
 
-    /// Gradient `∂φ/∂x` (length n).
+    /// Gradient `∂φ/∂x` (length n). An `x` not of length `n` gives a gradient of NaN.
     pub fn terminal_gradient(&self, x: &[f64]) -> DVector<f64> {
+        if x.len() != self.n {
+            return DVector::from_element(self.n, f64::NAN);
+        }
         lift!(xd = x);
         let mut g = DVector::zeros(self.n);
         for i in 0..self.n {
@@ -704,9 +755,12 @@ impl<P: Plant> HamiltonianSystem<P> {
         g
     }
 
-    /// Hessian `∂²φ/∂x²` (n × n).
+    /// Hessian `∂²φ/∂x²` (n × n). An `x` not of length `n` gives a Hessian of NaN.
     pub fn terminal_hessian(&self, x: &[f64]) -> DMatrix<f64> {
         let n = self.n;
+        if x.len() != n {
+            return DMatrix::from_element(n, n, f64::NAN);
+        }
         let mut h = DMatrix::zeros(n, n);
         for a in 0..n {
             for b in a..n {
@@ -726,8 +780,18 @@ impl<P: Plant> HamiltonianSystem<P> {
         h
     }
 
-    /// The plant's own dynamics at given parameter values (for simulation).
+    /// The plant's own dynamics at given parameter values (for simulation). Slices of the
+    /// wrong length (`x`, `dx` of length `n`, `u` of length `m`, `p` one value per plant
+    /// parameter) leave `dx` filled with NaN instead of calling the plant.
     pub fn plant_dynamics(&self, t: f64, x: &[f64], u: &[f64], p: &[f64], dx: &mut [f64]) {
+        if x.len() != self.n
+            || dx.len() != self.n
+            || u.len() != self.m
+            || p.len() != self.parameters.len()
+        {
+            dx.fill(f64::NAN);
+            return;
+        }
         dx.fill(0.0);
         self.plant.dynamics(t, x, u, p, dx);
     }

@@ -397,7 +397,10 @@ impl<P: Plant> Problem<P> {
     /// augmented state `[S₁, …, S_q]`). A free sensitivity gets `λ_S(tf) = 0`; a fixed one keeps
     /// its target until [`Self::set_sensitivity_target`] moves it. This is how a component whose
     /// sensitivity vanishes identically (the duration of a free-time arc) is left out.
-    pub fn set_sensitivity_conditions(&mut self, conditions: &[Boundary]) -> Result<(), ProblemError> {
+    pub fn set_sensitivity_conditions(
+        &mut self,
+        conditions: &[Boundary],
+    ) -> Result<(), ProblemError> {
         let n = self.system.states();
         let expected = self.system.augmented_states() - n;
         if conditions.len() != expected {
@@ -420,8 +423,74 @@ impl<P: Plant> Problem<P> {
         Ok(())
     }
 
+    /// `Ok` when `y0`, `yf` (and `out`, if given) all have length `2N`.
+    fn check_boundary_lengths(
+        &self,
+        y0: Option<&[f64]>,
+        yf: &[f64],
+        out: Option<usize>,
+    ) -> Result<(), ProblemError> {
+        let d = self.dimension();
+        let lengths = [
+            ("y(t0)", y0.map(<[f64]>::len)),
+            ("y(tf)", Some(yf.len())),
+            ("boundary residual", out),
+        ];
+        for (what, found) in lengths {
+            if let Some(found) = found
+                && found != d
+            {
+                return Err(ProblemError::DimensionMismatch {
+                    what,
+                    expected: d,
+                    found,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Self::boundary_residual`] with its lengths checked: `y0`, `yf` and `out` must all
+    /// have length `2N` ([`ProblemError::DimensionMismatch`] otherwise).
+    pub fn try_boundary_residual(
+        &self,
+        y0: &[f64],
+        yf: &[f64],
+        out: &mut [f64],
+    ) -> Result<(), ProblemError> {
+        self.check_boundary_lengths(Some(y0), yf, Some(out.len()))?;
+        self.boundary_residual_unchecked(y0, yf, out);
+        Ok(())
+    }
+
+    /// [`Self::boundary_jacobians`] with the length of `yf` checked (`2N`,
+    /// [`ProblemError::DimensionMismatch`] otherwise).
+    pub fn try_boundary_jacobians(
+        &self,
+        yf: &[f64],
+    ) -> Result<(DMatrix<f64>, DMatrix<f64>), ProblemError> {
+        self.check_boundary_lengths(None, yf, None)?;
+        Ok(self.boundary_jacobians_unchecked(yf))
+    }
+
     /// Boundary residual `r(y(t0), y(tf))` (length `2N`): `N` rows at `t0`, then `N` at `tf`.
+    ///
+    /// The solvers call this in their inner loops with slices they sized themselves. Slices
+    /// of the wrong length do not panic: every entry of `out` is set to NaN instead, which
+    /// the nonlinear solvers report as a non-finite residual. [`Self::try_boundary_residual`]
+    /// returns the typed error.
     pub fn boundary_residual(&self, y0: &[f64], yf: &[f64], out: &mut [f64]) {
+        if self
+            .check_boundary_lengths(Some(y0), yf, Some(out.len()))
+            .is_err()
+        {
+            out.fill(f64::NAN);
+            return;
+        }
+        self.boundary_residual_unchecked(y0, yf, out);
+    }
+
+    fn boundary_residual_unchecked(&self, y0: &[f64], yf: &[f64], out: &mut [f64]) {
         let nz = self.system.augmented_states();
         let n = self.system.states();
         let grad = self.system.terminal_gradient(&yf[..n]);
@@ -452,7 +521,21 @@ impl<P: Plant> Problem<P> {
     }
 
     /// Jacobians of [`Self::boundary_residual`] with respect to `y(t0)` and `y(tf)`, each `2N × 2N`.
+    ///
+    /// A `yf` not of length `2N` gives two `2N × 2N` matrices of NaN rather than a panic;
+    /// [`Self::try_boundary_jacobians`] returns the typed error.
     pub fn boundary_jacobians(&self, yf: &[f64]) -> (DMatrix<f64>, DMatrix<f64>) {
+        if self.check_boundary_lengths(None, yf, None).is_err() {
+            let d = self.dimension();
+            return (
+                DMatrix::from_element(d, d, f64::NAN),
+                DMatrix::from_element(d, d, f64::NAN),
+            );
+        }
+        self.boundary_jacobians_unchecked(yf)
+    }
+
+    fn boundary_jacobians_unchecked(&self, yf: &[f64]) -> (DMatrix<f64>, DMatrix<f64>) {
         let nz = self.system.augmented_states();
         let n = self.system.states();
         let d = 2 * nz;

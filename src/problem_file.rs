@@ -706,47 +706,10 @@ pub fn solution_from_json(text: &str, origin: &str) -> Result<Solution, FileErro
     Ok(solution)
 }
 
-/// The structural checks of [`load_solution`]: `Err((knot, defect))` for the first defect.
+/// The structural checks of [`load_solution`] ([`Solution::validate`]): `Err((knot, defect))`
+/// for the first defect.
 pub fn check_solution(s: &Solution) -> Result<(), (usize, &'static str)> {
-    if !(s.t0.is_finite() && s.tf.is_finite() && s.tf > s.t0) {
-        return Err((0, "the horizon [t0, tf] is not finite and increasing"));
-    }
-    if s.states == 0 || s.controls == 0 {
-        return Err((0, "no states or no controls"));
-    }
-    if s.knots.len() < 2 {
-        return Err((0, "fewer than two knots"));
-    }
-    let d = s
-        .states
-        .checked_mul(1 + s.desensitized.len())
-        .and_then(|nz| nz.checked_mul(2))
-        .ok_or((0, "dimensions overflow"))?;
-    let slack = 1e-9 * (s.tf - s.t0);
-    let mut last = f64::NEG_INFINITY;
-    for (i, k) in s.knots.iter().enumerate() {
-        if k.y.len() != d || k.dy.len() != d || k.ddy.len() != d {
-            return Err((i, "y, y' and y'' must have length 2 n (1 + q)"));
-        }
-        if k.u.len() != s.controls {
-            return Err((i, "u must have one entry per control"));
-        }
-        let finite = k.t.is_finite()
-            && k.y
-                .iter()
-                .chain(&k.dy)
-                .chain(&k.ddy)
-                .chain(&k.u)
-                .all(|v| v.is_finite());
-        if !finite {
-            return Err((i, "non-finite value"));
-        }
-        if k.t < last || k.t < s.t0 - slack || k.t > s.tf + slack {
-            return Err((i, "knot times must increase within [t0, tf]"));
-        }
-        last = k.t;
-    }
-    Ok(())
+    s.validate().map_err(|d| (d.knot, d.defect))
 }
 
 #[cfg(test)]

@@ -69,9 +69,10 @@ pub const MAX_INTERVALS: usize = 100_000;
 /// takes at most 512 MiB.
 pub const MAX_UNKNOWNS: usize = 8192;
 
-/// Options of the multiple-shooting method.
+/// Options of the multiple-shooting method. Deserialisation is strict about field names and
+/// fills missing fields with their defaults; [`MultipleShooting::new`] validates.
 #[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ShootingOptions {
     /// Shooting nodes (default: 4 uniform intervals).
     pub nodes: Nodes,

@@ -6,6 +6,7 @@
 //! two pieces are integrated separately so that the kink of `u` at `tf` falls on a step
 //! boundary. A [`Trajectory`] has cubic Hermite dense output and peak search.
 
+use crate::analysis::AnalysisError;
 use crate::error::Error;
 use crate::integrate::{IntegrationError, IntegratorOptions, VectorField, integrate};
 use crate::plant::Plant;
@@ -70,19 +71,56 @@ impl Trajectory {
         self.derivatives.extend(other.derivatives);
     }
 
+    /// Checks that every step time has a state and a derivative, all of one length `n`, and
+    /// returns `n` (0 for an empty trajectory). Errors are
+    /// [`AnalysisError::DimensionMismatch`].
+    pub fn validate(&self) -> Result<usize, AnalysisError> {
+        let k = self.times.len();
+        let mismatch = |what, expected, found| {
+            Err(AnalysisError::DimensionMismatch {
+                what,
+                expected,
+                found,
+            })
+        };
+        if self.states.len() != k {
+            return mismatch("trajectory states (one per time)", k, self.states.len());
+        }
+        if self.derivatives.len() != k {
+            return mismatch(
+                "trajectory derivatives (one per time)",
+                k,
+                self.derivatives.len(),
+            );
+        }
+        let n = self.states.first().map_or(0, |x| x.len());
+        for v in self.states.iter().chain(&self.derivatives) {
+            if v.len() != n {
+                return mismatch("trajectory state dimension", n, v.len());
+            }
+        }
+        Ok(n)
+    }
+
     /// Final state.
     pub fn last_state(&self) -> Option<&DVector<f64>> {
         self.states.last()
     }
 
-    /// State at `t` by cubic Hermite interpolation (clamped to the time span).
+    /// State at `t` by cubic Hermite interpolation (clamped to the time span). An empty
+    /// trajectory gives an empty vector; on an inconsistent one (see [`Self::validate`]) the
+    /// entries whose data are missing are NaN.
     pub fn state(&self, t: f64) -> DVector<f64> {
         let k = self.times.len();
         if k == 0 {
             return DVector::zeros(0);
         }
         if k == 1 {
-            return self.states[0].clone();
+            return self
+                .states
+                .first()
+                .cloned()
+                .unwrap_or_else(|| DVector::zeros(0));
         }
         let upper = self.times.partition_point(|&s| s <= t);
         let mut i = upper.saturating_sub(1).min(k - 2);
@@ -92,11 +130,17 @@ impl Trajectory {
         self.hermite(i, t)
     }
 
+    /// The cubic Hermite interpolant on step `i` (`i + 1 < times.len()`), NaN where data are
+    /// missing.
     fn hermite(&self, i: usize, t: f64) -> DVector<f64> {
+        let n = self.states.get(i).map_or(0, |x| x.len());
+        let at = |v: &[DVector<f64>], j: usize, r: usize| {
+            v.get(j).and_then(|x| x.get(r)).copied().unwrap_or(f64::NAN)
+        };
         let (ta, tb) = (self.times[i], self.times[i + 1]);
         let h = tb - ta;
-        if h <= 0.0 {
-            return self.states[i].clone();
+        if !(h > 0.0) {
+            return DVector::from_fn(n, |r, _| at(&self.states, i, r));
         }
         let s = ((t - ta) / h).clamp(0.0, 1.0);
         let (s2, s3) = (s * s, s * s * s);
@@ -104,15 +148,24 @@ impl Trajectory {
         let h10 = s3 - 2.0 * s2 + s;
         let h01 = -2.0 * s3 + 3.0 * s2;
         let h11 = s3 - s2;
-        &self.states[i] * h00
-            + &self.derivatives[i] * (h10 * h)
-            + &self.states[i + 1] * h01
-            + &self.derivatives[i + 1] * (h11 * h)
+        DVector::from_fn(n, |r, _| {
+            h00 * at(&self.states, i, r)
+                + h10 * h * at(&self.derivatives, i, r)
+                + h01 * at(&self.states, i + 1, r)
+                + h11 * h * at(&self.derivatives, i + 1, r)
+        })
     }
 
     /// `max |x_c(t)|` over `[t_from, t_to]`, searched on the Hermite interpolant with
-    /// `samples` points per step.
+    /// `samples` points per step (0 when no step meets the interval).
+    ///
+    /// A `component` that is not a state of the trajectory gives NaN, as does a NaN on the
+    /// interpolant inside the interval.
     pub fn peak_abs(&self, component: usize, t_from: f64, t_to: f64, samples: usize) -> f64 {
+        let n = self.states.first().map_or(0, |x| x.len());
+        if component >= n {
+            return f64::NAN;
+        }
         let mut peak = 0.0_f64;
         let samples = samples.max(1);
         for i in 0..self.times.len().saturating_sub(1) {
@@ -123,7 +176,15 @@ impl Trajectory {
             for j in 0..=samples {
                 let t = ta + (tb - ta) * j as f64 / samples as f64;
                 if t >= t_from && t <= t_to {
-                    peak = peak.max(self.hermite(i, t)[component].abs());
+                    let v = self
+                        .hermite(i, t)
+                        .get(component)
+                        .copied()
+                        .unwrap_or(f64::NAN);
+                    if v.is_nan() {
+                        return f64::NAN;
+                    }
+                    peak = peak.max(v.abs());
                 }
             }
         }

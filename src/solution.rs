@@ -58,6 +58,28 @@ impl SolveCounters {
     }
 }
 
+/// A structural defect of a [`Solution`], found by [`Solution::validate`].
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("not a valid solution: knot {knot}: {defect}")]
+pub struct SolutionDefect {
+    /// Index of the first defective knot (0 when the defect is global).
+    pub knot: usize,
+    /// What is wrong.
+    pub defect: &'static str,
+}
+
+/// Failures of [`Solution::from_json`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum SolutionError {
+    /// The text is not JSON of a solution's shape.
+    #[error("not a solution in JSON: {0}")]
+    Json(#[from] serde_json::Error),
+    /// Well-formed, but not a usable solution.
+    #[error(transparent)]
+    Invalid(#[from] SolutionDefect),
+}
+
 /// A solved (or last-iterate) TPBVP.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Solution {
@@ -131,6 +153,62 @@ impl Solution {
         self.states * (1 + self.desensitized.len())
     }
 
+    /// Length `2N` of the Hamiltonian state `y = [z, λ]` that every knot carries.
+    pub fn dimension(&self) -> usize {
+        2 * self.augmented_states()
+    }
+
+    /// Checks the structure that dense evaluation relies on: a finite, increasing horizon, at
+    /// least one state and one control, at least two knots, every `y`, `y'`, `y''` of length
+    /// [`Self::dimension`], every `u` of length `m`, finite values, and non-decreasing knot
+    /// times inside `[t0, tf]`. Solutions produced by the solvers pass; a solution read from a
+    /// file or assembled by hand should be checked before it is evaluated (a defective one
+    /// evaluates to NaN where its data are missing, and never panics).
+    pub fn validate(&self) -> Result<(), SolutionDefect> {
+        let fail = |knot, defect| Err(SolutionDefect { knot, defect });
+        if !(self.t0.is_finite() && self.tf.is_finite() && self.tf > self.t0) {
+            return fail(0, "the horizon [t0, tf] is not finite and increasing");
+        }
+        if self.states == 0 || self.controls == 0 {
+            return fail(0, "no states or no controls");
+        }
+        if self.knots.len() < 2 {
+            return fail(0, "fewer than two knots");
+        }
+        let Some(d) = self
+            .states
+            .checked_mul(1 + self.desensitized.len())
+            .and_then(|nz| nz.checked_mul(2))
+        else {
+            return fail(0, "dimensions overflow");
+        };
+        let slack = 1e-9 * (self.tf - self.t0);
+        let mut last = f64::NEG_INFINITY;
+        for (i, k) in self.knots.iter().enumerate() {
+            if k.y.len() != d || k.dy.len() != d || k.ddy.len() != d {
+                return fail(i, "y, y' and y'' must have length 2 n (1 + q)");
+            }
+            if k.u.len() != self.controls {
+                return fail(i, "u must have one entry per control");
+            }
+            let finite = k.t.is_finite()
+                && k.y
+                    .iter()
+                    .chain(&k.dy)
+                    .chain(&k.ddy)
+                    .chain(&k.u)
+                    .all(|v| v.is_finite());
+            if !finite {
+                return fail(i, "non-finite value");
+            }
+            if k.t < last || k.t < self.t0 - slack || k.t > self.tf + slack {
+                return fail(i, "knot times must increase within [t0, tf]");
+            }
+            last = k.t;
+        }
+        Ok(())
+    }
+
     /// True when the nonlinear solver converged.
     pub fn converged(&self) -> bool {
         self.termination == Termination::Converged
@@ -151,18 +229,25 @@ impl Solution {
         Some(i)
     }
 
+    /// The quintic Hermite interpolant (or its derivative) on the segment containing `t`.
+    ///
+    /// The result has length [`Self::dimension`]. On a defective solution (see
+    /// [`Self::validate`]) entries whose data are missing from a knot are NaN; nothing panics.
     fn interpolate(&self, t: f64, derivative: bool) -> DVector<f64> {
-        let d = self.knots.first().map_or(0, |k| k.y.len());
+        let d = self.dimension();
+        let at = |v: &[f64], r: usize| v.get(r).copied().unwrap_or(f64::NAN);
         let Some(i) = self.segment(t) else {
-            return self
-                .knots
-                .first()
-                .map_or_else(|| DVector::zeros(d), |k| DVector::from_column_slice(&k.y));
+            return match self.knots.first() {
+                Some(k) if !derivative => DVector::from_fn(d, |r, _| at(&k.y, r)),
+                Some(k) => DVector::from_fn(d, |r, _| at(&k.dy, r)),
+                None => DVector::from_element(d, f64::NAN),
+            };
         };
         let (a, b) = (&self.knots[i], &self.knots[i + 1]);
         let h = b.t - a.t;
-        if h <= 0.0 {
-            return DVector::from_column_slice(&a.y);
+        if !(h > 0.0) {
+            let v = if derivative { &a.dy } else { &a.y };
+            return DVector::from_fn(d, |r, _| at(v, r));
         }
         let s = ((t - a.t) / h).clamp(0.0, 1.0);
         let w = if derivative {
@@ -173,16 +258,17 @@ impl Solution {
         let scale = if derivative { 1.0 / h } else { 1.0 };
         DVector::from_fn(d, |r, _| {
             scale
-                * (w[0] * a.y[r]
-                    + h * w[1] * a.dy[r]
-                    + h * h * w[2] * a.ddy[r]
-                    + w[3] * b.y[r]
-                    + h * w[4] * b.dy[r]
-                    + h * h * w[5] * b.ddy[r])
+                * (w[0] * at(&a.y, r)
+                    + h * w[1] * at(&a.dy, r)
+                    + h * h * w[2] * at(&a.ddy, r)
+                    + w[3] * at(&b.y, r)
+                    + h * w[4] * at(&b.dy, r)
+                    + h * h * w[5] * at(&b.ddy, r))
         })
     }
 
-    /// `y(t) = [z, λ]` at any `t` in `[t0, tf]` (clamped outside).
+    /// `y(t) = [z, λ]` at any `t` in `[t0, tf]` (clamped outside), of length
+    /// [`Self::dimension`].
     pub fn evaluate(&self, t: f64) -> DVector<f64> {
         self.interpolate(t, false)
     }
@@ -218,16 +304,43 @@ impl Solution {
 
     /// The optimal control `u*(t)` computed from `y(t)` with the problem's Hamiltonian system;
     /// exact to the accuracy of the dense output.
+    ///
+    /// A solution of another problem (other numbers of states, controls or desensitized
+    /// parameters) gives [`crate::pmp::PmpError::DimensionMismatch`].
     pub fn control<P: crate::plant::Plant>(
         &self,
         problem: &crate::problem::Problem<P>,
         t: f64,
     ) -> Result<DVector<f64>, crate::pmp::PmpError> {
+        let system = problem.system();
+        let mismatch = |what, expected, found| crate::pmp::PmpError::DimensionMismatch {
+            what,
+            expected,
+            found,
+        };
+        if self.states != system.states() {
+            return Err(mismatch("solution states", system.states(), self.states));
+        }
+        if self.controls != system.controls() {
+            return Err(mismatch(
+                "solution controls",
+                system.controls(),
+                self.controls,
+            ));
+        }
+        if let Some(k) = self.knots.iter().find(|k| k.y.len() != system.dimension()) {
+            return Err(mismatch("solution knot y", system.dimension(), k.y.len()));
+        }
+        if self.dimension() != system.dimension() {
+            return Err(mismatch(
+                "solution dimension 2n(1+q)",
+                system.dimension(),
+                self.dimension(),
+            ));
+        }
         let y = self.evaluate(t);
         let mut u = DVector::zeros(self.controls);
-        problem
-            .system()
-            .optimal_control(t, y.as_slice(), u.as_mut_slice())?;
+        system.optimal_control(t, y.as_slice(), u.as_mut_slice())?;
         Ok(u)
     }
 
@@ -241,9 +354,11 @@ impl Solution {
         serde_json::to_string(self)
     }
 
-    /// Reads a solution from JSON.
-    pub fn from_json(text: &str) -> Result<Self, serde_json::Error> {
-        serde_json::from_str(text)
+    /// Reads a solution from JSON and checks it with [`Self::validate`].
+    pub fn from_json(text: &str) -> Result<Self, SolutionError> {
+        let solution: Self = serde_json::from_str(text)?;
+        solution.validate()?;
+        Ok(solution)
     }
 }
 

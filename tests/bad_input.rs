@@ -1,15 +1,22 @@
 //! A table of bad inputs across the library API, the problem file and the command line, each
 //! with the specific error it must give.
 
+use desens::analysis::{
+    AnalysisError, Output, ResidualWindow, Window, residual_spectrum, residual_vibration,
+    with_parameter,
+};
 use desens::cases::mass_spring::MassSpring;
 use desens::collocation::{Collocation, CollocationError, CollocationOptions, InitialMesh};
 use desens::continuation::{ContinuationError, ContinuationOptions};
 use desens::error::{Error, FileError, ProblemError, ShootingError};
 use desens::integrate::IntegratorOptions;
 use desens::nonlinear::{NonlinearError, NonlinearOptions};
+use desens::pmp::PmpError;
 use desens::problem::{Boundary, ProblemBuilder};
 use desens::problem_file::{ProblemFile, solution_from_json};
 use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
+use desens::simulate::Trajectory;
+use desens::solution::{Solution, SolutionDefect, SolutionError};
 use nalgebra::DVector;
 use std::process::Command;
 
@@ -54,6 +61,27 @@ fn cli(args: &[&str]) -> (Option<i32>, String) {
 }
 
 type Check = Box<dyn Fn() -> Result<(), String>>;
+
+/// The nominal spring–mass plan (a valid solution to break).
+fn nominal_plan() -> Result<Solution, String> {
+    let p = desens::cases::mass_spring::problem(false).map_err(|e| e.to_string())?;
+    MultipleShooting::default()
+        .solve(&p, &Guess::Default)
+        .map_err(|e| e.to_string())
+}
+
+/// `x = [sin t, cos t]` on `[0, 1]`, 11 steps.
+fn two_state_trajectory() -> Trajectory {
+    let mut tr = Trajectory::default();
+    for i in 0..=10 {
+        let t = 0.1 * i as f64;
+        tr.times.push(t);
+        tr.states.push(DVector::from_vec(vec![t.sin(), t.cos()]));
+        tr.derivatives
+            .push(DVector::from_vec(vec![t.cos(), -t.sin()]));
+    }
+    tr
+}
 
 /// Passes when `outcome` matches; otherwise describes what came instead.
 fn expect<T: std::fmt::Debug, E: std::fmt::Debug>(
@@ -515,6 +543,244 @@ fn table() -> Vec<(&'static str, Check)> {
             }),
         ),
         (
+            "a deserialized solution with inconsistent knots (Solution::from_json)",
+            Box::new(|| {
+                let mut s = nominal_plan()?;
+                s.knots[3].ddy.push(0.0);
+                let text = s.to_json().map_err(|e| e.to_string())?;
+                expect(Solution::from_json(&text), |e| {
+                    matches!(e, SolutionError::Invalid(SolutionDefect { knot: 3, .. }))
+                })
+            }),
+        ),
+        (
+            "a hand-broken solution evaluates to NaN, without panicking",
+            Box::new(|| {
+                let mut s = nominal_plan()?;
+                let t = s.knots[4].t;
+                s.knots[4].y.truncate(1);
+                s.knots[5].dy.clear();
+                let y = s.evaluate(t + 1e-12);
+                let ok = y.len() == 4
+                    && y.iter().skip(1).any(|v| v.is_nan())
+                    && s.state(t).len() == 2
+                    && s.costate(t).len() == 2;
+                expect(s.validate().map(|()| y.clone()), |e: &SolutionDefect| {
+                    ok && e.knot == 4
+                })
+            }),
+        ),
+        (
+            "the control of a solution of another problem",
+            Box::new(move || {
+                let s = nominal_plan()?;
+                expect(s.control(&problem(), 0.5), |e| {
+                    matches!(
+                        e,
+                        PmpError::DimensionMismatch {
+                            expected: 8,
+                            found: 4,
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "optimal_control with a y of the wrong length",
+            Box::new(move || {
+                let p = problem();
+                let mut u = [0.0];
+                expect(p.system().optimal_control(0.0, &[0.0; 3], &mut u), |e| {
+                    matches!(
+                        e,
+                        PmpError::DimensionMismatch {
+                            expected: 8,
+                            found: 3,
+                            ..
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "the field with an output slice of the wrong length",
+            Box::new(move || {
+                let p = problem();
+                let mut out = [0.0; 2];
+                expect(p.system().field(0.0, &[0.0; 8], &mut out), |e| {
+                    matches!(e, PmpError::DimensionMismatch { found: 2, .. })
+                })
+            }),
+        ),
+        (
+            "boundary residual with short slices",
+            Box::new(move || {
+                let p = problem();
+                let mut out = vec![0.0; 8];
+                p.boundary_residual(&[0.0; 8], &[0.0; 3], &mut out);
+                let (b0, _) = p.boundary_jacobians(&[0.0; 3]);
+                let safe = out.iter().all(|v| v.is_nan()) && b0.iter().all(|v| v.is_nan());
+                expect(
+                    p.try_boundary_residual(&[0.0; 8], &[0.0; 3], &mut out),
+                    |e| {
+                        safe && matches!(
+                            e,
+                            ProblemError::DimensionMismatch {
+                                what: "y(tf)",
+                                expected: 8,
+                                found: 3
+                            }
+                        )
+                    },
+                )?;
+                expect(p.try_boundary_jacobians(&[0.0; 9]), |e| {
+                    matches!(e, ProblemError::DimensionMismatch { found: 9, .. })
+                })
+            }),
+        ),
+        (
+            "residual vibration of a state the plant does not have",
+            Box::new(|| {
+                let window = ResidualWindow {
+                    output: Output::State(2),
+                    duration: 1.0,
+                };
+                expect(
+                    residual_vibration(&two_state_trajectory(), 0.0, &[], &window),
+                    |e| {
+                        matches!(
+                            e,
+                            AnalysisError::StateIndex {
+                                index: 2,
+                                states: 2
+                            }
+                        )
+                    },
+                )?;
+                expect(
+                    residual_spectrum(
+                        &two_state_trajectory(),
+                        &Output::State(7),
+                        &[],
+                        0.0,
+                        1.0,
+                        16,
+                        Window::Hann,
+                        None,
+                    ),
+                    |e| {
+                        matches!(
+                            e,
+                            AnalysisError::StateIndex {
+                                index: 7,
+                                states: 2
+                            }
+                        )
+                    },
+                )?;
+                let nan = Output::State(9).evaluate(&[1.0, 2.0], &[]);
+                expect(if nan.is_nan() { Err(()) } else { Ok(nan) }, |_| true)
+            }),
+        ),
+        (
+            "a trajectory with a missing derivative",
+            Box::new(|| {
+                let mut tr = two_state_trajectory();
+                tr.derivatives.pop();
+                let window = ResidualWindow {
+                    output: Output::State(0),
+                    duration: 1.0,
+                };
+                let state_ok = tr.state(10.0).iter().any(|v| v.is_nan());
+                expect(residual_vibration(&tr, 0.0, &[], &window), |e| {
+                    state_ok
+                        && matches!(
+                            e,
+                            AnalysisError::DimensionMismatch {
+                                expected: 11,
+                                found: 10,
+                                ..
+                            }
+                        )
+                })
+            }),
+        ),
+        (
+            "peak of a component the trajectory does not have is NaN",
+            Box::new(|| {
+                let tr = two_state_trajectory();
+                let peak = tr.peak_abs(2, 0.0, 1.0, 4);
+                let fine = tr.peak_abs(0, 0.0, 1.0, 4);
+                expect(
+                    if peak.is_nan() && fine.is_finite() {
+                        Err(())
+                    } else {
+                        Ok(peak)
+                    },
+                    |_| true,
+                )
+            }),
+        ),
+        (
+            "with_parameter at an index out of range",
+            Box::new(|| {
+                expect(with_parameter(&[1.0, 2.0], 2, 3.0), |e| {
+                    matches!(
+                        e,
+                        AnalysisError::ParameterIndex {
+                            index: 2,
+                            parameters: 2
+                        }
+                    )
+                })
+            }),
+        ),
+        (
+            "an unknown field in integrator options",
+            Box::new(|| {
+                expect(
+                    serde_json::from_str::<IntegratorOptions>(r#"{"rtol": 1e-8, "rtoll": 1}"#),
+                    |e| e.to_string().contains("unknown field `rtoll`"),
+                )?;
+                // Partial objects parse, with the defaults for the rest.
+                let s: ShootingOptions =
+                    serde_json::from_str(r#"{"jacobian_error_control": true}"#)
+                        .map_err(|e| e.to_string())?;
+                let c: ContinuationOptions =
+                    serde_json::from_str(r#"{"max_steps": 7}"#).map_err(|e| e.to_string())?;
+                let i: IntegratorOptions =
+                    serde_json::from_str(r#"{"rtol": 1e-8}"#).map_err(|e| e.to_string())?;
+                let defaults = s.nodes == Nodes::Uniform(4)
+                    && c.min_step == ContinuationOptions::default().min_step
+                    && i.atol == IntegratorOptions::default().atol;
+                expect(
+                    serde_json::from_str::<ContinuationOptions>(r#"{"max_step": 1, "grow": 2}"#),
+                    |e| defaults && e.to_string().contains("unknown field `grow`"),
+                )
+            }),
+        ),
+        (
+            "an absurd collocation mesh limit",
+            Box::new(|| {
+                expect(
+                    Collocation::new(CollocationOptions {
+                        max_mesh_nodes: desens::collocation::MAX_MESH_NODES + 1,
+                        ..Default::default()
+                    }),
+                    |e| {
+                        matches!(
+                            e,
+                            CollocationError::InvalidOption {
+                                name: "max_mesh_nodes",
+                                ..
+                            }
+                        )
+                    },
+                )
+            }),
+        ),
+        (
             "a problem file that does not exist",
             Box::new(|| {
                 expect(
@@ -579,6 +845,43 @@ fn table() -> Vec<(&'static str, Check)> {
                     "2",
                 ],
                 "--window must be positive",
+            ),
+        ),
+        (
+            "CLI: exact friction for the spring-mass",
+            cli_says(
+                &["solve", "--case", "mass-spring", "--friction", "exact"],
+                "friction does not apply to the mass-spring case",
+            ),
+        ),
+        (
+            "CLI: exact friction with a smoothing scale",
+            cli_says(
+                &[
+                    "solve",
+                    "--case",
+                    "flexible-link",
+                    "--friction",
+                    "exact",
+                    "--eps",
+                    "0.1",
+                ],
+                "--eps is not supported with --friction exact",
+            ),
+        ),
+        (
+            "CLI: exact-friction sweep of another parameter",
+            cli_says(
+                &[
+                    "sweep",
+                    "--case",
+                    "flexible-link",
+                    "--friction",
+                    "exact",
+                    "--parameter",
+                    "m",
+                ],
+                "sweeps the link stiffness c only",
             ),
         ),
         (

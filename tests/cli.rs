@@ -101,6 +101,45 @@ fn solve_writes_the_plan_the_report_and_the_problem() {
 }
 
 #[test]
+fn solve_with_exact_friction_plans_a_forward_arc_then_rest() {
+    let out = scratch("exact");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "flexible-link",
+        "--friction",
+        "exact",
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stdout(&o).contains("J = 0.34659"), "{}", stdout(&o));
+    let report = json(&out.join("report.json"));
+    assert_eq!(report["converged"], true);
+    assert_eq!(report["friction"], "exact");
+    // J = 0.34660 to five digits; 0.3465962 to seven, checked to 1e-6 relative.
+    let cost = report["cost"].as_f64().expect("cost");
+    assert!(
+        ((cost - 0.346_596_2) / 0.346_596_2).abs() < 1e-6,
+        "J = {cost}"
+    );
+    assert!(report["residual_norm"].as_f64().expect("residual") < 1e-9);
+    assert_eq!(report["mode_check"]["consistent"], true, "{report}");
+    let arcs = report["arcs"].as_array().expect("arcs");
+    let modes: Vec<&str> = arcs
+        .iter()
+        .map(|a| a["mode"].as_str().expect("mode"))
+        .collect();
+    assert_eq!(modes, ["forward", "rest"]);
+    assert_eq!(arcs[0]["t_start"], 0.0);
+    assert_eq!(arcs[0]["t_end"], arcs[1]["t_start"]);
+    assert_eq!(arcs[1]["t_end"], 2.0);
+    let csv = std::fs::read_to_string(out.join("trajectory.csv")).expect("csv");
+    assert!(csv.starts_with("t,θm,θm',Γ,Γ',u\n"), "{:?}", csv.lines().next());
+    assert!(csv.lines().count() >= 402);
+}
+
+#[test]
 fn a_solve_that_does_not_converge_exits_1_after_writing_the_last_iterate() {
     let out = scratch("noconv");
     let o = desens(&[
@@ -342,6 +381,24 @@ fn reproduce_solves_both_test_cases_and_writes_a_summary() {
             assert!(out.join(dir).join(file).is_file(), "{dir}/{file}");
         }
     }
+    // Test case II: the nominal plan has exact friction, the robust one smoothed friction,
+    // and each says so.
+    let link = &summary["flexible-link"];
+    assert_eq!(link["nominal"]["friction"], "exact");
+    assert!(
+        link["robust"]["plan"]
+            .as_str()
+            .is_some_and(|p| p.contains("smoothed friction")),
+        "{}",
+        link["robust"]
+    );
+    assert!(out.join("flexible_link/nominal_trajectory.csv").is_file());
+    let csv = std::fs::read_to_string(out.join("flexible_link/sweep.csv")).expect("csv");
+    assert!(
+        csv.starts_with("c,nominal_exact_peak,robust_smoothed_peak"),
+        "{csv}"
+    );
+    assert_eq!(csv.lines().count(), 4);
     let cost = summary["mass-spring"]["robust"]["cost"]
         .as_f64()
         .expect("cost");

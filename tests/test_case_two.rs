@@ -5,6 +5,7 @@ use desens::cases::exact_friction::{self, ExactOptions};
 use desens::cases::mass_spring;
 use desens::cases::stick_slip::Mode;
 use desens::free_time::{Duration, free_time_problem};
+use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
 use desens::plant::{Plant, Scalar};
 use desens::problem::Boundary;
@@ -213,20 +214,34 @@ fn interior_point_constraints_split_the_motion() {
         y[2] = 1.0;
         y
     };
-    let s = MultiArc::default()
-        .solve(
-            &[arc(), arc()],
-            &rules,
-            &[Guess::Function(&g0), Guess::Function(&g1)],
-        )
-        .expect("solves");
-    assert!(s.converged());
-    let (t_half, j_half) = closed_form(d / 2.0, rho);
-    for a in &s.arcs {
-        let t = a.state(0.0)[2];
-        assert!((t - t_half).abs() < 1e-8 * t_half, "{t} vs {t_half}");
-        assert!((a.cost - j_half).abs() < 1e-8 * j_half);
+    // On an explicit and a stiff integrator.
+    let mut last = None;
+    for method in [Method::Tsit45, Method::Bdf] {
+        let solver = MultiArc::new(ShootingOptions {
+            integrator: IntegratorOptions {
+                method,
+                ..Default::default()
+            },
+            ..Default::default()
+        })
+        .expect("valid");
+        let s = solver
+            .solve(
+                &[arc(), arc()],
+                &rules,
+                &[Guess::Function(&g0), Guess::Function(&g1)],
+            )
+            .expect("solves");
+        assert!(s.converged(), "{method}");
+        let (t_half, j_half) = closed_form(d / 2.0, rho);
+        for a in &s.arcs {
+            let t = a.state(0.0)[2];
+            assert!((t - t_half).abs() < 1e-8 * t_half, "{method}: {t} vs {t_half}");
+            assert!((a.cost - j_half).abs() < 1e-8 * j_half, "{method}");
+        }
+        last = Some(s);
     }
+    let s = last.expect("ran");
     // The costate of v jumps at the junction (the multiplier of v(τ) = 0).
     let jump = s.arcs[1].evaluate(0.0)[4] - s.arcs[0].evaluate(1.0)[4];
     assert!(jump.abs() > 1e-3, "λ_v should jump, jumped by {jump}");

@@ -4,7 +4,8 @@
 use desens::analysis::{Output, Window, residual_spectrum};
 use desens::cases::exact_friction::{self, Arc, ExactFrictionError, ExactOptions, ExactPlan};
 use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration};
-use desens::cases::stick_slip::{Mode, StickSlipSimulation};
+use desens::cases::smoothed_friction::{SmoothedOptions, SmoothingModel, eps_continuation};
+use desens::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation};
 use serde_json::{Value, json};
 use std::error::Error;
 use std::fmt::Write as _;
@@ -153,7 +154,12 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
 
     eprintln!("  exact-friction robust plan (friction homotopy)");
     let start = Instant::now();
-    let robust_attempt = exact_friction::robust(&options);
+    // A coarser stall detection than the library default keeps the main job short.
+    let robust_attempt = exact_friction::robust(&ExactOptions {
+        min_step: 1e-3,
+        rest_insertion_step: 4e-3,
+        ..options.clone()
+    });
     let robust_ms = start.elapsed().as_secs_f64() * 1e3;
     let (robust, robust_status) = match robust_attempt {
         Ok(plan) => (Some(plan), json!({"status": "converged", "solve_ms": robust_ms})),
@@ -187,6 +193,48 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         }
     };
     let (one_mode, one_mode_ms) = timed(1, || exact_friction::robust_one_mode(&options))?;
+
+    // Smoothed-friction nominal plans by ε-continuation, each applied to the exact plant.
+    eprintln!("  smoothed-friction nominal plans (tanh, ε-continuation 10 → 0.01)");
+    let start = Instant::now();
+    let targets = [0.1, 0.03, 0.01];
+    let mut smoothed = Vec::new();
+    match eps_continuation(false, SmoothingModel::Tanh, &targets, &SmoothedOptions::default()) {
+        Ok(plans) => {
+            let p5 = FlexibleLink::default().parameters_with(&[("c", 5.0)])?;
+            for plan in &plans {
+                let sim = stick_slip::feed_forward(
+                    &plan.problem,
+                    &plan.solution,
+                    &p5,
+                    plan.solution.tf + RESIDUAL_WINDOW,
+                    &StickSlipOptions::default(),
+                )?;
+                let peak = peak_residual_vibration(&sim.trajectory, plan.solution.tf, 5.0);
+                println!(
+                    "smoothed nominal ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 5 it leaves {:.3e} rad",
+                    plan.eps,
+                    plan.cost(),
+                    plan.nodes.len() - 1,
+                    plan.solution.boundary_residual,
+                    peak
+                );
+                smoothed.push(json!({
+                    "eps": plan.eps,
+                    "friction": "tanh",
+                    "nominal_cost": plan.cost(),
+                    "nominal_boundary_residual": plan.solution.boundary_residual,
+                    "nominal_intervals": plan.nodes.len() - 1,
+                    "nominal_newton_iterations": plan.iterations,
+                    "nominal_peak_residual_exact_plant_c5": peak,
+                    "robust_cost": Value::Null,
+                    "robust_status": "not reached: the robust ε-chain folds near ε ≈ 0.7 (docs/paper-reproduction.md)",
+                }));
+            }
+        }
+        Err(e) => println!("smoothed ε-continuation failed: {e}"),
+    }
+    let smoothed_ms = start.elapsed().as_secs_f64() * 1e3;
 
     // Sweep of the peak residual vibration over c on the exact plant.
     eprintln!("  sweep over c on the exact plant with stiction");
@@ -389,7 +437,8 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         "robust_exact": robust_status,
         "nominal_moving": section(&moving, moving_ms, runs),
         "robust_one_mode": section(&one_mode, one_mode_ms, 1),
-        "smoothed": [],
+        "smoothed": smoothed,
+        "smoothed_ms": smoothed_ms,
         "sweep": {
             "parameter": "c",
             "values": values,

@@ -88,6 +88,14 @@ pub enum AnalysisError {
         /// Number of parameters.
         parameters: usize,
     },
+    /// An [`Output::State`] index is not a state of the plant.
+    #[error("output state index {index} out of range (the plant has {states} states)")]
+    StateIndex {
+        /// The index given.
+        index: usize,
+        /// Number of states.
+        states: usize,
+    },
     /// An input has the wrong size.
     #[error("dimension mismatch in {what}: expected {expected}, found {found}")]
     DimensionMismatch {

@@ -17,10 +17,31 @@ pub enum Output {
 }
 
 impl Output {
-    /// `y(x, p)`.
+    /// Checks the output against a plant with `n` states: a [`Output::State`] index must be
+    /// below `n` ([`AnalysisError::StateIndex`]), [`Output::Linear`] weights must number `n`
+    /// ([`AnalysisError::DimensionMismatch`]). [`residual_vibration`] and
+    /// [`super::residual_spectrum`] call it before evaluating anything.
+    pub fn validate(&self, n: usize) -> Result<(), AnalysisError> {
+        match self {
+            Output::State(i) if *i >= n => Err(AnalysisError::StateIndex {
+                index: *i,
+                states: n,
+            }),
+            Output::Linear(c) if c.len() != n => Err(AnalysisError::DimensionMismatch {
+                what: "output weights",
+                expected: n,
+                found: c.len(),
+            }),
+            _ => Ok(()),
+        }
+    }
+
+    /// `y(x, p)`. A [`Output::State`] index outside `x` gives NaN (check the output once with
+    /// [`Self::validate`] instead of testing every value); [`Output::Linear`] weights are
+    /// paired with the entries of `x` that exist.
     pub fn evaluate(&self, x: &[f64], parameters: &[f64]) -> f64 {
         match self {
-            Output::State(i) => x[*i],
+            Output::State(i) => x.get(*i).copied().unwrap_or(f64::NAN),
             Output::Linear(c) => c.iter().zip(x).map(|(a, b)| a * b).sum(),
             Output::Function(f) => f(x, parameters),
         }
@@ -81,6 +102,10 @@ pub struct ResidualVibration {
 /// critical points of the cubic are solved for) and so is the RMS (Gauss–Legendre, exact for the
 /// degree-6 square). A [`Output::Function`] is sampled at 16 points per step instead. The window
 /// is clipped to the trajectory's time span.
+///
+/// Errors: an invalid window duration ([`AnalysisError::InvalidOption`]), an output that does
+/// not fit the trajectory's state ([`Output::validate`]), a trajectory whose times, states and
+/// derivatives do not match ([`AnalysisError::DimensionMismatch`]).
 pub fn residual_vibration(
     trajectory: &Trajectory,
     from: f64,
@@ -88,18 +113,12 @@ pub fn residual_vibration(
     window: &ResidualWindow,
 ) -> Result<ResidualVibration, AnalysisError> {
     window.validate()?;
-    let to = from + window.duration;
-    let n = trajectory.states.first().map_or(0, |x| x.len());
-    let weights = window.output.weights(n);
-    if let Some(c) = &weights
-        && c.len() != n
-    {
-        return Err(AnalysisError::DimensionMismatch {
-            what: "output weights",
-            expected: n,
-            found: c.len(),
-        });
+    let n = trajectory.validate()?;
+    if !trajectory.times.is_empty() {
+        window.output.validate(n)?;
     }
+    let to = from + window.duration;
+    let weights = window.output.weights(n);
     let mut peak = 0.0_f64;
     let mut square = 0.0;
     let mut length = 0.0;

@@ -148,6 +148,8 @@ pub fn amplitude_spectrum(
 /// The amplitude spectrum of `output` over `[from, from + duration)`, sampled at `samples`
 /// uniform times `from + j·duration/samples` from the trajectory's dense output (so a window
 /// holding a whole number of periods is sampled exactly periodically).
+///
+/// The output is checked against the trajectory's state first ([`Output::validate`]).
 #[allow(clippy::too_many_arguments)]
 pub fn residual_spectrum(
     trajectory: &Trajectory,
@@ -164,6 +166,10 @@ pub fn residual_spectrum(
             name: "spectrum window duration",
             value: duration.to_string(),
         });
+    }
+    let n = trajectory.validate()?;
+    if !trajectory.times.is_empty() {
+        output.validate(n)?;
     }
     let dt = duration / samples.max(1) as f64;
     let signal: Vec<f64> = (0..samples)

@@ -16,11 +16,17 @@ use std::io::Write as _;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// `nominal` with entry `index` replaced by `value`.
-pub fn with_parameter(nominal: &[f64], index: usize, value: f64) -> Vec<f64> {
+/// `nominal` with entry `index` replaced by `value`; [`AnalysisError::ParameterIndex`] when
+/// `index` is not an entry of `nominal`.
+pub fn with_parameter(
+    nominal: &[f64],
+    index: usize,
+    value: f64,
+) -> Result<Vec<f64>, AnalysisError> {
+    check_index(nominal.len(), index)?;
     let mut p = nominal.to_vec();
     p[index] = value;
-    p
+    Ok(p)
 }
 
 /// A progress counter on stderr for long runs: `label: done/total`, redrawn in place about
@@ -106,7 +112,7 @@ where
     let points: Vec<Vec<f64>> = values
         .iter()
         .map(|&v| with_parameter(&nominal, index, v))
-        .collect();
+        .collect::<Result<_, _>>()?;
     evaluate_all(evaluator, &points, progress, &metric)
 }
 

@@ -247,6 +247,13 @@ impl ExactPlan {
                 }
             }
         }
+        if self.motion_end() > self.tf + 1e-9 {
+            return Err(format!(
+                "the motion ends at {:.4} s, after tf = {}",
+                self.motion_end(),
+                self.tf
+            ));
+        }
         if let Some(a) = self.arcs.last() {
             let x = a.solution.state(1.0);
             if (x[2] / kn).abs() > mu {
@@ -750,4 +757,154 @@ pub fn robust(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
         }
     }
     assemble(&pieces, 1.0, options.tf, residual, counters)
+}
+
+/// The arc structure of a smoothed-friction plan (real time, state `[θm, θm', Γ, Γ', …]`): where
+/// `|θm'| ≤ threshold` the motor is taken to rest, elsewhere it slides in the direction of `θm'`.
+/// Arcs shorter than `min_duration` are merged into their neighbours. The final rest (from the
+/// last sliding arc to `tf`) is not listed.
+pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<Arc> {
+    let samples = 4000;
+    let (t0, tf) = (plan.t0, plan.tf);
+    let mode_at = |t: f64| {
+        let w = plan.state(t)[1];
+        if w > threshold {
+            Mode::SlidingForward
+        } else if w < -threshold {
+            Mode::SlidingBackward
+        } else {
+            Mode::Stuck
+        }
+    };
+    let mut arcs: Vec<Arc> = Vec::new();
+    for i in 0..samples {
+        let (a, b) = (
+            t0 + (tf - t0) * i as f64 / samples as f64,
+            t0 + (tf - t0) * (i + 1) as f64 / samples as f64,
+        );
+        let mode = mode_at(0.5 * (a + b));
+        match arcs.last_mut() {
+            Some(last) if last.mode == mode => last.t_end = b,
+            _ => arcs.push(Arc {
+                mode,
+                t_start: a,
+                t_end: b,
+            }),
+        }
+    }
+    // Merge short arcs into the previous one (or the next, for the first).
+    let mut merged: Vec<Arc> = Vec::new();
+    for a in arcs {
+        if a.t_end - a.t_start < min_duration && !merged.is_empty() {
+            let last = merged.last_mut().expect("not empty");
+            last.t_end = a.t_end;
+        } else if let Some(last) = merged.last_mut().filter(|l| l.mode == a.mode) {
+            last.t_end = a.t_end;
+        } else {
+            merged.push(a);
+        }
+    }
+    // The start at rest belongs to the first sliding arc; a final rest is implicit.
+    if merged.len() > 1 && merged[0].mode == Mode::Stuck {
+        let first = merged.remove(0);
+        merged[0].t_start = first.t_start;
+    }
+    while merged.last().is_some_and(|a| a.mode == Mode::Stuck) {
+        merged.pop();
+    }
+    merged
+}
+
+/// The robust exact-friction plan with the arc structure `arcs` (as from [`structure_of`] on a
+/// smoothed robust plan), solved directly by multi-arc shooting from the smoothed plan `guess`
+/// (real time, augmented with the sensitivities w.r.t. `c`). Reversals and stops get
+/// `θm' = 0` and `∂θm'/∂c = 0`; breakaways from a rest are continuous.
+pub fn robust_from_structure(
+    arcs: &[Arc],
+    guess: &Solution,
+    options: &ExactOptions,
+) -> Result<ExactPlan, ExactFrictionError> {
+    if arcs.is_empty() || guess.augmented_states() != 8 {
+        return Err(ExactFrictionError::Robust(
+            "need at least one arc and a robust smoothed guess (8 augmented states)".into(),
+        ));
+    }
+    let problems: Vec<Problem<ArcPlant>> = arcs
+        .iter()
+        .map(|a| {
+            let friction = if a.mode == Mode::Stuck {
+                Friction::Held
+            } else {
+                Friction::Sliding {
+                    sign: a.mode.sign(),
+                }
+            };
+            mode_problem(friction, Duration::Free, true)
+        })
+        .collect::<Result<_, _>>()?;
+    let junctions: Vec<Vec<Junction>> = arcs
+        .windows(2)
+        .map(|w| {
+            if w[0].mode == Mode::Stuck {
+                exit_rules()
+            } else {
+                junction_rules(0.0)
+            }
+        })
+        .collect();
+    let guess_fns: Vec<_> = arcs
+        .iter()
+        .map(|a| {
+            let (ta, duration) = (a.t_start, a.t_end - a.t_start);
+            let stuck = a.mode == Mode::Stuck;
+            move |s: f64| {
+                let y = guess.evaluate(ta + s * duration);
+                let mut z = DVector::zeros(20);
+                for i in 0..4 {
+                    z[i] = y[i];
+                    z[5 + i] = y[4 + i];
+                    z[10 + i] = y[8 + i];
+                    z[15 + i] = y[12 + i];
+                }
+                if stuck {
+                    z[1] = 0.0;
+                    z[6] = 0.0;
+                }
+                z[4] = duration;
+                z
+            }
+        })
+        .collect();
+    let guesses: Vec<Guess> = guess_fns.iter().map(|g| Guess::Function(g)).collect();
+    let solver = MultiArc::new(options.multi_arc.clone())?;
+    let s = solver.solve(&problems, &junctions, &guesses)?;
+    if !s.converged() {
+        return Err(ExactFrictionError::NotConverged {
+            stage: "robust multi-arc plan from the smoothed structure",
+            residual: s.residual_norm,
+        });
+    }
+    let mut plan_arcs = Vec::with_capacity(arcs.len());
+    let mut t = 0.0;
+    let mut cost = 0.0;
+    for ((a, problem), solution) in arcs.iter().zip(problems).zip(s.arcs) {
+        let duration = solution.state(0.0)[4];
+        cost += solution.cost;
+        plan_arcs.push(SlidingArc {
+            mode: a.mode,
+            t_start: t,
+            duration,
+            problem,
+            solution,
+        });
+        t += duration;
+    }
+    Ok(ExactPlan {
+        arcs: plan_arcs,
+        tf: options.tf,
+        cost,
+        residual_norm: s.residual_norm,
+        counters: s.counters,
+        robust: true,
+    })
 }

@@ -5,10 +5,12 @@
 //!   Coulomb friction.
 //! * [`exact_friction`]: test case II planned with exact friction, as multi-arc problems of
 //!   sliding arcs and rest.
+//! * [`smoothed_friction`]: test case II with smoothed friction at small `ε`, by `ε`-continuation.
 //! * [`stick_slip`]: test case II's real plant, exact Coulomb friction with stiction, simulated
 //!   with events.
 
 pub mod exact_friction;
 pub mod flexible_link;
 pub mod mass_spring;
+pub mod smoothed_friction;
 pub mod stick_slip;

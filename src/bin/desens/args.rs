@@ -25,18 +25,22 @@ pub struct Cli {
 pub enum Command {
     /// Solve the optimal-control problem of a built-in case or a problem file: the nominal plan,
     /// or with --robust the desensitized one. Writes problem.json, solution.json (the plan, or
-    /// the last iterate), report.json and trajectory.csv to --out.
+    /// the last iterate), report.json and trajectory.csv to --out. With --friction exact
+    /// (flexible link): report.json (cost, arcs, residual, mode check) and trajectory.csv.
     Solve(SolveArgs),
     /// Residual vibration of the nominal and the robust plan against one plant parameter
     /// (peak and RMS of the case's output over a window after tf). Writes sweep.csv and
-    /// sweep.json to --out.
+    /// sweep.json to --out. With --friction exact: the peak of |Γ|/c after tf on the
+    /// stick–slip plant against c.
     Sweep(SweepArgs),
     /// Feed a saved plan (a solution.json written by `solve`) forward to a plant with perturbed
     /// parameters and report its residual vibration. Writes simulation.csv and residual.json to
     /// --out.
     Simulate(SimulateArgs),
     /// Reproduce the paper: nominal and robust plans of both test cases and their residual
-    /// vibration sweeps (test case II with smoothed tanh friction), with summary.json.
+    /// vibration sweeps, with summary.json. Test case II: the nominal plan with exact friction
+    /// (swept on the stick–slip plant) and the robust plan with smoothed tanh friction (swept
+    /// on the smoothed plant), each labelled in the output.
     Reproduce(ReproduceArgs),
 }
 
@@ -80,13 +84,18 @@ pub enum IntegratorArg {
     TrBdf2,
 }
 
-/// Friction smoothings of the flexible link.
-#[derive(Clone, Copy, Debug, ValueEnum)]
+/// Friction models of the flexible link.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum FrictionArg {
-    /// tanh(θm'/ε).
+    /// Smoothed: tanh(θm'/ε).
     Tanh,
-    /// θm'/√(θm'² + ε²).
+    /// Smoothed: θm'/√(θm'² + ε²).
     Sqrt,
+    /// Exact sign(θm') with stiction: plans are sequences of sliding arcs and rest, solved
+    /// as multi-arc problems with the switching times as unknowns, and evaluated on the
+    /// event-driven stick–slip plant. Only the built-in test case II (with --tf and --nodes)
+    /// is supported; the robust homotopy may stall (exit status 1, last good plan written).
+    Exact,
 }
 
 /// Which problem, and how to solve it: a built-in case or a problem file, with overrides.
@@ -145,7 +154,7 @@ pub struct ProblemArgs {
         allow_hyphen_values = true
     )]
     pub xf: Option<Vec<BoundarySpec>>,
-    /// Friction smoothing of the flexible link (default tanh).
+    /// Friction model of the flexible link (default tanh smoothing).
     #[arg(long, value_enum)]
     pub friction: Option<FrictionArg>,
     /// Velocity scale ε of the friction smoothing [rad/s] (default 2: smaller values need

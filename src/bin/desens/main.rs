@@ -11,6 +11,7 @@
 //! one-line message on stderr and no output files.
 
 mod args;
+mod exact;
 mod output;
 
 use args::{
@@ -22,6 +23,8 @@ use desens::analysis::{
     AnalysisError, Evaluator, FeedForward, Output as ResponseOutput, ResidualVibration,
     ResidualWindow, residual_vibration, sweep,
 };
+use desens::cases::exact_friction::ExactOptions;
+use desens::cases::flexible_link::RESIDUAL_WINDOW;
 use desens::collocation::CollocationError;
 use desens::continuation::{ContinuationError, ContinuationRecord};
 use desens::error::{Error, FileError, ProblemError, ShootingError};
@@ -45,7 +48,7 @@ use std::time::Instant;
 
 /// Why a command failed, and so its exit status.
 #[derive(Debug)]
-enum Failure {
+pub(crate) enum Failure {
     /// Bad arguments or a bad file: status 2.
     Input(String),
     /// Non-convergence or numerical breakdown: status 1.
@@ -69,7 +72,11 @@ impl Failure {
 /// True when an error is the caller's (invalid input) rather than the numerics'.
 fn is_input_error(e: &Error) -> bool {
     match e {
-        Error::Problem(_) | Error::File(_) | Error::Io { .. } | Error::Json { .. } => true,
+        Error::Problem(_)
+        | Error::File(_)
+        | Error::Solution(_)
+        | Error::Io { .. }
+        | Error::Json { .. } => true,
         Error::Integration(e) => matches!(e, IntegrationError::InvalidOption { .. }),
         Error::Nonlinear(e) => matches!(e, NonlinearError::InvalidOption { .. }),
         Error::Shooting(e) => matches!(
@@ -97,6 +104,7 @@ fn is_input_analysis_error(e: &AnalysisError) -> bool {
         AnalysisError::InvalidOption { .. }
             | AnalysisError::DimensionMismatch { .. }
             | AnalysisError::ParameterIndex { .. }
+            | AnalysisError::StateIndex { .. }
     )
 }
 
@@ -206,7 +214,9 @@ fn problem_file(args: &ProblemArgs, fallback: Option<&Path>) -> Result<ProblemFi
     if let Some(xf) = &args.xf {
         spec.terminal = Some(xf.clone());
     }
-    if args.friction.is_some() || args.eps.is_some() {
+    // Exact friction is planned by its own module (`exact`), not through a problem file.
+    if (args.friction.is_some() && args.friction != Some(FrictionArg::Exact)) || args.eps.is_some()
+    {
         let current = match case {
             Case::MassSpring => spec.plant.friction,
             Case::FlexibleLink => Some(spec.plant.friction.unwrap_or_default()),
@@ -219,7 +229,7 @@ fn problem_file(args: &ProblemArgs, fallback: Option<&Path>) -> Result<ProblemFi
         let eps = args.eps.unwrap_or(eps_now);
         let sqrt = match args.friction {
             Some(FrictionArg::Sqrt) => true,
-            Some(FrictionArg::Tanh) => false,
+            Some(FrictionArg::Tanh | FrictionArg::Exact) => false,
             None => matches!(current, Some(FrictionSpec::Sqrt { .. })),
         };
         spec.plant.friction = Some(if sqrt {
@@ -478,7 +488,7 @@ fn trajectory_csv<P: Plant + Clone>(problem: &Problem<P>, plan: &Solution) -> St
     text
 }
 
-fn json_bytes(value: &impl serde::Serialize) -> Vec<u8> {
+pub(crate) fn json_bytes(value: &impl serde::Serialize) -> Vec<u8> {
     serde_json::to_vec_pretty(value).unwrap_or_default()
 }
 
@@ -507,6 +517,9 @@ fn print_summary(label: &str, planned: &Planned, u0: &[f64]) {
 
 fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
     check_out(args.out.as_deref())?;
+    if exact::requested(&args.problem) {
+        return exact::solve(args);
+    }
     let spec = problem_file(&args.problem, None)?;
     let built = spec.build()?;
     let guess = args.guess.as_deref().map(load_solution).transpose()?;
@@ -663,6 +676,25 @@ fn sweep_values(
     Ok(values)
 }
 
+/// Solves `built` and, when it converged, sweeps the residual vibration of its plan.
+fn plan_and_sweep(
+    built: &BuiltProblem,
+    case: Case,
+    index: usize,
+    values: &[f64],
+    window: &ResidualWindow,
+) -> Result<(Planned, Vec<ResidualVibration>, Value), Failure> {
+    on_case!(&built.problem, p => {
+        let planned = plan(p, &built.solver, &built.robust, None)?;
+        let report = report(p, case, &planned);
+        if !planned.converged {
+            return Ok((planned, Vec::new(), report));
+        }
+        let rows = sweep_plan(p, &planned.plan, index, values, window)?;
+        Ok((planned, rows, report))
+    })
+}
+
 /// Solves the nominal and the robust plan of `spec` and sweeps both.
 fn study(
     spec: &ProblemFile,
@@ -693,17 +725,7 @@ fn study(
         .iter()
         .position(|n| *n == parameter)
         .unwrap_or_default();
-    let run = |built: &BuiltProblem| -> Result<(Planned, Vec<ResidualVibration>, Value), Failure> {
-        on_case!(&built.problem, p => {
-            let planned = plan(p, &built.solver, &built.robust, None)?;
-            let report = report(p, case, &planned);
-            if !planned.converged {
-                return Ok((planned, Vec::new(), report));
-            }
-            let rows = sweep_plan(p, &planned.plan, index, &values, &residual_window)?;
-            Ok((planned, rows, report))
-        })
-    };
+    let run = |built: &BuiltProblem| plan_and_sweep(built, case, index, &values, &residual_window);
     let (nominal, nominal_sweep, nominal_report) = run(&nominal_built)?;
     let (robust, robust_sweep, robust_report) = run(&robust_built)?;
     let peaks = |rows: &[ResidualVibration]| rows.iter().map(|r| r.peak).collect::<Vec<_>>();
@@ -812,6 +834,9 @@ impl Study {
 
 fn sweep_command(args: &SweepArgs) -> Result<(), Failure> {
     check_out(args.out.as_deref())?;
+    if exact::requested(&args.problem) {
+        return sweep_exact(args);
+    }
     let spec = problem_file(&args.problem, None)?;
     let result = study(
         &spec,
@@ -831,6 +856,88 @@ fn sweep_command(args: &SweepArgs) -> Result<(), Failure> {
     }
     match result.failure() {
         Some(f) => Err(Failure::Solve(f)),
+        None => Ok(()),
+    }
+}
+
+/// `sweep --friction exact`: the peak residual of the exact nominal and robust plans against
+/// `c` on the stick–slip plant.
+fn sweep_exact(args: &SweepArgs) -> Result<(), Failure> {
+    let options = exact::options(&args.problem)?;
+    if let Some(p) = args.parameter.as_deref().filter(|p| *p != "c") {
+        return Err(Failure::Input(format!(
+            "--friction exact sweeps the link stiffness c only, not {p:?}"
+        )));
+    }
+    exact::check_window(args.window)?;
+    let spec = ProblemFile::for_case(Case::FlexibleLink);
+    let values = sweep_values(&spec, "c", args.from, args.to, args.points)?;
+    let nominal = exact::plan(&options, false)?;
+    println!("{}", exact::summary_line(&nominal));
+    let nominal_peaks = exact::sweep_peaks(&nominal.plan, &values)?;
+    let robust = exact::plan(&options, true)?;
+    println!("{}", exact::summary_line(&robust));
+    let robust_peaks = if robust.converged {
+        exact::sweep_peaks(&robust.plan, &values)?
+    } else {
+        Vec::new()
+    };
+    let column = |peaks: &[f64], i: usize| peaks.get(i).copied().unwrap_or(f64::NAN);
+    println!(
+        "peak residual max |Γ|/c over {RESIDUAL_WINDOW} s after tf on the stick–slip plant:\n{:>12} {:>14} {:>14}",
+        "c", "nominal peak", "robust peak"
+    );
+    let stride = (values.len() / 10).max(1);
+    for i in (0..values.len()).step_by(stride) {
+        println!(
+            "{:>12.6} {:>14.6e} {:>14.6e}",
+            values[i],
+            column(&nominal_peaks, i),
+            column(&robust_peaks, i)
+        );
+    }
+    if let Some(dir) = &args.out {
+        let mut csv = String::from("c,nominal_peak,robust_peak\n");
+        for (i, v) in values.iter().enumerate() {
+            let _ = writeln!(
+                csv,
+                "{v},{},{}",
+                column(&nominal_peaks, i),
+                column(&robust_peaks, i)
+            );
+        }
+        let summary = json!({
+            "case": Case::FlexibleLink.name(),
+            "friction": "exact",
+            "nominal": exact::report(&nominal),
+            "robust": exact::report(&robust),
+            "sweep": {
+                "parameter": "c",
+                "values": values,
+                "window_s": RESIDUAL_WINDOW,
+                "metric": "max |Γ|/c over [tf, tf + window] on the stick–slip plant",
+                "nominal_peak": nominal_peaks,
+                "robust_peak": robust_peaks,
+            },
+        });
+        let mut out = Output::new(dir);
+        out.stage("sweep.csv", csv.as_bytes())?;
+        out.stage("sweep.json", &json_bytes(&summary))?;
+        out.stage(
+            "nominal_trajectory.csv",
+            exact::trajectory_csv(&nominal.plan).as_bytes(),
+        )?;
+        out.stage(
+            "robust_trajectory.csv",
+            exact::trajectory_csv(&robust.plan).as_bytes(),
+        )?;
+        out.commit()?;
+        println!("results in {}", dir.display());
+    }
+    match robust.failure.filter(|_| !robust.converged) {
+        Some(f) => Err(Failure::Solve(format!(
+            "{f}; the robust plan was not swept"
+        ))),
         None => Ok(()),
     }
 }
@@ -953,6 +1060,14 @@ fn reproduce_command(args: &ReproduceArgs) -> Result<(), Failure> {
             case.uncertain_parameter()
         );
         let spec = ProblemFile::for_case(case);
+        if matches!(case, Case::FlexibleLink) {
+            let (summary, failure) = reproduce_flexible_link(&spec, args.points, &mut out, prefix)?;
+            if let Some(f) = failure {
+                failures.push(format!("{case}: {f}"));
+            }
+            sections.insert(case.name().to_string(), summary);
+            continue;
+        }
         let result = study(&spec, None, None, None, args.points, None)?;
         result.print();
         out.stage(&format!("{prefix}problem.json"), spec.to_json().as_bytes())?;
@@ -976,4 +1091,94 @@ fn reproduce_command(args: &ReproduceArgs) -> Result<(), Failure> {
     } else {
         Err(Failure::Solve(failures.join("; ")))
     }
+}
+
+/// Test case II of `reproduce`: the nominal plan with exact friction, swept on the stick–slip
+/// plant, and the robust plan with the smoothed friction of `spec` (the robust exact-friction
+/// homotopy does not finish yet), swept on the smoothed plant. Every entry of the summary says
+/// which plan and which plant it is.
+fn reproduce_flexible_link(
+    spec: &ProblemFile,
+    points: usize,
+    out: &mut Output,
+    prefix: &str,
+) -> Result<(Value, Option<String>), Failure> {
+    let case = Case::FlexibleLink;
+    let values = sweep_values(spec, "c", None, None, points)?;
+    let nominal = exact::plan(&ExactOptions::default(), false)?;
+    println!("{}", exact::summary_line(&nominal));
+    let nominal_peaks = exact::sweep_peaks(&nominal.plan, &values)?;
+    let mut robust_spec = spec.clone();
+    robust_spec.desensitize = vec![case.uncertain_parameter().to_string()];
+    let robust_built = robust_spec.build()?;
+    let window = ResidualWindow {
+        output: response_output(case),
+        duration: case.residual_window(),
+    };
+    let (robust, robust_sweep, mut robust_report) =
+        plan_and_sweep(&robust_built, case, 0, &values, &window)?;
+    let smoothing = match spec.plant.friction.unwrap_or_default() {
+        FrictionSpec::Tanh { eps } => format!("tanh(θm'/ε), ε = {eps}"),
+        FrictionSpec::Sqrt { eps } => format!("θm'/√(θm'² + ε²), ε = {eps}"),
+    };
+    let robust_label = format!("robust w.r.t. c, smoothed friction {smoothing}");
+    let robust_plant = format!("the smoothed plant ({smoothing})");
+    let exact_plant = "the stick–slip plant (exact friction with stiction)";
+    robust_report["plan"] = json!(robust_label);
+    robust_report["evaluated_on"] = json!(robust_plant);
+    let mut nominal_report = exact::report(&nominal);
+    nominal_report["evaluated_on"] = json!(exact_plant);
+    println!(
+        "{robust_label}: {} — J = {:.10}, {:.3} s",
+        if robust.converged {
+            "converged"
+        } else {
+            "NOT converged"
+        },
+        robust.plan.cost,
+        robust.seconds
+    );
+    let mut csv = String::from("c,nominal_exact_peak,robust_smoothed_peak,robust_smoothed_rms\n");
+    let nan = ResidualVibration {
+        peak: f64::NAN,
+        rms: f64::NAN,
+    };
+    for (i, v) in values.iter().enumerate() {
+        let r = robust_sweep.get(i).unwrap_or(&nan);
+        let _ = writeln!(csv, "{v},{},{},{}", nominal_peaks[i], r.peak, r.rms);
+    }
+    let summary = json!({
+        "case": case.name(),
+        "nominal": nominal_report,
+        "robust": robust_report,
+        "sweep": {
+            "parameter": "c",
+            "values": values,
+            "window_s": window.duration,
+            "nominal_peak": nominal_peaks,
+            "nominal_evaluated_on": exact_plant,
+            "robust_peak": robust_sweep.iter().map(|r| r.peak).collect::<Vec<_>>(),
+            "robust_evaluated_on": robust_plant,
+        },
+    });
+    out.stage(
+        &format!("{prefix}problem.json"),
+        robust_spec.to_json().as_bytes(),
+    )?;
+    out.stage(
+        &format!("{prefix}nominal.json"),
+        &json_bytes(&nominal_report),
+    )?;
+    out.stage(
+        &format!("{prefix}nominal_trajectory.csv"),
+        exact::trajectory_csv(&nominal.plan).as_bytes(),
+    )?;
+    out.stage(
+        &format!("{prefix}robust.json"),
+        &solution_bytes(&robust.plan)?,
+    )?;
+    out.stage(&format!("{prefix}sweep.csv"), csv.as_bytes())?;
+    out.stage(&format!("{prefix}sweep.json"), &json_bytes(&summary))?;
+    let failure = robust.failure.clone().filter(|_| !robust.converged);
+    Ok((summary, failure))
 }
