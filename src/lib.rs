@@ -23,7 +23,7 @@
 //! | [`collocation`] | Lobatto IIIA collocation with residual control and mesh refinement (as `solve_bvp`) |
 //! | [`continuation`] | adaptive homotopy driver that keeps the last good solution |
 //! | [`robust`] | nominal solve, embedding, and the σ-ramp of `S(tf)` to the robust plan |
-//! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde |
+//! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde, with structural validation on reading |
 //! | [`simulate`] | feed-forward evaluation of a plan on a perturbed plant |
 //! | [`analysis`] | robustness analysis: residual vibration, energy sensitivity (forward and adjoint), spectra, parallel sweeps, Monte Carlo, ZV/ZVD shapers |
 //! | [`cases`] | the paper's test cases as ready-made plants |

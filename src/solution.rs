@@ -306,7 +306,10 @@ impl Solution {
     /// exact to the accuracy of the dense output.
     ///
     /// A solution of another problem (other numbers of states, controls or desensitized
-    /// parameters) gives [`crate::pmp::PmpError::DimensionMismatch`].
+    /// parameters) gives [`crate::pmp::PmpError::DimensionMismatch`]. These checks are O(1),
+    /// as this runs at every step of a feed-forward simulation; the knots themselves are
+    /// checked by [`Self::validate`] (a defective knot evaluates to NaN, which gives
+    /// [`crate::pmp::PmpError::NonFinite`] here).
     pub fn control<P: crate::plant::Plant>(
         &self,
         problem: &crate::problem::Problem<P>,
@@ -327,9 +330,6 @@ impl Solution {
                 system.controls(),
                 self.controls,
             ));
-        }
-        if let Some(k) = self.knots.iter().find(|k| k.y.len() != system.dimension()) {
-            return Err(mismatch("solution knot y", system.dimension(), k.y.len()));
         }
         if self.dimension() != system.dimension() {
             return Err(mismatch(

@@ -528,7 +528,8 @@ fn the_robust_chain_runs_on_collocation_and_agrees_with_shooting() {
     use desens::robust::{RobustOptions, solve_robust, solve_robust_with};
     let problem = mass_spring::problem(true).expect("valid");
     let options = RobustOptions::default();
-    let by_shooting = solve_robust(&problem, &MultipleShooting::default(), &options).expect("solves");
+    let by_shooting =
+        solve_robust(&problem, &MultipleShooting::default(), &options).expect("solves");
     let by_collocation = solve_robust_with(
         &problem,
         &collocation(CollocationOptions::default()),
@@ -538,7 +539,10 @@ fn the_robust_chain_runs_on_collocation_and_agrees_with_shooting() {
     assert!(by_collocation.robust.converged());
     assert!(by_collocation.robust.method.contains("collocation"));
     let (a, b) = (by_shooting.robust.cost, by_collocation.robust.cost);
-    assert!((a - b).abs() < 1e-7 * a, "J: shooting {a} vs collocation {b}");
+    assert!(
+        (a - b).abs() < 1e-7 * a,
+        "J: shooting {a} vs collocation {b}"
+    );
     let (ua, ub) = (
         u0(&problem, &by_shooting.robust),
         u0(&problem, &by_collocation.robust),

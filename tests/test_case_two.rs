@@ -66,8 +66,8 @@ fn line_guess(d: f64, duration: f64) -> impl Fn(f64) -> DVector<f64> {
 fn free_time_matches_the_closed_form_optimal_duration() {
     let (d, rho) = (2.0, 0.3);
     let plant = TimedDoubleIntegrator { rho };
-    let problem = free_time_problem(plant, 0.0, Duration::Free, &[0.0, 0.0], &[d, 0.0], &[])
-        .expect("valid");
+    let problem =
+        free_time_problem(plant, 0.0, Duration::Free, &[0.0, 0.0], &[d, 0.0], &[]).expect("valid");
     let guess = line_guess(d, 1.0);
     let s = MultipleShooting::default()
         .solve(&problem, &Guess::Function(&guess))
@@ -161,7 +161,10 @@ fn multi_arc_with_continuous_junctions_reproduces_the_single_arc() {
     let (t_star, j_star) = closed_form(d, rho);
     let total: f64 = s.arcs.iter().map(|a| a.state(0.0)[2]).sum();
     let cost: f64 = s.arcs.iter().map(|a| a.cost).sum();
-    assert!((total - t_star).abs() < 1e-8 * t_star, "{total} vs {t_star}");
+    assert!(
+        (total - t_star).abs() < 1e-8 * t_star,
+        "{total} vs {t_star}"
+    );
     assert!((cost - j_star).abs() < 1e-8 * j_star, "{cost} vs {j_star}");
     assert!(s.junction_residual < 1e-9);
     // Wrong numbers of junction rules are typed errors.
@@ -236,7 +239,10 @@ fn interior_point_constraints_split_the_motion() {
         let (t_half, j_half) = closed_form(d / 2.0, rho);
         for a in &s.arcs {
             let t = a.state(0.0)[2];
-            assert!((t - t_half).abs() < 1e-8 * t_half, "{method}: {t} vs {t_half}");
+            assert!(
+                (t - t_half).abs() < 1e-8 * t_half,
+                "{method}: {t} vs {t_half}"
+            );
             assert!((a.cost - j_half).abs() < 1e-8 * j_half, "{method}");
         }
         last = Some(s);
@@ -262,7 +268,12 @@ fn a_linear_sensitivity_condition_equals_the_matching_fixed_and_free_conditions(
     let a = solver.solve(&linear, &Guess::Default).expect("solves");
     let b = solver.solve(&split, &Guess::Default).expect("solves");
     assert!(a.converged() && b.converged());
-    assert!((a.cost - b.cost).abs() < 1e-9 * b.cost, "{} vs {}", a.cost, b.cost);
+    assert!(
+        (a.cost - b.cost).abs() < 1e-9 * b.cost,
+        "{} vs {}",
+        a.cost,
+        b.cost
+    );
     let (ya, yb) = (a.evaluate(0.0), b.evaluate(0.0));
     assert!((ya - yb).amax() < 1e-7);
     // And it is a real relaxation of S(tf) = 0.
@@ -315,8 +326,12 @@ fn exact_friction_nominal_plan_moves_then_rests() {
         .collect();
     assert!((costs[1] - plan.cost).abs() < 1e-9);
     assert!(costs[0] > plan.cost && costs[2] > plan.cost);
-    let vertex = t_star - h * (costs[2] - costs[0]) / (2.0 * (costs[2] - 2.0 * costs[1] + costs[0]));
-    assert!((vertex - t_star).abs() < 1e-4, "vertex {vertex} vs T* {t_star}");
+    let vertex =
+        t_star - h * (costs[2] - costs[0]) / (2.0 * (costs[2] - 2.0 * costs[1] + costs[0]));
+    assert!(
+        (vertex - t_star).abs() < 1e-4,
+        "vertex {vertex} vs T* {t_star}"
+    );
     // The plan that moves all the time is only a local extremal: it costs more.
     let moving = exact_friction::nominal_moving(&options).expect("solves");
     assert!(moving.cost > plan.cost + 0.05);
@@ -333,7 +348,11 @@ fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
     // The plant ends held at the target, after exactly one breakaway and one stick.
     assert_eq!(sim.final_mode, Mode::Stuck);
     let xf = sim.final_state();
-    assert!((xf[0] - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "θm = {}", xf[0]);
+    assert!(
+        (xf[0] - std::f64::consts::FRAC_PI_2).abs() < 1e-6,
+        "θm = {}",
+        xf[0]
+    );
     let stick = sim
         .switches
         .iter()

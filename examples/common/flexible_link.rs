@@ -68,7 +68,10 @@ fn section(plan: &ExactPlan, solve_ms: f64, runs: usize) -> Value {
 }
 
 /// Peak residual vibration and `E(tf)` of `plan` on the exact plant with stiffness `c`.
-fn evaluate(plan: &ExactPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
+fn evaluate(
+    plan: &ExactPlan,
+    c: f64,
+) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
     let sim = plan.simulate(c)?;
     let peak = peak_residual_vibration(&sim.trajectory, plan.tf, c);
     let p = FlexibleLink::default()
@@ -103,7 +106,8 @@ fn sweep_c(plan: &ExactPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFri
 }
 
 fn write_plan_csv(path: &Path, plan: &ExactPlan) -> Result<(), Box<dyn Error>> {
-    let mut text = String::from("t,theta_m,dtheta_m,Gamma,dGamma,u,S_theta_m,S_dtheta_m,S_Gamma,S_dGamma\n");
+    let mut text =
+        String::from("t,theta_m,dtheta_m,Gamma,dGamma,u,S_theta_m,S_dtheta_m,S_Gamma,S_dGamma\n");
     for i in 0..=800 {
         let t = plan.tf * i as f64 / 800.0;
         let x = plan.state(t);
@@ -162,7 +166,10 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     });
     let robust_ms = start.elapsed().as_secs_f64() * 1e3;
     let (robust, robust_status) = match robust_attempt {
-        Ok(plan) => (Some(plan), json!({"status": "converged", "solve_ms": robust_ms})),
+        Ok(plan) => (
+            Some(plan),
+            json!({"status": "converged", "solve_ms": robust_ms}),
+        ),
         Err(ExactFrictionError::Stalled {
             lambda,
             step,
@@ -199,7 +206,12 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     let start = Instant::now();
     let targets = [0.1, 0.03, 0.01];
     let mut smoothed = Vec::new();
-    match eps_continuation(false, SmoothingModel::Tanh, &targets, &SmoothedOptions::default()) {
+    match eps_continuation(
+        false,
+        SmoothingModel::Tanh,
+        &targets,
+        &SmoothedOptions::default(),
+    ) {
         Ok(plans) => {
             let p5 = FlexibleLink::default().parameters_with(&[("c", 5.0)])?;
             for plan in &plans {
@@ -317,7 +329,11 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     }
     let columns: Vec<(&str, &Vec<f64>)> = plans.iter().map(|(n, _)| *n).zip(peaks.iter()).collect();
     write_sweep_csv(&out.join("sweep_c.csv"), "c", &values, &columns)?;
-    let gcols: Vec<(&str, &Vec<f64>)> = plans.iter().map(|(n, _)| *n).zip(gradients.iter()).collect();
+    let gcols: Vec<(&str, &Vec<f64>)> = plans
+        .iter()
+        .map(|(n, _)| *n)
+        .zip(gradients.iter())
+        .collect();
     write_sweep_csv(&out.join("dE_dc.csv"), "c", &grad_values, &gcols)?;
 
     // Figures.

@@ -131,26 +131,18 @@ pub struct ExactPlan {
 impl ExactPlan {
     /// End of the motion (start of the final rest) [s].
     pub fn motion_end(&self) -> f64 {
-        self.arcs
-            .last()
-            .map_or(0.0, |a| a.t_start + a.duration)
+        self.arcs.last().map_or(0.0, |a| a.t_start + a.duration)
     }
 
     fn locate(&self, t: f64) -> Option<(&SlidingArc, f64)> {
-        let a = self
-            .arcs
-            .iter()
-            .find(|a| t <= a.t_start + a.duration)?;
+        let a = self.arcs.iter().find(|a| t <= a.t_start + a.duration)?;
         Some((a, ((t - a.t_start) / a.duration).clamp(0.0, 1.0)))
     }
 
     /// The planned control `u(t)` [V]; `0` on the final rest.
     pub fn control(&self, t: f64) -> f64 {
         match self.locate(t) {
-            Some((a, s)) => a
-                .solution
-                .control(&a.problem, s)
-                .map_or(f64::NAN, |u| u[0]),
+            Some((a, s)) => a.solution.control(&a.problem, s).map_or(f64::NAN, |u| u[0]),
             None => 0.0,
         }
     }
@@ -195,10 +187,7 @@ impl ExactPlan {
 
     /// Times where the control may jump (the arc ends).
     pub fn breakpoints(&self) -> Vec<f64> {
-        self.arcs
-            .iter()
-            .map(|a| a.t_start + a.duration)
-            .collect()
+        self.arcs.iter().map(|a| a.t_start + a.duration).collect()
     }
 
     /// Checks that the plan is consistent with the exact plant with stiction: the motor breaks
@@ -214,9 +203,12 @@ impl ExactPlan {
                 for j in 0..=400 {
                     let s = j as f64 / 400.0;
                     let x = a.solution.state(s);
-                    let u = a.solution.control(&a.problem, s).map_err(|e| e.to_string())?[0];
+                    let u = a
+                        .solution
+                        .control(&a.problem, s)
+                        .map_err(|e| e.to_string())?[0];
                     let drive = u - x[2] / kn;
-                    if drive.abs() > mu || x[1] != 0.0 {
+                    if drive.abs() > mu || x[1].abs() > 1e-9 {
                         return Err(format!(
                             "rest arc {i} is not held at t = {:.4} (net drive {drive:.4} V, θm' = {:.3e})",
                             a.t_start + s * a.duration,
@@ -227,7 +219,10 @@ impl ExactPlan {
                 continue;
             }
             let x = a.solution.state(0.0);
-            let u = a.solution.control(&a.problem, 0.0).map_err(|e| e.to_string())?[0];
+            let u = a
+                .solution
+                .control(&a.problem, 0.0)
+                .map_err(|e| e.to_string())?[0];
             let drive = u - x[2] / kn;
             if sign * drive <= mu {
                 return Err(format!(
@@ -454,7 +449,13 @@ pub fn robust_one_mode(options: &ExactOptions) -> Result<ExactPlan, ExactFrictio
         .map_err(|e| ExactFrictionError::Robust(e.to_string()))?;
     let mut counters = nominal_plan.counters;
     counters.add(&plan.counters);
-    Ok(one_arc_plan(robust, plan.robust, options.tf, true, counters))
+    Ok(one_arc_plan(
+        robust,
+        plan.robust,
+        options.tf,
+        true,
+        counters,
+    ))
 }
 
 /// One piece of the homotopy: an arc with its friction moving from `sign_start` to its mode's
@@ -610,7 +611,11 @@ fn assemble(
 
 /// Splits every piece whose velocity changes sign inside it (at λ) and inserts the reversal
 /// junctions, in time order.
-fn split_pieces(pieces: Vec<Piece>, reversals: Vec<Reversal>, lambda: f64) -> (Vec<Piece>, Vec<Reversal>) {
+fn split_pieces(
+    pieces: Vec<Piece>,
+    reversals: Vec<Reversal>,
+    lambda: f64,
+) -> (Vec<Piece>, Vec<Reversal>) {
     let mut out = Vec::with_capacity(pieces.len());
     let mut junctions = Vec::with_capacity(reversals.len());
     for (i, p) in pieces.into_iter().enumerate() {
