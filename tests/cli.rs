@@ -135,7 +135,11 @@ fn solve_with_exact_friction_plans_a_forward_arc_then_rest() {
     assert_eq!(arcs[0]["t_end"], arcs[1]["t_start"]);
     assert_eq!(arcs[1]["t_end"], 2.0);
     let csv = std::fs::read_to_string(out.join("trajectory.csv")).expect("csv");
-    assert!(csv.starts_with("t,θm,θm',Γ,Γ',u\n"), "{:?}", csv.lines().next());
+    assert!(
+        csv.starts_with("t,θm,θm',Γ,Γ',u\n"),
+        "{:?}",
+        csv.lines().next()
+    );
     assert!(csv.lines().count() >= 402);
 }
 
