@@ -58,27 +58,13 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver>(
         "nominal solve",
         solver.solve_bvp(&robust.nominal(), &Guess::Default)?,
     )?;
-    let mut counters = nominal.counters;
-    let (embedded, s_nominal) = embed_nominal(robust, &nominal, &MultipleShooting::default())?;
-    let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
-        let mut p = robust.clone();
-        let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
-        p.set_sensitivity_target(&target)
-            .map_err(|e| e.to_string())?;
-        solver.solve_bvp(&p, guess).map_err(|e| e.to_string())
-    };
-    let outcome = continuation(&options.continuation, embedded, solve_at)
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
-    counters.add(&outcome.counters);
-    let mut robust_solution = outcome.solution;
-    robust_solution.counters = counters;
-    Ok(RobustPlan {
+    ramp(
+        robust,
         nominal,
-        robust: robust_solution,
-        nominal_sensitivity: s_nominal,
-        path: outcome.path,
-        counters,
-    })
+        &MultipleShooting::default(),
+        solver,
+        options,
+    )
 }
 
 /// Options of the robust chain.
@@ -210,14 +196,26 @@ pub fn ramp_from_nominal<P: Plant + Clone>(
         .validate()
         .map_err(|e| Error::Continuation(Box::new(e)))?;
     let nominal = require_converged("nominal plan", nominal)?;
+    ramp(robust, nominal, solver, solver, options)
+}
+
+/// Steps 2 and 3 of the chain: embed `nominal` on `embedding`'s nodes, then ramp the
+/// sensitivity target in with `solver`.
+fn ramp<P: Plant + Clone, S: BvpSolver>(
+    robust: &Problem<P>,
+    nominal: Solution,
+    embedding: &MultipleShooting,
+    solver: &S,
+    options: &RobustOptions,
+) -> Result<RobustPlan, Error> {
     let mut counters = nominal.counters;
-    let (embedded, s_nominal) = embed_nominal(robust, &nominal, solver)?;
+    let (embedded, s_nominal) = embed_nominal(robust, &nominal, embedding)?;
     let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
         let mut p = robust.clone();
         let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
         p.set_sensitivity_target(&target)
             .map_err(|e| e.to_string())?;
-        solver.solve(&p, guess).map_err(|e| e.to_string())
+        solver.solve_bvp(&p, guess).map_err(|e| e.to_string())
     };
     let outcome = continuation(&options.continuation, embedded, solve_at)
         .map_err(|e| Error::Continuation(Box::new(e)))?;

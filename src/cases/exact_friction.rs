@@ -800,13 +800,11 @@ pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<A
     // Merge short arcs into the previous one (or the next, for the first).
     let mut merged: Vec<Arc> = Vec::new();
     for a in arcs {
-        if a.t_end - a.t_start < min_duration && !merged.is_empty() {
-            let last = merged.last_mut().expect("not empty");
-            last.t_end = a.t_end;
-        } else if let Some(last) = merged.last_mut().filter(|l| l.mode == a.mode) {
-            last.t_end = a.t_end;
-        } else {
-            merged.push(a);
+        match merged.last_mut() {
+            Some(last) if a.t_end - a.t_start < min_duration || last.mode == a.mode => {
+                last.t_end = a.t_end;
+            }
+            _ => merged.push(a),
         }
     }
     // The start at rest belongs to the first sliding arc; a final rest is implicit.
