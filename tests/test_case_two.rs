@@ -53,6 +53,22 @@ fn closed_form(d: f64, rho: f64) -> (f64, f64) {
     (t, 4.0 / 3.0 * rho * t)
 }
 
+/// One free-time rest-to-rest arc over `d` (an arc of a multi-arc plan).
+fn free_arc(
+    d: f64,
+    rho: f64,
+) -> desens::problem::Problem<desens::free_time::FreeTime<TimedDoubleIntegrator>> {
+    free_time_problem(
+        TimedDoubleIntegrator { rho },
+        0.0,
+        Duration::Free,
+        &[0.0, 0.0],
+        &[d, 0.0],
+        &[],
+    )
+    .expect("valid")
+}
+
 fn line_guess(d: f64, duration: f64) -> impl Fn(f64) -> DVector<f64> {
     move |s: f64| {
         let mut y = DVector::zeros(6);
@@ -118,17 +134,7 @@ fn free_time_matches_the_closed_form_optimal_duration() {
 #[test]
 fn multi_arc_with_continuous_junctions_reproduces_the_single_arc() {
     let (d, rho) = (2.0, 0.3);
-    let arc = || {
-        free_time_problem(
-            TimedDoubleIntegrator { rho },
-            0.0,
-            Duration::Free,
-            &[0.0, 0.0],
-            &[d, 0.0],
-            &[],
-        )
-        .expect("valid")
-    };
+    let arc = || free_arc(d, rho);
     let arcs = vec![arc(), arc()];
     let rules = vec![vec![
         Junction::Continuous,
@@ -189,17 +195,7 @@ fn interior_point_constraints_split_the_motion() {
     // Passing x = d/2 at rest in between: two rest-to-rest motions of d/2, each with its own
     // optimal duration (the Interior rows fix the state, λ jumps freely, H ≡ 0 on both arcs).
     let (d, rho) = (2.0, 0.3);
-    let arc = || {
-        free_time_problem(
-            TimedDoubleIntegrator { rho },
-            0.0,
-            Duration::Free,
-            &[0.0, 0.0],
-            &[d, 0.0],
-            &[],
-        )
-        .expect("valid")
-    };
+    let arc = || free_arc(d, rho);
     let rules = vec![vec![
         Junction::Interior(d / 2.0),
         Junction::Interior(0.0),
