@@ -327,6 +327,9 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     field: HamiltonianField<'a, P>,
     nodes: Vec<f64>,
     integrator: IntegratorOptions,
+    /// Integrator of the variational equations, when they are integrated separately from the
+    /// residual (see [`MultipleShooting::solve_with_jacobian_integrator`]).
+    jacobian_integrator: Option<IntegratorOptions>,
     jacobian_error_control: bool,
     work: Cell<WorkCounters>,
     residual_evaluations: Cell<u64>,
@@ -346,12 +349,22 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             field: HamiltonianField::new(problem.system()),
             nodes,
             integrator,
+            jacobian_integrator: None,
             jacobian_error_control,
             work: Cell::new(WorkCounters::default()),
             residual_evaluations: Cell::new(0),
             jacobian_evaluations: Cell::new(0),
             failure: RefCell::new(None),
         }
+    }
+
+    /// Integrates the variational equations of Jacobian evaluations with `options` instead of
+    /// the residual's integrator. The residual that such an evaluation returns alongside the
+    /// Jacobian is then only as accurate as `options`; the Newton solvers never use it (they
+    /// take the residual from their residual evaluations).
+    pub(crate) fn with_jacobian_integrator(mut self, options: Option<IntegratorOptions>) -> Self {
+        self.jacobian_integrator = options;
+        self
     }
 
     pub(crate) fn intervals(&self) -> usize {
@@ -378,7 +391,10 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         // The variational equations only feed the Newton matrix: by default their error is
         // not controlled (the step size follows the state), which saves a third of the work
         // without changing the converged solution.
-        let mut options = self.integrator.clone();
+        let mut options = match (&self.jacobian_integrator, with_jacobian) {
+            (Some(j), true) => j.clone(),
+            _ => self.integrator.clone(),
+        };
         if with_jacobian && !self.jacobian_error_control {
             options.sensitivity_error_control = false;
         }
@@ -716,6 +732,39 @@ impl MultipleShooting {
         problem: &Problem<P>,
         guess: &Guess,
     ) -> Result<Solution, ShootingError> {
+        self.solve_inner(problem, guess, None)
+    }
+
+    /// Solves as [`Self::solve`], but integrates the variational equations that build the
+    /// Newton matrix with `jacobian` (typically looser tolerances than
+    /// [`ShootingOptions::integrator`]) in an integration of their own. The residuals, the
+    /// convergence test and the returned solution keep the accuracy of
+    /// [`ShootingOptions::integrator`]; an approximate Jacobian only slows the convergence from
+    /// quadratic to fast linear (the contraction factor is the Jacobian's relative error). On a
+    /// warm start that is already converged to within the looser accuracy this saves most of
+    /// the cost of the Newton step: one Jacobian evaluation, which integrates `d` directions at
+    /// every stage, at the looser tolerance instead of the tight one.
+    pub fn solve_with_jacobian_integrator<P: Plant>(
+        &self,
+        problem: &Problem<P>,
+        guess: &Guess,
+        jacobian: &IntegratorOptions,
+    ) -> Result<Solution, ShootingError> {
+        jacobian
+            .validate()
+            .map_err(|e| ShootingError::InvalidOption {
+                name: "jacobian integrator",
+                reason: e.to_string(),
+            })?;
+        self.solve_inner(problem, guess, Some(jacobian.clone()))
+    }
+
+    fn solve_inner<P: Plant>(
+        &self,
+        problem: &Problem<P>,
+        guess: &Guess,
+        jacobian: Option<IntegratorOptions>,
+    ) -> Result<Solution, ShootingError> {
         let nodes = self.options.node_times(problem.t0(), problem.tf())?;
         let d = problem.dimension();
         let kk = nodes.len() - 1;
@@ -725,7 +774,8 @@ impl MultipleShooting {
             nodes,
             self.options.integrator.clone(),
             self.options.jacobian_error_control,
-        );
+        )
+        .with_jacobian_integrator(jacobian);
         let linear = BandedSolve::for_shooting(d);
         let result =
             nonlinear::solve_with_linear_solver(&system, x0, &self.options.nonlinear, linear);

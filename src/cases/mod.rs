@@ -5,10 +5,16 @@
 //!   Coulomb friction.
 //! * [`exact_friction`]: test case II planned with exact friction, as multi-arc problems of
 //!   sliding arcs and rest.
+//! * [`direct_friction`]: test case II planned by direct single shooting on the real plant (an
+//!   independent check of the indirect plans, and the robust exact-friction plan).
 //! * [`smoothed_friction`]: test case II with smoothed friction at small `ε`, by `ε`-continuation.
 //! * [`stick_slip`]: test case II's real plant, exact Coulomb friction with stiction, simulated
 //!   with events.
+//! * [`event_sensitivity`]: forward sensitivities of that event-driven plant, with the jump maps
+//!   (saltation matrices) at its switches.
 
+pub mod event_sensitivity;
+pub mod direct_friction;
 pub mod exact_friction;
 pub mod flexible_link;
 pub mod mass_spring;
