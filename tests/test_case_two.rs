@@ -1,6 +1,7 @@
 //! Test case II with exact friction, and the machinery it needs: free-time arcs, linear
 //! sensitivity conditions and multi-arc shooting with junction conditions.
 
+use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions};
 use desens::cases::exact_friction::{self, ExactOptions};
 use desens::cases::mass_spring;
 use desens::cases::stick_slip::Mode;
@@ -357,4 +358,110 @@ fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
     assert!((stick.time - plan.motion_end()).abs() < 1e-4);
     // An off-nominal stiffness leaves a vibration that the plan does not remove.
     assert!(plan.peak_residual(4.0).expect("simulates") > 1e-2);
+}
+
+/// The direct method on the real plant, with no sensitivity conditions, is a second,
+/// independent solution of the exact-friction nominal problem: same structure, same cost to the
+/// accuracy of its control grid, and its cost lies above the indirect optimum.
+#[test]
+fn direct_shooting_on_the_real_plant_confirms_the_indirect_nominal_plan() {
+    let indirect = exact_friction::nominal(&ExactOptions::default()).expect("solves");
+    let options = DirectOptions {
+        desensitize: Desensitize::None,
+        ..DirectOptions::default()
+    };
+    let direct = direct_friction::plan(|t| indirect.control(t), &options).expect("converges");
+    assert!(direct.violation <= 1e-9, "violation {:e}", direct.violation);
+    let gap = direct.cost - indirect.cost;
+    // A piecewise-linear control on 60 intervals cannot beat the optimum, and comes within 2e-5.
+    assert!(gap > -1e-9 && gap < 2e-5, "J direct - J indirect = {gap:e}");
+    let arcs = direct.structure(1e-3).expect("simulates");
+    assert_eq!(
+        arcs.iter().map(|a| a.mode).collect::<Vec<_>>(),
+        vec![Mode::SlidingForward, Mode::Stuck]
+    );
+    assert!(
+        (arcs[1].t_start - indirect.motion_end()).abs() < 2e-3,
+        "stops at {} vs {}",
+        arcs[1].t_start,
+        indirect.motion_end()
+    );
+}
+
+/// The robust plan on the real plant: exact at the nominal stiffness, and at c = 4 and 6 at
+/// most half the nominal plan's residual vibration (the acceptance criteria of test case II).
+#[test]
+fn direct_robust_plan_meets_the_exactness_and_robustness_criteria() {
+    let nominal = exact_friction::nominal(&ExactOptions::default()).expect("solves");
+    let robust =
+        direct_friction::plan(|t| nominal.control(t), &DirectOptions::default()).expect("converges");
+    assert_eq!(robust.desensitize, Desensitize::Vibration);
+    assert!(robust.violation <= 1e-9);
+    // S_θm', S_Γ, S_Γ' vanish at tf (central differences of the real plant, independent of
+    // the planner's own); S_θm is not constrained.
+    let c = 5.0;
+    let h = 1e-3 * c;
+    let plus = robust.simulate(c + h).expect("simulates").trajectory.state(robust.tf);
+    let minus = robust.simulate(c - h).expect("simulates").trajectory.state(robust.tf);
+    for k in 1..4 {
+        let s = (plus[k] - minus[k]) / (2.0 * h);
+        assert!(s.abs() < 1e-6, "S_{k}(tf) = {s:e}");
+    }
+    let peak5 = robust.peak_residual(5.0).expect("simulates");
+    assert!(peak5 <= 1e-3, "c = 5: {peak5:e}");
+    for c in [4.0, 6.0] {
+        let r = robust.peak_residual(c).expect("simulates");
+        let n = nominal.peak_residual(c).expect("simulates");
+        assert!(r <= 0.5 * n, "c = {c}: robust {r:e} vs nominal {n:e}");
+    }
+    // Robustness costs: the plan is dearer than the nominal one, and stops later.
+    assert!(robust.cost > nominal.cost + 0.01);
+    let end = robust.motion_end(1e-3).expect("simulates").expect("ends at rest");
+    assert!(end > nominal.motion_end() && end < robust.tf);
+}
+
+#[test]
+fn direct_planner_rejects_bad_input() {
+    let bad = [
+        DirectOptions {
+            intervals: 1,
+            ..DirectOptions::default()
+        },
+        DirectOptions {
+            tf: -1.0,
+            ..DirectOptions::default()
+        },
+        DirectOptions {
+            cost_samples: 3,
+            ..DirectOptions::default()
+        },
+        DirectOptions {
+            c_step: f64::NAN,
+            ..DirectOptions::default()
+        },
+    ];
+    for o in &bad {
+        assert!(matches!(
+            direct_friction::plan(|_| 0.5, o),
+            Err(DirectError::InvalidOption { .. })
+        ));
+    }
+    assert!(matches!(
+        direct_friction::plan(|_| f64::NAN, &DirectOptions::default()),
+        Err(DirectError::InvalidGuess(_))
+    ));
+    // A budget too small to converge returns the last iterate rather than losing it.
+    let tight = DirectOptions {
+        inner_iterations: 1,
+        outer_iterations: 1,
+        ..DirectOptions::default()
+    };
+    match direct_friction::plan(|t| if t < 1.0 { 0.8 } else { 0.3 }, &tight) {
+        Err(DirectError::NotConverged { violation, last, .. }) => {
+            assert!(violation > 1e-9);
+            assert_eq!(last.controls.len(), 61);
+            assert!(last.cost.is_finite());
+        }
+        other => panic!("expected NotConverged, got {other:?}"),
+    }
 }

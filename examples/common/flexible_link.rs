@@ -2,10 +2,12 @@
 //! event-driven plant with stiction, with the sweeps, CSVs and SVG figures.
 
 use desens::analysis::{Output, Window, residual_spectrum};
+use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions, DirectPlan};
 use desens::cases::exact_friction::{self, Arc, ExactFrictionError, ExactOptions, ExactPlan};
 use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration};
 use desens::cases::smoothed_friction::{SmoothedOptions, SmoothingModel, eps_continuation};
 use desens::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation};
+use desens::simulate::Trajectory;
 use serde_json::{Value, json};
 use std::error::Error;
 use std::fmt::Write as _;
@@ -67,27 +69,121 @@ fn section(plan: &ExactPlan, solve_ms: f64, runs: usize) -> Value {
     })
 }
 
+fn direct_section(plan: &DirectPlan, arcs: &[Arc], solve_ms: f64, runs: usize) -> Value {
+    json!({
+        "cost": plan.cost,
+        "friction": "exact",
+        "eps": Value::Null,
+        "method": "direct single shooting on the event-driven plant (augmented Lagrangian, Levenberg-Marquardt)",
+        "desensitize": plan.desensitize,
+        "boundary_residual": plan.violation,
+        "newton_iterations": plan.iterations,
+        "simulations": plan.simulations,
+        "solve_ms": solve_ms,
+        "solve_runs": runs,
+        "arcs": arcs_json(arcs),
+        "motion_end": arcs.last().filter(|a| a.mode == Mode::Stuck).map(|a| a.t_start),
+        "terminal_error": plan.terminal_error,
+        "terminal_sensitivity": plan.sensitivity,
+        "intervals": plan.controls.len() - 1,
+        "u0": plan.control(0.0),
+    })
+}
+
+/// A plan of either method, as the figures and sweeps see it.
+#[derive(Clone)]
+enum AnyPlan {
+    /// An indirect (multi-arc PMP) plan.
+    Exact(ExactPlan),
+    /// A direct plan with its nominal trajectory and the two trajectories at `c (1 ± h)` that
+    /// give `S` by central differences.
+    Direct {
+        plan: DirectPlan,
+        nominal: Trajectory,
+        plus: Trajectory,
+        minus: Trajectory,
+        h: f64,
+    },
+}
+
+impl AnyPlan {
+    fn direct(plan: DirectPlan) -> Result<Self, DirectError> {
+        let c = FlexibleLink::default().c;
+        let h = 1e-3 * c;
+        let nominal = plan.simulate(c)?.trajectory;
+        let plus = plan.simulate(c + h)?.trajectory;
+        let minus = plan.simulate(c - h)?.trajectory;
+        Ok(AnyPlan::Direct {
+            plan,
+            nominal,
+            plus,
+            minus,
+            h,
+        })
+    }
+
+    fn tf(&self) -> f64 {
+        match self {
+            AnyPlan::Exact(p) => p.tf,
+            AnyPlan::Direct { plan, .. } => plan.tf,
+        }
+    }
+
+    fn control(&self, t: f64) -> f64 {
+        match self {
+            AnyPlan::Exact(p) => p.control(t),
+            AnyPlan::Direct { plan, .. } => plan.control(t),
+        }
+    }
+
+    fn state(&self, t: f64) -> Vec<f64> {
+        match self {
+            AnyPlan::Exact(p) => p.state(t).as_slice().to_vec(),
+            AnyPlan::Direct { nominal, .. } => nominal.state(t).as_slice().to_vec(),
+        }
+    }
+
+    fn sensitivity(&self, t: f64) -> Vec<f64> {
+        match self {
+            AnyPlan::Exact(p) => p.sensitivity(t).as_slice().to_vec(),
+            AnyPlan::Direct { plus, minus, h, .. } => {
+                let (a, b) = (plus.state(t), minus.state(t));
+                (0..4).map(|k| (a[k] - b[k]) / (2.0 * h)).collect()
+            }
+        }
+    }
+
+    fn simulate(&self, c: f64) -> Result<StickSlipSimulation, ExactFrictionError> {
+        match self {
+            AnyPlan::Exact(p) => p.simulate(c),
+            AnyPlan::Direct { plan, .. } => plan
+                .simulate(c)
+                .map_err(|e| ExactFrictionError::Robust(e.to_string())),
+        }
+    }
+}
+
 /// Peak residual vibration and `E(tf)` of `plan` on the exact plant with stiffness `c`.
 fn evaluate(
-    plan: &ExactPlan,
+    plan: &AnyPlan,
     c: f64,
 ) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
     let sim = plan.simulate(c)?;
-    let peak = peak_residual_vibration(&sim.trajectory, plan.tf, c);
+    let peak = peak_residual_vibration(&sim.trajectory, plan.tf(), c);
     let p = FlexibleLink::default()
         .parameters_with(&[("c", c)])
         .map_err(ExactFrictionError::Problem)?;
-    let x = sim.trajectory.state(plan.tf);
+    let x = sim.trajectory.state(plan.tf());
     let energy = FlexibleLink::default().energy(x.as_slice(), &p);
     Ok((peak, energy, sim))
 }
 
 /// Evaluates `plan` at every `c` in `values` on two threads (each with its own copy of the plan,
 /// whose AD caches are not shared).
-fn sweep_c(plan: &ExactPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+fn sweep_c(plan: &AnyPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
     let half = values.len() / 2;
     let (a, b) = values.split_at(half);
-    let run = |plan: ExactPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+    let run = |plan: AnyPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, ExactFrictionError> {
         chunk
             .iter()
             .map(|&c| evaluate(&plan, c).map(|(p, e, _)| (p, e)))
@@ -105,11 +201,11 @@ fn sweep_c(plan: &ExactPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFri
     Ok(out)
 }
 
-fn write_plan_csv(path: &Path, plan: &ExactPlan) -> Result<(), Box<dyn Error>> {
+fn write_plan_csv(path: &Path, plan: &AnyPlan) -> Result<(), Box<dyn Error>> {
     let mut text =
         String::from("t,theta_m,dtheta_m,Gamma,dGamma,u,S_theta_m,S_dtheta_m,S_Gamma,S_dGamma\n");
     for i in 0..=800 {
-        let t = plan.tf * i as f64 / 800.0;
+        let t = plan.tf() * i as f64 / 800.0;
         let x = plan.state(t);
         let s = plan.sensitivity(t);
         writeln!(
@@ -201,6 +297,49 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     };
     let (one_mode, one_mode_ms) = timed(1, || exact_friction::robust_one_mode(&options))?;
 
+    // The robust plan on the real plant by direct single shooting, from the nominal plan.
+    eprintln!("  robust plan by direct shooting on the real plant (S_θm', S_Γ, S_Γ' = 0 at tf)");
+    let direct_options = DirectOptions::default();
+    let mut direct_times = Vec::new();
+    let mut direct_last = None;
+    for _ in 0..runs {
+        let start = Instant::now();
+        let p = direct_friction::plan(|t| nominal.control(t), &direct_options)?;
+        direct_times.push(start.elapsed().as_secs_f64() * 1e3);
+        direct_last = Some(p);
+    }
+    let direct_robust = direct_last.ok_or("no direct run")?;
+    let direct_ms = median(direct_times);
+    let direct_arcs = direct_robust.structure(1e-3)?;
+    println!(
+        "robust (direct, exact plant, {:?}): J = {:.10}, violation {:.1e}, S(tf) = {:.2?}, {} LM iterations, {} simulations, median {:.0} ms",
+        direct_arcs.iter().map(|a| mode_name(a.mode)).collect::<Vec<_>>(),
+        direct_robust.cost,
+        direct_robust.violation,
+        direct_robust.sensitivity,
+        direct_robust.iterations,
+        direct_robust.simulations,
+        direct_ms
+    );
+    // The same method without sensitivity conditions: an independent check of the nominal plan.
+    let start = Instant::now();
+    let direct_nominal = direct_friction::plan(
+        |t| nominal.control(t),
+        &DirectOptions {
+            desensitize: Desensitize::None,
+            ..DirectOptions::default()
+        },
+    )?;
+    let direct_nominal_ms = start.elapsed().as_secs_f64() * 1e3;
+    let direct_nominal_end = direct_nominal.motion_end(1e-3)?;
+    println!(
+        "nominal by direct shooting (check): J = {:.10} (indirect {:.10}, difference {:.1e}), motion ends at {:?} s",
+        direct_nominal.cost,
+        nominal.cost,
+        direct_nominal.cost - nominal.cost,
+        direct_nominal_end
+    );
+
     // Smoothed-friction nominal plans by ε-continuation, each applied to the exact plant.
     eprintln!("  smoothed-friction nominal plans (tanh, ε-continuation 10 → 0.01)");
     let start = Instant::now();
@@ -251,11 +390,16 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     // Sweep of the peak residual vibration over c on the exact plant.
     eprintln!("  sweep over c on the exact plant with stiction");
     let values: Vec<f64> = (0..=80).map(|i| 1.0 + 0.1 * i as f64).collect();
-    let mut plans: Vec<(&str, &ExactPlan)> = vec![("nominal", &nominal), ("moving", &moving)];
+    let mut plans: Vec<(&str, AnyPlan)> = vec![
+        ("nominal", AnyPlan::Exact(nominal.clone())),
+        ("moving", AnyPlan::Exact(moving.clone())),
+    ];
     if let Some(r) = &robust {
-        plans.push(("robust", r));
+        plans.push(("robust", AnyPlan::Exact(r.clone())));
+    } else {
+        plans.push(("robust", AnyPlan::direct(direct_robust.clone())?));
     }
-    plans.push(("robust one-mode", &one_mode));
+    plans.push(("robust one-mode", AnyPlan::Exact(one_mode.clone())));
     let mut peaks = Vec::new();
     let mut energies = Vec::new();
     for (_, plan) in &plans {
@@ -310,7 +454,7 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
                 &sim.trajectory,
                 &Output::Function(|x, p| x[2] / p[0]),
                 &p,
-                plan.tf,
+                plan.tf(),
                 RESIDUAL_WINDOW,
                 1000,
                 Window::Hann,
@@ -338,7 +482,7 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
 
     // Figures.
     let times: Vec<f64> = (0..=800).map(|i| options.tf * i as f64 / 800.0).collect();
-    let series = |f: &dyn Fn(&ExactPlan, f64) -> f64| -> Vec<(&str, Vec<f64>)> {
+    let series = |f: &dyn Fn(&AnyPlan, f64) -> f64| -> Vec<(&str, Vec<f64>)> {
         plans
             .iter()
             .map(|(n, p)| (*n, times.iter().map(|&t| f(p, t)).collect()))
@@ -443,14 +587,22 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         )?;
     }
 
-    let recommended_robust = robust_index.map(|i| plans[i].1);
     let mut summary = json!({
         "nominal": section(&nominal, nominal_ms, runs),
-        "robust": match recommended_robust {
+        "robust": match &robust {
             Some(r) => section(r, robust_ms, 1),
-            None => Value::Null,
+            None => direct_section(&direct_robust, &direct_arcs, direct_ms, runs),
         },
-        "robust_exact": robust_status,
+        "nominal_direct_check": {
+            "cost": direct_nominal.cost,
+            "indirect_cost": nominal.cost,
+            "difference": direct_nominal.cost - nominal.cost,
+            "motion_end": direct_nominal_end,
+            "intervals": direct_options.intervals,
+            "violation": direct_nominal.violation,
+            "solve_ms": direct_nominal_ms,
+        },
+        "robust_indirect": robust_status,
         "nominal_moving": section(&moving, moving_ms, runs),
         "robust_one_mode": section(&one_mode, one_mode_ms, 1),
         "smoothed": smoothed,

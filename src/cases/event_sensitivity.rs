@@ -412,8 +412,7 @@ impl<U: Fn(f64) -> f64> VectorField for SegmentField<'_, '_, U> {
             *d = Dual::new(a, b);
         }
         let mut out = [Dual::from_re(0.0); MAX_DIMENSION];
-        self.context
-            .field(self.mode, t, u, &yd[..n], &mut out[..n]);
+        self.context.field(self.mode, t, u, &yd[..n], &mut out[..n]);
         for (j, o) in jv.iter_mut().zip(&out[..n]) {
             *j = o.eps;
         }
@@ -422,9 +421,10 @@ impl<U: Fn(f64) -> f64> VectorField for SegmentField<'_, '_, U> {
 
 /// Checks the parameter indices: each below 8, no repeats.
 fn check_wrt(wrt: &[usize]) -> Result<(), StickSlipError> {
-    let bad = wrt.iter().enumerate().any(|(k, &i)| {
-        i >= PARAMETER_NAMES.len() || wrt[..k].contains(&i)
-    });
+    let bad = wrt
+        .iter()
+        .enumerate()
+        .any(|(k, &i)| i >= PARAMETER_NAMES.len() || wrt[..k].contains(&i));
     if bad {
         return Err(StickSlipError::InvalidOption {
             name: "wrt",
@@ -468,8 +468,7 @@ fn integrate_segment<U: Fn(f64) -> f64>(
                     transition[(i, k)] += h * c;
                 }
             }
-            if !(y_end.iter().all(|v| v.is_finite()) && transition.iter().all(|v| v.is_finite()))
-            {
+            if !(y_end.iter().all(|v| v.is_finite()) && transition.iter().all(|v| v.is_finite())) {
                 return Err(IntegrationError::NonFinite { time: a }.into());
             }
             let counters = WorkCounters {
