@@ -1,10 +1,19 @@
 //! Criterion benchmark: test case II (flexible link) with exact Coulomb friction.
 //!
 //! * `nominal_chain`: the exact nominal plan from the default guess,
-//!   `exact_friction::nominal(&ExactOptions::default())` (both stages below);
-//! * `nominal_moving`: its first stage alone, the forward arc of fixed duration `tf`;
-//! * `nominal_free_time_from_moving`: its second stage alone, the free-duration arc solved from
-//!   the moving plan (computed once, outside the timing);
+//!   `exact_friction::nominal(&ExactOptions::default())`;
+//! * `nominal_moving`: the forward arc of fixed duration `tf` (the moving plan; before the
+//!   coarse-to-fine chain it was the first stage of `nominal_chain`, now it is its fallback);
+//! * `nominal_free_time_from_moving`: the free-duration arc solved from the moving plan (computed
+//!   once, outside the timing) with `MultipleShooting::solve` at the default tolerances: the
+//!   former second stage of `nominal_chain`, now its fallback;
+//! * `chain_coarse` and `chain_fine`: the two parts of the coarse-to-fine chain that `nominal`
+//!   runs, rebuilt here with the same settings (see `exact_friction::nominal`): the fixed-duration
+//!   arc at `tf/2` by one Newton step and the free-duration arc at loose tolerances; then one
+//!   Newton step at the default tolerances from that arc (computed once, outside the timing);
+//! * `former_two_stage_chain`: the nominal chain as it was before the coarse-to-fine chain
+//!   (`MultipleShooting::solve` of the moving plan from the straight-line guess, then of the
+//!   free-duration arc from it), for ratios measured in the same run;
 //! * `robust_one_mode_forward_only`: `exact_friction::robust_one_mode`, the forward-only robust
 //!   stage (friction `+μr` everywhere, sensitivity-constraint continuation from the nominal plan).
 //!   It is the start of the robust chain, not a valid exact-friction plan.
@@ -12,14 +21,58 @@
 use criterion::{Criterion, criterion_group, criterion_main};
 use desens::cases::exact_friction::{self, ExactOptions, arc_problem};
 use desens::free_time::Duration;
-use desens::shooting::{Guess, MultipleShooting};
+use desens::integrate::IntegratorOptions;
+use desens::shooting::{Guess, MultipleShooting, Nodes};
+use desens::solution::Solution;
+use nalgebra::DVector;
 use std::hint::black_box;
 use std::time::Duration as Time;
 
+/// The integrator of `options` with tolerances at least `tol`.
+fn loosened(options: &ExactOptions, tol: f64) -> IntegratorOptions {
+    let mut integrator = options.shooting.integrator.clone();
+    integrator.rtol = integrator.rtol.max(tol);
+    integrator.atol = integrator.atol.max(tol);
+    integrator
+}
+
+/// The coarse part of `exact_friction::nominal`: the free-duration arc at loose tolerances.
+fn coarse(options: &ExactOptions) -> Solution {
+    let mut coarse = options.shooting.clone();
+    coarse.nodes = Nodes::Uniform(4);
+    coarse.integrator = loosened(options, 1e-6);
+    coarse.nonlinear.tolerance = coarse.nonlinear.tolerance.max(1e-4);
+    let mut one_step = coarse.clone();
+    one_step.nonlinear.max_iterations = 1;
+    let jacobian = loosened(options, 1e-4);
+    let t = 0.5 * options.tf;
+    let fixed = arc_problem(1.0, Duration::Fixed(t), false).expect("valid problem");
+    let guess = |s: f64| {
+        let mut y = DVector::zeros(fixed.dimension());
+        y[0] = s * std::f64::consts::FRAC_PI_2;
+        y[4] = t;
+        y
+    };
+    let a = MultipleShooting::new(one_step)
+        .expect("valid options")
+        .solve_with_jacobian_integrator(&fixed, &Guess::Function(&guess), &jacobian)
+        .expect("solves");
+    let free = arc_problem(1.0, Duration::Free, false).expect("valid problem");
+    let b = MultipleShooting::new(coarse)
+        .expect("valid options")
+        .solve_with_jacobian_integrator(&free, &Guess::Solution(&a), &jacobian)
+        .expect("solves");
+    assert!(b.converged());
+    b
+}
+
 fn bench(c: &mut Criterion) {
     let options = ExactOptions::default();
+    let solver = MultipleShooting::new(options.shooting.clone()).expect("valid options");
+    let free = arc_problem(1.0, Duration::Free, false).expect("valid problem");
     let mut group = c.benchmark_group("test_case_two_exact");
     group.sample_size(20);
+    group.warm_up_time(Time::from_secs(1));
     group.measurement_time(Time::from_secs(4));
     group.bench_function("nominal_chain", |b| {
         b.iter(|| black_box(exact_friction::nominal(&options).expect("solves")))
@@ -28,8 +81,6 @@ fn bench(c: &mut Criterion) {
         b.iter(|| black_box(exact_friction::nominal_moving(&options).expect("solves")))
     });
     let moving = exact_friction::nominal_moving(&options).expect("solves");
-    let solver = MultipleShooting::new(options.shooting.clone()).expect("valid options");
-    let free = arc_problem(1.0, Duration::Free, false).expect("valid problem");
     group.bench_function("nominal_free_time_from_moving", |b| {
         b.iter(|| {
             black_box(
@@ -39,11 +90,43 @@ fn bench(c: &mut Criterion) {
             )
         })
     });
+    let fixed = arc_problem(1.0, Duration::Fixed(options.tf), false).expect("valid problem");
+    let line = |s: f64| {
+        let mut y = DVector::zeros(fixed.dimension());
+        y[0] = s * std::f64::consts::FRAC_PI_2;
+        y[4] = options.tf;
+        y
+    };
+    group.bench_function("former_two_stage_chain", |b| {
+        b.iter(|| {
+            let moving = solver
+                .solve(&fixed, &Guess::Function(&line))
+                .expect("solves");
+            let s = solver
+                .solve(&free, &Guess::Solution(&moving))
+                .expect("solves");
+            assert!(s.converged());
+            black_box(s)
+        })
+    });
+    group.bench_function("chain_coarse", |b| b.iter(|| black_box(coarse(&options))));
+    let warm = coarse(&options);
+    let fine_jacobian = loosened(&options, 1e-6);
+    group.bench_function("chain_fine", |b| {
+        b.iter(|| {
+            let s = solver
+                .solve_with_jacobian_integrator(&free, &Guess::Solution(&warm), &fine_jacobian)
+                .expect("solves");
+            assert!(s.converged());
+            black_box(s)
+        })
+    });
     group.finish();
 
     let mut group = c.benchmark_group("test_case_two_exact_robust");
     group.sample_size(10);
-    group.measurement_time(Time::from_secs(10));
+    group.warm_up_time(Time::from_secs(1));
+    group.measurement_time(Time::from_secs(8));
     group.bench_function("robust_one_mode_forward_only", |b| {
         b.iter(|| black_box(exact_friction::robust_one_mode(&options).expect("solves")))
     });

@@ -1,16 +1,11 @@
-use desens::cases::direct_friction::*;
-use desens::cases::exact_friction::*;
-
+use desens::cases::smoothed_friction::*;
 fn main() {
-    let nominal_plan = nominal(&ExactOptions::default()).unwrap();
-    for (d, n) in [(Desensitize::None, 60), (Desensitize::None, 120), (Desensitize::Vibration, 60), (Desensitize::Full, 60)] {
+    for start in [3.0, 10.0] {
         let t = std::time::Instant::now();
-        let opts = DirectOptions { desensitize: d, intervals: n, ..Default::default() };
-        let r = plan(|t| nominal_plan.control(t), &opts);
-        let p = match r { Ok(p) => p, Err(DirectError::NotConverged { last, .. }) => { println!("NOT CONVERGED"); *last }, Err(e) => panic!("{e}") };
-        let peaks: Vec<f64> = [4.0, 5.0, 6.0].iter().map(|&c| p.peak_residual(c).unwrap()).collect();
-        println!("{d:?} N={n}: J={:.10} viol={:.1e} it={} sims={} S={:.3?} peaks={:.3?} end={:?} {:.2}s", p.cost, p.violation, p.iterations, p.simulations, p.sensitivity, peaks, p.motion_end(1e-3).unwrap(), t.elapsed().as_secs_f64());
-        println!("  structure {:?}", p.structure(1e-3).unwrap());
+        let o = SmoothedOptions { free_final_position: true, robust_start_eps: start, ..Default::default() };
+        match eps_continuation(true, SmoothingModel::Tanh, &[0.1, 0.03, 0.01], &o) {
+            Ok(plans) => for p in plans { println!("start {start} eps={} J={:.10} n={} res={:.1e} {:.1}s", p.eps, p.cost(), p.nodes.len()-1, p.solution.boundary_residual, t.elapsed().as_secs_f64()); },
+            Err(e) => { println!("start {start}: {e}"); if let Some(l) = e.last_good() { println!("  last good eps={} J={}", l.eps, l.cost()); } }
+        }
     }
-    println!("indirect nominal J = {}", nominal_plan.cost);
 }

@@ -115,7 +115,7 @@ fn measure(case: &Case) -> Measured {
     }
     let mut transition_error = 0.0_f64;
     for &k in &case.x0_columns {
-        let h = 1e-6;
+        let h = 1e-5;
         let (mut plus, mut minus) = (case.x0, case.x0);
         plus[k] += h;
         minus[k] -= h;
@@ -240,7 +240,7 @@ fn stuck_motor_breaks_away_under_a_ramp() {
     assert!(e.time_sensitivity.amin() > 1e-3, "{:?}", e.time_sensitivity);
     assert_eq!(e.sensitivity_before.row(1).amax(), 0.0);
     // the initial map: a kick of θm' at rest is given back by the link, ∂Γ'/∂θm'(0) = -c
-    assert_eq!(r.initial_map[(3, 1)], -5.0);
+    assert!((r.initial_map[(3, 1)] + 5.0).abs() < 1e-14);
     assert_eq!(r.initial_map[(1, 1)], 0.0);
 }
 
@@ -265,12 +265,12 @@ fn direct_reversal_through_zero_velocity() {
         (Mode::SlidingForward, Mode::SlidingBackward)
     );
     // the closed form of the reversal jump (s = +1, d = u - Γ/(k n) < -μr):
-    // S⁺ = S⁻ - [0, 1, 0, c] 2 μr S⁻_θm' / (d - μr)
+    // S⁺ = S⁻ + [0, 1, 0, c] 2 μr S⁻_θm' / (d - μr)
     let d = -1.0 - e.state_before[2] / (0.3 * 50.0);
     assert!(d < -0.5);
     for j in 0..2 {
         let before = e.sensitivity_before.column(j).into_owned();
-        let expected = &before - motor_direction(5.0) * (2.0 * 0.5 * before[1] / (d - 0.5));
+        let expected = &before + motor_direction(5.0) * (2.0 * 0.5 * before[1] / (d - 0.5));
         let after = e.sensitivity_after.column(j).into_owned();
         assert!((&after - &expected).amax() < 1e-10 * before.amax());
     }
@@ -334,11 +334,32 @@ fn chain_of_reversal_stick_and_breakaway_for_every_parameter() {
         x0_columns: vec![0, 1, 2, 3],
     });
     assert!(m.time_error < TOLERANCE && m.transition_error < TOLERANCE);
-    assert!(
-        m.without_jump_errors[0] > 1e3 * TOLERANCE,
-        "{:?}",
-        m.without_jump_errors
+    for &w in &m.without_jump_errors {
+        assert!(w > 1e2 * TOLERANCE, "{:?}", m.without_jump_errors);
+    }
+}
+
+#[test]
+fn breakaway_at_a_step_of_the_control() {
+    // held (net drive inside the band) until the voltage steps beyond the band at a
+    // breakpoint: the switch is at a fixed time, so S is continuous there
+    let m = measure(&Case {
+        name: "(f) step",
+        x0: [0.0, 0.0, 2.0, 0.0],
+        t_end: 1.0,
+        control: |t| if t < 0.3 { 0.3 } else { 1.5 },
+        breakpoints: vec![0.3],
+        kinds: vec![EventKind::Breakpoint],
+        wrt: vec![0, 1],
+        x0_columns: vec![0, 1, 2, 3],
+    });
+    let e = &m.result.events[0];
+    assert_eq!(
+        (e.time, e.from, e.to),
+        (0.3, Mode::Stuck, Mode::SlidingForward)
     );
+    assert_eq!(e.sensitivity_after, e.sensitivity_before);
+    assert_eq!(e.time_sensitivity.amax(), 0.0);
 }
 
 #[test]

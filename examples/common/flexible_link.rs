@@ -252,7 +252,18 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         moving.cost
     );
 
-    eprintln!("  exact-friction robust plan (friction homotopy)");
+    eprintln!("  exact-friction robust plan (vibration desensitized, indirect)");
+    let (robust, robust_ms) = timed(runs, || exact_friction::robust_vibration(&options))?;
+    println!(
+        "robust (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, S(T-) = {:.3?}, median {:.1} ms",
+        robust.structure().iter().map(|a| mode_name(a.mode)).collect::<Vec<_>>(),
+        robust.cost,
+        robust.motion_end(),
+        robust.residual_norm,
+        robust.sensitivity(robust.motion_end()).as_slice(),
+        robust_ms
+    );
+    eprintln!("  exact-friction robust plan with S(tf) = 0 (friction homotopy)");
     let start = Instant::now();
     // A coarser stall detection than the library default keeps the main job short.
     let robust_attempt = exact_friction::robust(&ExactOptions {
@@ -260,11 +271,11 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         rest_insertion_step: 4e-3,
         ..options.clone()
     });
-    let robust_ms = start.elapsed().as_secs_f64() * 1e3;
-    let (robust, robust_status) = match robust_attempt {
+    let robust_full_ms = start.elapsed().as_secs_f64() * 1e3;
+    let (robust_full, robust_status) = match robust_attempt {
         Ok(plan) => (
             Some(plan),
-            json!({"status": "converged", "solve_ms": robust_ms}),
+            json!({"status": "converged", "solve_ms": robust_full_ms}),
         ),
         Err(ExactFrictionError::Stalled {
             lambda,
@@ -281,7 +292,7 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
                     "status": "stalled",
                     "lambda": lambda,
                     "step": step,
-                    "solve_ms": robust_ms,
+                    "solve_ms": robust_full_ms,
                     "last_good": {
                         "cost": last_good.cost,
                         "arcs": arcs_json(&last_good.structure()),
@@ -309,6 +320,10 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         direct_last = Some(p);
     }
     let direct_robust = direct_last.ok_or("no direct run")?;
+    println!(
+        "robust by direct shooting vs indirect: J difference {:.1e}",
+        direct_robust.cost - robust.cost
+    );
     let direct_ms = median(direct_times);
     let direct_arcs = direct_robust.structure(1e-3)?;
     println!(
@@ -393,11 +408,11 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     let mut plans: Vec<(&str, AnyPlan)> = vec![
         ("nominal", AnyPlan::Exact(nominal.clone())),
         ("moving", AnyPlan::Exact(moving.clone())),
+        ("robust", AnyPlan::Exact(robust.clone())),
+        ("robust direct", AnyPlan::direct(direct_robust.clone())?),
     ];
-    if let Some(r) = &robust {
-        plans.push(("robust", AnyPlan::Exact(r.clone())));
-    } else {
-        plans.push(("robust", AnyPlan::direct(direct_robust.clone())?));
+    if let Some(r) = &robust_full {
+        plans.push(("robust full", AnyPlan::Exact(r.clone())));
     }
     plans.push(("robust one-mode", AnyPlan::Exact(one_mode.clone())));
     let mut peaks = Vec::new();
@@ -589,10 +604,9 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
 
     let mut summary = json!({
         "nominal": section(&nominal, nominal_ms, runs),
-        "robust": match &robust {
-            Some(r) => section(r, robust_ms, 1),
-            None => direct_section(&direct_robust, &direct_arcs, direct_ms, runs),
-        },
+        "robust": section(&robust, robust_ms, runs),
+        "robust_direct_check": direct_section(&direct_robust, &direct_arcs, direct_ms, runs),
+        "robust_full_conditions": robust_status,
         "nominal_direct_check": {
             "cost": direct_nominal.cost,
             "indirect_cost": nominal.cost,
@@ -602,7 +616,6 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
             "violation": direct_nominal.violation,
             "solve_ms": direct_nominal_ms,
         },
-        "robust_indirect": robust_status,
         "nominal_moving": section(&moving, moving_ms, runs),
         "robust_one_mode": section(&one_mode, one_mode_ms, 1),
         "smoothed": smoothed,

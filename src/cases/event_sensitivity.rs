@@ -22,7 +22,7 @@
 //! [`Friction::Held`] — by [`crate::integrate::integrate`], whose diffsol forward sensitivities
 //! give the segment's transition matrix `∂y(b)/∂y(a)` (error-controlled like the state). Every
 //! Jacobian (`f_x`, `f_η` and the switching function's gradient) is taken by forward-mode AD
-//! of [`FlexibleLink::dynamics`]; none is written by hand. The matrix
+//! of [`FlexibleLink`]'s [`Plant::dynamics`]; none is written by hand. The matrix
 //! `Z = ∂y/∂(x0, η)`, `(4 + q) × (4 + q)`, is carried across the segments and jumps at every
 //! switch by the saltation matrix
 //!
@@ -40,7 +40,7 @@
 //! | switch | `g` | jump |
 //! |---|---|---|
 //! | [`EventKind::Stick`] (sliding `s` → stuck) | `θm'` | `S⁺ = S⁻ − [0, 1, 0, c]ᵀ S⁻_θm'` (the rate cancels) |
-//! | [`EventKind::Reversal`] (`s` → `−s`) | `θm'` | `S⁺ = S⁻ − [0, 1, 0, c]ᵀ 2 s μr S⁻_θm' / (d − s μr)` |
+//! | [`EventKind::Reversal`] (`s` → `−s`) | `θm'` | `S⁺ = S⁻ + [0, 1, 0, c]ᵀ 2 s μr S⁻_θm' / (d − s μr)` |
 //! | [`EventKind::Breakaway`] (stuck → `s`) | `u(t) − Γ/(k n) − s μr` | none: `f` is continuous there (`θm''⁺ = (k/(Jm n)) g = 0`), but `∂τ/∂η ≠ 0` |
 //! | [`EventKind::Breakpoint`] (a switch at a breakpoint of the control, a fixed time) | — | `J = I`, or the stick map when the motor sticks there |
 //!
@@ -259,7 +259,7 @@ impl<U: Fn(f64) -> f64> Context<'_, U> {
     fn control_rate(&self, piece: (f64, f64), t: f64) -> f64 {
         let (a, b) = piece;
         let h = (1e-3 * t.abs().max(1.0)).min((b - a) / 8.0);
-        if !(h > 0.0) {
+        if h.is_nan() || h <= 0.0 {
             return 0.0;
         }
         let u = |s: f64| self.u(piece, s);
@@ -495,6 +495,10 @@ struct Stop {
 /// arguments) with respect to the parameters with the indices `wrt` (`0` = `c`, in the order
 /// of [`PARAMETER_NAMES`]) and to the initial state, with the jumps at the switches (see the
 /// module docs).
+///
+/// `options` serve both the simulation and the variational integration of each segment
+/// (method, tolerances, `sensitivity_error_control`; `max_steps` applies per segment): use
+/// tight tolerances, as the switching times are taken from the simulation.
 ///
 /// Errors: everything [`stick_slip::simulate`] reports, [`StickSlipError::InvalidOption`]
 /// (`"wrt"`) for an index out of range or repeated, and [`IntegrationError::NonFinite`] (as

@@ -38,7 +38,7 @@ use crate::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation
 use crate::error::{ProblemError, ShootingError};
 use crate::free_time::{Duration, FreeTime, free_time_problem};
 use crate::multi_arc::{Junction, MultiArc};
-use crate::problem::Problem;
+use crate::problem::{Boundary, Problem};
 use crate::robust::{RobustOptions, ramp_from_nominal};
 use crate::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
@@ -396,11 +396,19 @@ fn straight_line_guess(duration: f64, d: usize) -> impl Fn(f64) -> DVector<f64> 
 
 /// The nominal plan that slides forward over the whole horizon (a local extremal when the free
 /// optimum rests, kept for comparison).
+///
+/// With its duration fixed the arc is linear in the states and costates except for `λ_T`, so
+/// Newton converges in two steps from any guess; their Jacobians are integrated at 1e-6 (the
+/// residuals and the plan keep the tolerances of [`ExactOptions::shooting`]), which makes each
+/// Jacobian about four times cheaper without changing the plan.
 pub fn nominal_moving(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
     let solver = MultipleShooting::new(options.shooting.clone())?;
     let problem = arc_problem(1.0, Duration::Fixed(options.tf), false)?;
     let guess = straight_line_guess(options.tf, problem.dimension());
-    let s = solver.solve(&problem, &Guess::Function(&guess))?;
+    let mut jacobian = options.shooting.integrator.clone();
+    jacobian.rtol = jacobian.rtol.max(1e-6);
+    jacobian.atol = jacobian.atol.max(1e-6);
+    let s = solver.solve_with_jacobian_integrator(&problem, &Guess::Function(&guess), &jacobian)?;
     if !s.converged() {
         return Err(ExactFrictionError::NotConverged {
             stage: "nominal moving plan",
@@ -413,14 +421,77 @@ pub fn nominal_moving(options: &ExactOptions) -> Result<ExactPlan, ExactFriction
 
 /// The exact-friction nominal plan: one forward arc of free duration `T*` (fixed by `H ≡ 0`),
 /// then rest. When `T*` exceeds the horizon the arc is solved with `T = tf` instead.
+///
+/// The free-duration arc is reached coarse to fine (`docs/performance.md`, "Test case II,
+/// exact friction"): the arc of fixed duration `tf/2` from a straight-line guess, by one
+/// Newton step (it is linear in the states and costates apart from `λ_T`); the free-duration arc
+/// from it at loose tolerances (integration 1e-6, Newton 1e-4, 4 intervals, Jacobians integrated
+/// at 1e-4); and from that, one Newton step with [`ExactOptions::shooting`], its Jacobian
+/// integrated at 1e-6. The residuals, the convergence test and the plan have the tolerances of
+/// [`ExactOptions::shooting`] throughout. Should the coarse solves fail, the arc is solved from
+/// the moving plan ([`nominal_moving`]) instead.
 pub fn nominal(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
+    const COARSE_TOLERANCE: f64 = 1e-6;
+    const COARSE_NEWTON_TOLERANCE: f64 = 1e-4;
+    const COARSE_JACOBIAN_TOLERANCE: f64 = 1e-4;
+    const FINE_JACOBIAN_TOLERANCE: f64 = 1e-6;
     let solver = MultipleShooting::new(options.shooting.clone())?;
     let problem = arc_problem(1.0, Duration::Free, false)?;
-    // Start from the moving plan, whose duration is the horizon.
-    let moving = nominal_moving(options)?;
-    let s = solver.solve(&problem, &Guess::Solution(&moving.arcs[0].solution))?;
-    let mut counters = moving.counters;
-    counters.add(&s.counters);
+    let loosened = |tol: f64| {
+        let mut integrator = options.shooting.integrator.clone();
+        integrator.rtol = integrator.rtol.max(tol);
+        integrator.atol = integrator.atol.max(tol);
+        integrator
+    };
+    let mut counters = SolveCounters::default();
+    let mut coarse = options.shooting.clone();
+    coarse.nodes = Nodes::Uniform(4);
+    coarse.integrator = loosened(COARSE_TOLERANCE);
+    coarse.nonlinear.tolerance = coarse.nonlinear.tolerance.max(COARSE_NEWTON_TOLERANCE);
+    let mut one_step = coarse.clone();
+    one_step.nonlinear.max_iterations = one_step.nonlinear.max_iterations.min(1);
+    let coarse_jacobian = loosened(COARSE_JACOBIAN_TOLERANCE);
+    let t_guess = 0.5 * options.tf;
+    let fixed = arc_problem(1.0, Duration::Fixed(t_guess), false)?;
+    let guess = straight_line_guess(t_guess, fixed.dimension());
+    let mut warm = None;
+    if let Ok(a) = MultipleShooting::new(one_step)?.solve_with_jacobian_integrator(
+        &fixed,
+        &Guess::Function(&guess),
+        &coarse_jacobian,
+    ) {
+        counters.add(&a.counters);
+        if let Ok(b) = MultipleShooting::new(coarse)?.solve_with_jacobian_integrator(
+            &problem,
+            &Guess::Solution(&a),
+            &coarse_jacobian,
+        ) {
+            counters.add(&b.counters);
+            warm = b.converged().then_some(b);
+        }
+    }
+    let mut fine = None;
+    if let Some(b) = &warm
+        && let Ok(s) = solver.solve_with_jacobian_integrator(
+            &problem,
+            &Guess::Solution(b),
+            &loosened(FINE_JACOBIAN_TOLERANCE),
+        )
+    {
+        counters.add(&s.counters);
+        fine = s.converged().then_some(s);
+    }
+    let s = match fine {
+        Some(s) => s,
+        None => {
+            // Start from the moving plan, whose duration is the horizon.
+            let moving = nominal_moving(options)?;
+            counters.add(&moving.counters);
+            let s = solver.solve(&problem, &Guess::Solution(&moving.arcs[0].solution))?;
+            counters.add(&s.counters);
+            s
+        }
+    };
     if !s.converged() {
         return Err(ExactFrictionError::NotConverged {
             stage: "nominal free-time plan",
@@ -428,7 +499,7 @@ pub fn nominal(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> 
         });
     }
     if s.state(0.0)[4] > options.tf {
-        return Ok(moving);
+        return nominal_moving(options);
     }
     Ok(one_arc_plan(problem, s, options.tf, false, counters))
 }
@@ -456,6 +527,45 @@ pub fn robust_one_mode(options: &ExactOptions) -> Result<ExactPlan, ExactFrictio
         true,
         counters,
     ))
+}
+
+/// The robust plan that keeps the residual vibration insensitive to `c`: one forward arc of
+/// free duration ending in a stick, with `S_Γ = 0` and `S_Γ' = c S_θm'` at the arrival (so
+/// that, after the stick's saltation, `S_θm' = S_Γ = S_Γ' = 0`), and `S_θm` free. It is reached
+/// by the σ-ramp of those conditions from the nominal plan and slides forward all the time, so
+/// it is a plan for the exact plant with stiction ([`ExactPlan::check_modes`] holds).
+///
+/// `S_θm(tf) = 0` is left out on purpose: for a plan that ends in a stick it forces all four
+/// sensitivities to vanish before the stick (see [`crate::cases::direct_friction`]), and the
+/// plan that does so reverses ([`robust_one_mode`]), which the exact plant cannot follow.
+pub fn robust_vibration(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
+    let solver = MultipleShooting::new(options.shooting.clone())?;
+    let mut robust = arc_problem(1.0, Duration::Free, true)?;
+    robust.set_sensitivity_conditions(&[
+        Boundary::Free,
+        Boundary::Free,
+        Boundary::Fixed(0.0),
+        Boundary::Free,
+        Boundary::Free,
+    ])?;
+    let nominal_plan = nominal(options)?;
+    let nominal_problem = robust.nominal();
+    let s = solver.solve(
+        &nominal_problem,
+        &Guess::Solution(&nominal_plan.arcs[0].solution),
+    )?;
+    let plan = ramp_from_nominal(&robust, s, &solver, &RobustOptions::default())
+        .map_err(|e| ExactFrictionError::Robust(e.to_string()))?;
+    let mut counters = nominal_plan.counters;
+    counters.add(&plan.counters);
+    let result = one_arc_plan(robust, plan.robust, options.tf, true, counters);
+    if result.motion_end() > options.tf {
+        return Err(ExactFrictionError::NotConverged {
+            stage: "robust plan (its motion does not fit in the horizon)",
+            residual: result.residual_norm,
+        });
+    }
+    Ok(result)
 }
 
 /// One piece of the homotopy: an arc with its friction moving from `sign_start` to its mode's

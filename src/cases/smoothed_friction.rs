@@ -157,6 +157,10 @@ pub struct SmoothedOptions {
     pub max_steps: usize,
     /// The σ-ramp of `S(tf)` at `start_eps` of a robust chain (default: the driver's defaults).
     pub robust_ramp: RobustOptions,
+    /// Leave `S_θm(tf)` free in a robust chain, so that only the residual vibration
+    /// (`S_θm'`, `S_Γ`, `S_Γ'`) is desensitized, as in
+    /// [`crate::cases::exact_friction::robust_vibration`] (default false: `S(tf) = 0`).
+    pub free_final_position: bool,
 }
 
 impl Default for SmoothedOptions {
@@ -190,6 +194,7 @@ impl Default for SmoothedOptions {
             easy_iterations: 8,
             max_steps: 200,
             robust_ramp: RobustOptions::default(),
+            free_final_position: false,
         }
     }
 }
@@ -461,6 +466,25 @@ fn solver_on(
 }
 
 /// One solve at `eps` from `guess`, on nodes adapted to the guess.
+/// The problem of one step of a chain, with the chain's sensitivity conditions.
+fn chain_problem(
+    robust: bool,
+    friction: Friction,
+    options: &SmoothedOptions,
+) -> Result<Problem<FlexibleLink>, crate::error::ProblemError> {
+    let mut problem = flexible_link::problem(robust, friction)?;
+    if robust && options.free_final_position {
+        use crate::problem::Boundary;
+        problem.set_sensitivity_conditions(&[
+            Boundary::Free,
+            Boundary::Fixed(0.0),
+            Boundary::Fixed(0.0),
+            Boundary::Fixed(0.0),
+        ])?;
+    }
+    Ok(problem)
+}
+
 fn solve_at(
     robust: bool,
     model: SmoothingModel,
@@ -468,7 +492,7 @@ fn solve_at(
     guess: &Guess,
     options: &SmoothedOptions,
 ) -> Result<(Problem<FlexibleLink>, Vec<f64>, Solution), String> {
-    let problem = flexible_link::problem(robust, model.friction(eps)).map_err(|e| e.to_string())?;
+    let problem = chain_problem(robust, model.friction(eps), options).map_err(|e| e.to_string())?;
     let nodes = adaptive_nodes(
         &problem,
         guess,
@@ -529,7 +553,7 @@ fn start(
             path: Vec::new(),
         });
     }
-    let problem = flexible_link::problem(true, friction)?;
+    let problem = chain_problem(true, friction, options)?;
     let plan =
         ramp_from_nominal(&problem, solution, &solver, &options.robust_ramp).map_err(fail)?;
     Ok(SmoothedPlan {

@@ -4,8 +4,9 @@
 //!
 //! Only the built-in case is supported: the planner builds its own arc problems, so problem
 //! files, boundary conditions, parameter overrides and the collocation solver do not apply
-//! (they are rejected as bad arguments, status 2). The robust homotopy may stall; the last good
-//! plan is then written with a report that says so, and the status is 1.
+//! (they are rejected as bad arguments, status 2). The robust plan desensitizes the residual
+//! vibration (`S_θm'`, `S_Γ`, `S_Γ'` zero after the final stick; the final position's
+//! sensitivity `S_θm` is reported, not constrained).
 
 use crate::args::{FrictionArg, ProblemArgs};
 use crate::{Failure, json_bytes};
@@ -129,7 +130,8 @@ pub struct Outcome {
     pub seconds: f64,
 }
 
-/// Plans nominally ([`exact_friction::nominal`]) or robustly ([`exact_friction::robust`]).
+/// Plans nominally ([`exact_friction::nominal`]) or robustly
+/// ([`exact_friction::robust_vibration`]).
 pub fn plan(options: &ExactOptions, robust: bool) -> Result<Outcome, Failure> {
     let start = Instant::now();
     if !robust {
@@ -142,31 +144,15 @@ pub fn plan(options: &ExactOptions, robust: bool) -> Result<Outcome, Failure> {
             seconds: start.elapsed().as_secs_f64(),
         });
     }
-    let label = "robust w.r.t. c, exact friction (structure-adaptive friction homotopy)";
-    match exact_friction::robust(options) {
-        Ok(plan) => Ok(Outcome {
-            plan,
-            converged: true,
-            failure: None,
-            label,
-            seconds: start.elapsed().as_secs_f64(),
-        }),
-        Err(ExactFrictionError::Stalled {
-            lambda,
-            step,
-            last_good,
-        }) => Ok(Outcome {
-            plan: *last_good,
-            converged: false,
-            failure: Some(format!(
-                "the robust exact-friction homotopy stalled at λ = {lambda} (step {step:e}); \
-                 the last good plan is exact only at λ = 1"
-            )),
-            label,
-            seconds: start.elapsed().as_secs_f64(),
-        }),
-        Err(e) => Err(failure(e)),
-    }
+    let label = "robust w.r.t. c, exact friction (one forward arc ending in a stick; S_θm', S_Γ, S_Γ' = 0 after it)";
+    let plan = exact_friction::robust_vibration(options).map_err(failure)?;
+    Ok(Outcome {
+        plan,
+        converged: true,
+        failure: None,
+        label,
+        seconds: start.elapsed().as_secs_f64(),
+    })
 }
 
 /// The report's name of a friction mode.
