@@ -18,10 +18,12 @@
 //!   stage (friction `+μr` everywhere, sensitivity-constraint continuation from the nominal plan).
 //!   It is the start of the robust chain, not a valid exact-friction plan.
 
-use criterion::{Criterion, criterion_group, criterion_main};
-use desens::cases::exact_friction::{self, ExactOptions, arc_problem};
+use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
+use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};
 use desens::free_time::Duration;
 use desens::integrate::IntegratorOptions;
+use desens::problem::{Boundary, Problem};
+use desens::robust::{RobustOptions, ramp_from_nominal};
 use desens::shooting::{Guess, MultipleShooting, Nodes};
 use desens::solution::Solution;
 use nalgebra::DVector;
@@ -64,6 +66,22 @@ fn coarse(options: &ExactOptions) -> Solution {
         .expect("solves");
     assert!(b.converged());
     b
+}
+
+/// The problem of `exact_friction::robust_vibration`: the free-duration forward arc,
+/// desensitized w.r.t. `c`, with `S_θm(T)` free.
+fn vibration_problem() -> Problem<ArcPlant> {
+    let mut robust = arc_problem(1.0, Duration::Free, true).expect("valid problem");
+    robust
+        .set_sensitivity_conditions(&[
+            Boundary::Free,
+            Boundary::Free,
+            Boundary::Fixed(0.0),
+            Boundary::Free,
+            Boundary::Free,
+        ])
+        .expect("valid conditions");
+    robust
 }
 
 fn bench(c: &mut Criterion) {
@@ -129,6 +147,29 @@ fn bench(c: &mut Criterion) {
     group.measurement_time(Time::from_secs(8));
     group.bench_function("robust_one_mode_forward_only", |b| {
         b.iter(|| black_box(exact_friction::robust_one_mode(&options).expect("solves")))
+    });
+    group.finish();
+
+    let mut group = c.benchmark_group("test_case_two_exact_robust_vibration");
+    group.sample_size(10);
+    group.warm_up_time(Time::from_secs(1));
+    group.measurement_time(Time::from_secs(6));
+    group.bench_function("robust_vibration_chain", |b| {
+        b.iter(|| black_box(exact_friction::robust_vibration(&options).expect("solves")))
+    });
+    let nominal = exact_friction::nominal(&options).expect("solves");
+    let robust = vibration_problem();
+    group.sampling_mode(SamplingMode::Flat);
+    group.bench_function("former_ramp_from_nominal", |b| {
+        b.iter(|| {
+            let s = solver
+                .solve(&robust.nominal(), &Guess::Solution(&nominal.arcs[0].solution))
+                .expect("solves");
+            let plan = ramp_from_nominal(&robust, s, &solver, &RobustOptions::default())
+                .expect("ramps");
+            assert!(plan.robust.converged());
+            black_box(plan)
+        })
     });
     group.finish();
 }

@@ -385,21 +385,18 @@ fn reproduce_solves_both_test_cases_and_writes_a_summary() {
             assert!(out.join(dir).join(file).is_file(), "{dir}/{file}");
         }
     }
-    // Test case II: the nominal plan has exact friction, the robust one smoothed friction,
-    // and each says so.
+    // Test case II: both plans have exact friction and are swept on the stick–slip plant.
     let link = &summary["flexible-link"];
     assert_eq!(link["nominal"]["friction"], "exact");
-    assert!(
-        link["robust"]["plan"]
-            .as_str()
-            .is_some_and(|p| p.contains("smoothed friction")),
-        "{}",
-        link["robust"]
-    );
+    assert_eq!(link["robust"]["friction"], "exact");
+    assert_eq!(link["robust"]["robust"], true);
+    let cost = link["robust"]["cost"].as_f64().expect("cost");
+    assert!((cost - 0.372_249_74).abs() < 1e-6, "{cost}");
     assert!(out.join("flexible_link/nominal_trajectory.csv").is_file());
+    assert!(out.join("flexible_link/robust_trajectory.csv").is_file());
     let csv = std::fs::read_to_string(out.join("flexible_link/sweep.csv")).expect("csv");
     assert!(
-        csv.starts_with("c,nominal_exact_peak,robust_smoothed_peak"),
+        csv.starts_with("c,nominal_exact_peak,robust_exact_peak"),
         "{csv}"
     );
     assert_eq!(csv.lines().count(), 4);

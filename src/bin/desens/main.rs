@@ -1093,10 +1093,9 @@ fn reproduce_command(args: &ReproduceArgs) -> Result<(), Failure> {
     }
 }
 
-/// Test case II of `reproduce`: the nominal plan with exact friction, swept on the stick–slip
-/// plant, and the robust plan with the smoothed friction of `spec` (the robust exact-friction
-/// homotopy does not finish yet), swept on the smoothed plant. Every entry of the summary says
-/// which plan and which plant it is.
+/// Test case II of `reproduce`: the nominal and the robust plan with exact friction
+/// ([`exact::plan`]), both swept on the stick–slip plant. `spec` supplies the problem file that
+/// is written beside them (the planners build their own arc problems).
 fn reproduce_flexible_link(
     spec: &ProblemFile,
     points: usize,
@@ -1105,47 +1104,21 @@ fn reproduce_flexible_link(
 ) -> Result<(Value, Option<String>), Failure> {
     let case = Case::FlexibleLink;
     let values = sweep_values(spec, "c", None, None, points)?;
-    let nominal = exact::plan(&ExactOptions::default(), false)?;
+    let options = ExactOptions::default();
+    let nominal = exact::plan(&options, false)?;
     println!("{}", exact::summary_line(&nominal));
     let nominal_peaks = exact::sweep_peaks(&nominal.plan, &values)?;
-    let mut robust_spec = spec.clone();
-    robust_spec.desensitize = vec![case.uncertain_parameter().to_string()];
-    let robust_built = robust_spec.build()?;
-    let window = ResidualWindow {
-        output: response_output(case),
-        duration: case.residual_window(),
-    };
-    let (robust, robust_sweep, mut robust_report) =
-        plan_and_sweep(&robust_built, case, 0, &values, &window)?;
-    let smoothing = match spec.plant.friction.unwrap_or_default() {
-        FrictionSpec::Tanh { eps } => format!("tanh(θm'/ε), ε = {eps}"),
-        FrictionSpec::Sqrt { eps } => format!("θm'/√(θm'² + ε²), ε = {eps}"),
-    };
-    let robust_label = format!("robust w.r.t. c, smoothed friction {smoothing}");
-    let robust_plant = format!("the smoothed plant ({smoothing})");
+    let robust = exact::plan(&options, true)?;
+    println!("{}", exact::summary_line(&robust));
+    let robust_peaks = exact::sweep_peaks(&robust.plan, &values)?;
     let exact_plant = "the stick–slip plant (exact friction with stiction)";
-    robust_report["plan"] = json!(robust_label);
-    robust_report["evaluated_on"] = json!(robust_plant);
     let mut nominal_report = exact::report(&nominal);
     nominal_report["evaluated_on"] = json!(exact_plant);
-    println!(
-        "{robust_label}: {} — J = {:.10}, {:.3} s",
-        if robust.converged {
-            "converged"
-        } else {
-            "NOT converged"
-        },
-        robust.plan.cost,
-        robust.seconds
-    );
-    let mut csv = String::from("c,nominal_exact_peak,robust_smoothed_peak,robust_smoothed_rms\n");
-    let nan = ResidualVibration {
-        peak: f64::NAN,
-        rms: f64::NAN,
-    };
+    let mut robust_report = exact::report(&robust);
+    robust_report["evaluated_on"] = json!(exact_plant);
+    let mut csv = String::from("c,nominal_exact_peak,robust_exact_peak\n");
     for (i, v) in values.iter().enumerate() {
-        let r = robust_sweep.get(i).unwrap_or(&nan);
-        let _ = writeln!(csv, "{v},{},{},{}", nominal_peaks[i], r.peak, r.rms);
+        let _ = writeln!(csv, "{v},{},{}", nominal_peaks[i], robust_peaks[i]);
     }
     let summary = json!({
         "case": case.name(),
@@ -1154,13 +1127,14 @@ fn reproduce_flexible_link(
         "sweep": {
             "parameter": "c",
             "values": values,
-            "window_s": window.duration,
+            "window_s": RESIDUAL_WINDOW,
             "nominal_peak": nominal_peaks,
-            "nominal_evaluated_on": exact_plant,
-            "robust_peak": robust_sweep.iter().map(|r| r.peak).collect::<Vec<_>>(),
-            "robust_evaluated_on": robust_plant,
+            "robust_peak": robust_peaks,
+            "evaluated_on": exact_plant,
         },
     });
+    let mut robust_spec = spec.clone();
+    robust_spec.desensitize = vec![case.uncertain_parameter().to_string()];
     out.stage(
         &format!("{prefix}problem.json"),
         robust_spec.to_json().as_bytes(),
@@ -1173,9 +1147,10 @@ fn reproduce_flexible_link(
         &format!("{prefix}nominal_trajectory.csv"),
         exact::trajectory_csv(&nominal.plan).as_bytes(),
     )?;
+    out.stage(&format!("{prefix}robust.json"), &json_bytes(&robust_report))?;
     out.stage(
-        &format!("{prefix}robust.json"),
-        &solution_bytes(&robust.plan)?,
+        &format!("{prefix}robust_trajectory.csv"),
+        exact::trajectory_csv(&robust.plan).as_bytes(),
     )?;
     out.stage(&format!("{prefix}sweep.csv"), csv.as_bytes())?;
     out.stage(&format!("{prefix}sweep.json"), &json_bytes(&summary))?;
