@@ -26,7 +26,7 @@
 //! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde, with structural validation on reading |
 //! | [`simulate`] | feed-forward evaluation of a plan on a perturbed plant |
 //! | [`analysis`] | robustness analysis: residual vibration, energy sensitivity (forward and adjoint), spectra, parallel sweeps, Monte Carlo, ZV/ZVD shapers |
-//! | [`cases`] | the paper's test cases as ready-made plants |
+//! | [`cases`] | the paper's test cases as ready-made plants; test case II's real stick–slip plant, its event sensitivities, and its exact-friction planners (indirect multi-arc and direct on the real plant) |
 //! | [`error`] | one typed error enum per layer |
 //!
 //! ## Example: a custom plant, planned nominally and robustly

@@ -2,12 +2,12 @@
 //! sensitivity conditions and multi-arc shooting with junction conditions.
 
 use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions};
-use desens::cases::exact_friction::{self, ExactOptions};
 use desens::cases::event_sensitivity;
+use desens::cases::exact_friction::{self, ExactOptions};
 use desens::cases::flexible_link::FlexibleLink;
 use desens::cases::mass_spring;
-use desens::cases::stick_slip::StickSlipOptions;
 use desens::cases::stick_slip::Mode;
+use desens::cases::stick_slip::StickSlipOptions;
 use desens::free_time::{Duration, free_time_problem};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
@@ -403,7 +403,11 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     assert!(robust.residual_norm <= 1e-8);
     robust.check_modes().expect("slides forward, then held");
     assert_eq!(
-        robust.structure().iter().map(|a| a.mode).collect::<Vec<_>>(),
+        robust
+            .structure()
+            .iter()
+            .map(|a| a.mode)
+            .collect::<Vec<_>>(),
         vec![Mode::SlidingForward, Mode::Stuck]
     );
     let peak5 = robust.peak_residual(5.0).expect("simulates");
@@ -417,37 +421,74 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     assert!(robust.cost > nominal.cost + 0.01);
     assert!(robust.motion_end() > nominal.motion_end() && robust.motion_end() < robust.tf);
 
-    let direct =
-        direct_friction::plan(|t| nominal.control(t), &DirectOptions::default()).expect("converges");
+    let direct = direct_friction::plan(|t| nominal.control(t), &DirectOptions::default())
+        .expect("converges");
     assert_eq!(direct.desensitize, Desensitize::Vibration);
     assert!(direct.violation <= 1e-9);
     let gap = direct.cost - robust.cost;
     assert!(gap > -1e-9 && gap < 1e-5, "J direct - J indirect = {gap:e}");
-    let end = direct.motion_end(1e-3).expect("simulates").expect("ends at rest");
-    assert!((end - robust.motion_end()).abs() < 2e-3, "{end} vs {}", robust.motion_end());
+    let end = direct
+        .motion_end(1e-3)
+        .expect("simulates")
+        .expect("ends at rest");
+    assert!(
+        (end - robust.motion_end()).abs() < 2e-3,
+        "{end} vs {}",
+        robust.motion_end()
+    );
     // S_θm', S_Γ, S_Γ' of the real plant vanish at tf (central differences, independent of
     // both planners), for both plans; S_θm is not constrained and agrees between them.
     let c = 5.0;
     let h = 1e-3 * c;
     let s_tf = |sim_plus: DVector<f64>, sim_minus: DVector<f64>| {
-        (0..4).map(|k| (sim_plus[k] - sim_minus[k]) / (2.0 * h)).collect::<Vec<_>>()
+        (0..4)
+            .map(|k| (sim_plus[k] - sim_minus[k]) / (2.0 * h))
+            .collect::<Vec<_>>()
     };
     let si = s_tf(
-        robust.simulate(c + h).expect("simulates").trajectory.state(robust.tf),
-        robust.simulate(c - h).expect("simulates").trajectory.state(robust.tf),
+        robust
+            .simulate(c + h)
+            .expect("simulates")
+            .trajectory
+            .state(robust.tf),
+        robust
+            .simulate(c - h)
+            .expect("simulates")
+            .trajectory
+            .state(robust.tf),
     );
     let sn = s_tf(
-        nominal.simulate(c + h).expect("simulates").trajectory.state(nominal.tf),
-        nominal.simulate(c - h).expect("simulates").trajectory.state(nominal.tf),
+        nominal
+            .simulate(c + h)
+            .expect("simulates")
+            .trajectory
+            .state(nominal.tf),
+        nominal
+            .simulate(c - h)
+            .expect("simulates")
+            .trajectory
+            .state(nominal.tf),
     );
     // The nominal plan's S_Γ(tf) and S_Γ'(tf) are 0.29 and 3.1; the robust plans' are below
     // 1e-5 (the central differences' own error is a few 1e-6).
-    assert!(sn[2].abs() > 0.1 && sn[3].abs() > 1.0, "nominal S(tf) = {sn:?}");
+    assert!(
+        sn[2].abs() > 0.1 && sn[3].abs() > 1.0,
+        "nominal S(tf) = {sn:?}"
+    );
     for k in 1..4 {
         assert!(si[k].abs() < 1e-5, "indirect S_{k}(tf) = {:e}", si[k]);
-        assert!(direct.sensitivity[k].abs() < 1e-6, "direct S_{k}(tf) = {:e}", direct.sensitivity[k]);
+        assert!(
+            direct.sensitivity[k].abs() < 1e-6,
+            "direct S_{k}(tf) = {:e}",
+            direct.sensitivity[k]
+        );
     }
-    assert!((si[0] - direct.sensitivity[0]).abs() < 1e-4, "{} vs {}", si[0], direct.sensitivity[0]);
+    assert!(
+        (si[0] - direct.sensitivity[0]).abs() < 1e-4,
+        "{} vs {}",
+        si[0],
+        direct.sensitivity[0]
+    );
     // The same S(tf) from the AD jump maps of the event-driven flow (the stick's saltation
     // zeroes S_θm' and moves c S_θm' out of S_Γ'): the conditions the planner imposed before the
     // stick are what the real plant delivers after it.
@@ -461,8 +502,16 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
         ..StickSlipOptions::default()
     };
     let p = FlexibleLink::default().nominal_parameters();
-    let es = event_sensitivity::sensitivities(&p, &[0.0; 4], 0.0, robust.tf, |t| robust.control(t), &[0], &tight)
-        .expect("differentiates");
+    let es = event_sensitivity::sensitivities(
+        &p,
+        &[0.0; 4],
+        0.0,
+        robust.tf,
+        |t| robust.control(t),
+        &[0],
+        &tight,
+    )
+    .expect("differentiates");
     let stick = es.events.last().expect("one stick");
     assert!(stick.time > 1.5 && (stick.time - robust.motion_end()).abs() < 1e-6);
     for k in 1..4 {
@@ -513,7 +562,9 @@ fn direct_planner_rejects_bad_input() {
         ..DirectOptions::default()
     };
     match direct_friction::plan(|t| if t < 1.0 { 0.8 } else { 0.3 }, &tight) {
-        Err(DirectError::NotConverged { violation, last, .. }) => {
+        Err(DirectError::NotConverged {
+            violation, last, ..
+        }) => {
             assert!(violation > 1e-9);
             assert_eq!(last.controls.len(), 61);
             assert!(last.cost.is_finite());

@@ -164,10 +164,7 @@ impl AnyPlan {
 }
 
 /// Peak residual vibration and `E(tf)` of `plan` on the exact plant with stiffness `c`.
-fn evaluate(
-    plan: &AnyPlan,
-    c: f64,
-) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
+fn evaluate(plan: &AnyPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
     let sim = plan.simulate(c)?;
     let peak = peak_residual_vibration(&sim.trajectory, plan.tf(), c);
     let p = FlexibleLink::default()
@@ -256,7 +253,11 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     let (robust, robust_ms) = timed(runs, || exact_friction::robust_vibration(&options))?;
     println!(
         "robust (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, S(T-) = {:.3?}, median {:.1} ms",
-        robust.structure().iter().map(|a| mode_name(a.mode)).collect::<Vec<_>>(),
+        robust
+            .structure()
+            .iter()
+            .map(|a| mode_name(a.mode))
+            .collect::<Vec<_>>(),
         robust.cost,
         robust.motion_end(),
         robust.residual_norm,
@@ -328,7 +329,10 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     let direct_arcs = direct_robust.structure(1e-3)?;
     println!(
         "robust (direct, exact plant, {:?}): J = {:.10}, violation {:.1e}, S(tf) = {:.2?}, {} LM iterations, {} simulations, median {:.0} ms",
-        direct_arcs.iter().map(|a| mode_name(a.mode)).collect::<Vec<_>>(),
+        direct_arcs
+            .iter()
+            .map(|a| mode_name(a.mode))
+            .collect::<Vec<_>>(),
         direct_robust.cost,
         direct_robust.violation,
         direct_robust.sensitivity,

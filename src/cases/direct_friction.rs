@@ -137,7 +137,8 @@ impl Default for DirectOptions {
 impl DirectOptions {
     /// Checks the options ([`DirectError::InvalidOption`]).
     pub fn validate(&self) -> Result<(), DirectError> {
-        let bad = |name: &'static str, value: String| Err(DirectError::InvalidOption { name, value });
+        let bad =
+            |name: &'static str, value: String| Err(DirectError::InvalidOption { name, value });
         let positive = |v: f64| v.is_finite() && v > 0.0;
         if !(2..=1000).contains(&self.intervals) {
             return bad("intervals", self.intervals.to_string());
@@ -197,7 +198,9 @@ pub enum DirectError {
     #[error(transparent)]
     Simulation(#[from] StickSlipError),
     /// The constraints were not met; the last iterate is attached.
-    #[error("direct plan did not converge: constraint violation {violation:e} after {iterations} iterations")]
+    #[error(
+        "direct plan did not converge: constraint violation {violation:e} after {iterations} iterations"
+    )]
     NotConverged {
         /// Largest violation of the active constraints.
         violation: f64,
@@ -429,7 +432,10 @@ fn mass_matrix(intervals: usize, tf: f64) -> DMatrix<f64> {
 /// Plans by direct single shooting on the real plant from the guess `guess(t)` (e.g. the
 /// control of an indirect plan). On failure to meet the constraints the last iterate comes back
 /// in [`DirectError::NotConverged`].
-pub fn plan<G: Fn(f64) -> f64>(guess: G, options: &DirectOptions) -> Result<DirectPlan, DirectError> {
+pub fn plan<G: Fn(f64) -> f64>(
+    guess: G,
+    options: &DirectOptions,
+) -> Result<DirectPlan, DirectError> {
     options.validate()?;
     let n = options.intervals;
     let mut u: Vec<f64> = grid(n, options.tf).into_iter().map(&guess).collect();
@@ -477,7 +483,9 @@ pub fn plan<G: Fn(f64) -> f64>(guess: G, options: &DirectOptions) -> Result<Dire
     };
     let finish = |u: &[f64], out: &Outputs, iterations: usize, simulations: usize| {
         let ju: f64 = (0..n)
-            .map(|i| (u[i] * u[i] + u[i] * u[i + 1] + u[i + 1] * u[i + 1]) * options.tf / n as f64 / 6.0)
+            .map(|i| {
+                (u[i] * u[i] + u[i] * u[i + 1] + u[i + 1] * u[i + 1]) * options.tf / n as f64 / 6.0
+            })
             .sum();
         let jg: f64 = (0..=m)
             .map(|j| 0.5 * weights[j] * (out.gamma[j] / c0).powi(2))
