@@ -398,11 +398,59 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
                     "nominal_newton_iterations": plan.iterations,
                     "nominal_peak_residual_exact_plant_c5": peak,
                     "robust_cost": Value::Null,
-                    "robust_status": "not reached: the robust ε-chain folds near ε ≈ 0.7 (docs/paper-reproduction.md)",
+                    "robust_status": "not run by default (about 11 min on 2 cores); run the example with --smoothed-robust",
                 }));
             }
         }
         Err(e) => println!("smoothed ε-continuation failed: {e}"),
+    }
+    // The robust smoothed chain (vibration desensitized, S_θm(tf) free, as the exact robust
+    // plan) is slow: opt in with --smoothed-robust.
+    if std::env::args().any(|a| a == "--smoothed-robust") {
+        eprintln!("  smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)");
+        let start = Instant::now();
+        let options = SmoothedOptions {
+            free_final_position: true,
+            ..SmoothedOptions::default()
+        };
+        match eps_continuation(true, SmoothingModel::Tanh, &targets, &options) {
+            Ok(plans) => {
+                for (plan, entry) in plans.iter().zip(smoothed.iter_mut()) {
+                    let mut peaks = Vec::new();
+                    for c in [4.0, 5.0, 6.0] {
+                        let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
+                        let sim = stick_slip::feed_forward(
+                            &plan.problem,
+                            &plan.solution,
+                            &p,
+                            plan.solution.tf + RESIDUAL_WINDOW,
+                            &StickSlipOptions::default(),
+                        )?;
+                        peaks.push(peak_residual_vibration(&sim.trajectory, plan.solution.tf, c));
+                    }
+                    println!(
+                        "smoothed robust ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 4 / 5 / 6 it leaves {:.3e} / {:.3e} / {:.3e} rad",
+                        plan.eps,
+                        plan.cost(),
+                        plan.nodes.len() - 1,
+                        plan.solution.boundary_residual,
+                        peaks[0],
+                        peaks[1],
+                        peaks[2]
+                    );
+                    entry["robust_cost"] = json!(plan.cost());
+                    entry["robust_status"] = json!("converged (S_θm', S_Γ, S_Γ' = 0 at tf; S_θm free)");
+                    entry["robust_boundary_residual"] = json!(plan.solution.boundary_residual);
+                    entry["robust_intervals"] = json!(plan.nodes.len() - 1);
+                    entry["robust_peak_residual_exact_plant_c4_c5_c6"] = json!(peaks);
+                }
+            }
+            Err(e) => println!("smoothed robust ε-continuation failed: {e}"),
+        }
+        println!(
+            "smoothed robust chain: {:.0} s",
+            start.elapsed().as_secs_f64()
+        );
     }
     let smoothed_ms = start.elapsed().as_secs_f64() * 1e3;
 
