@@ -3,7 +3,7 @@
 //! `cargo run --release --example flexible_link -- --out DIR` (default `results/flexible_link`)
 //! writes `summary.json`, CSV trajectories and controls of every plan, the residual-vibration
 //! sweep over `c ∈ [1, 9]` on the exact plant with stiction, `∂E/∂c`, spectra and SVG figures.
-//! `--smoothed-robust` adds the robust smoothed-friction ε-chain (slow: about 11 min).
+//! `--smoothed-robust` adds the robust smoothed-friction ε-chain (slow: 6–11 min on 2 cores).
 
 mod common;
 

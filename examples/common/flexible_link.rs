@@ -398,7 +398,7 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
                     "nominal_newton_iterations": plan.iterations,
                     "nominal_peak_residual_exact_plant_c5": peak,
                     "robust_cost": Value::Null,
-                    "robust_status": "not run by default (about 11 min on 2 cores); run the example with --smoothed-robust",
+                    "robust_status": "not run by default (6-11 min on 2 cores); run the example with --smoothed-robust",
                 }));
             }
         }
