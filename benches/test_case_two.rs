@@ -17,13 +17,28 @@
 //! * `robust_one_mode_forward_only`: `exact_friction::robust_one_mode`, the forward-only robust
 //!   stage (friction `+μr` everywhere, sensitivity-constraint continuation from the nominal plan).
 //!   It is the start of the robust chain, not a valid exact-friction plan.
+//! * `robust_vibration_chain`: the robust exact-friction plan from the default guess,
+//!   `exact_friction::robust_vibration(&ExactOptions::default())` (the nominal chain, then the
+//!   σ-ramp of the sensitivity end conditions, coarse to fine);
+//! * `robust_coarse` and `robust_fine`: its two robust stages, rebuilt here with the same
+//!   settings: the nominal plan (computed once, outside the timing) embedded on 4 intervals and
+//!   the σ-ramp there at loose tolerances; then Newton at the default tolerances on σ = 1 from
+//!   that plan (computed once), its Jacobians integrated at 1e-6;
+//! * `former_ramp_from_nominal`: the σ-ramp as it was before (`robust::ramp_from_nominal` at the
+//!   default tolerances, exact Jacobians, from the nominal plan computed once), for ratios
+//!   measured in the same run.
+//!
+//! The whole run takes about 75 s (plots are off, see `criterion_group!` below).
 
 use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
 use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};
 use desens::free_time::Duration;
 use desens::integrate::IntegratorOptions;
 use desens::problem::{Boundary, Problem};
-use desens::robust::{RobustOptions, ramp_from_nominal};
+use desens::robust::{
+    BvpSolver, RobustOptions, ShootingWithJacobianIntegrator, ramp_from_nominal,
+    ramp_from_nominal_with,
+};
 use desens::shooting::{Guess, MultipleShooting, Nodes};
 use desens::solution::Solution;
 use nalgebra::DVector;
@@ -82,6 +97,34 @@ fn vibration_problem() -> Problem<ArcPlant> {
         ])
         .expect("valid conditions");
     robust
+}
+
+/// The coarse part of `exact_friction::robust_vibration`: the nominal plan embedded on 4
+/// intervals and the σ-ramp there at loose tolerances (Jacobians at 1e-3).
+fn robust_coarse(
+    options: &ExactOptions,
+    robust: &Problem<ArcPlant>,
+    nominal: &Solution,
+) -> Solution {
+    let mut coarse = options.shooting.clone();
+    coarse.nodes = Nodes::Uniform(4);
+    coarse.integrator = loosened(options, 1e-6);
+    coarse.nonlinear.tolerance = coarse.nonlinear.tolerance.max(1e-4);
+    let coarse = MultipleShooting::new(coarse).expect("valid options");
+    let steps = ShootingWithJacobianIntegrator {
+        shooting: coarse.clone(),
+        jacobian: loosened(options, 1e-3),
+    };
+    let plan = ramp_from_nominal_with(
+        robust,
+        nominal.clone(),
+        &coarse,
+        &steps,
+        &RobustOptions::default(),
+    )
+    .expect("ramps");
+    assert!(plan.robust.converged());
+    plan.robust
 }
 
 fn bench(c: &mut Criterion) {
@@ -153,20 +196,40 @@ fn bench(c: &mut Criterion) {
     let mut group = c.benchmark_group("test_case_two_exact_robust_vibration");
     group.sample_size(10);
     group.warm_up_time(Time::from_secs(1));
-    group.measurement_time(Time::from_secs(6));
+    group.measurement_time(Time::from_secs(3));
     group.bench_function("robust_vibration_chain", |b| {
         b.iter(|| black_box(exact_friction::robust_vibration(&options).expect("solves")))
     });
     let nominal = exact_friction::nominal(&options).expect("solves");
     let robust = vibration_problem();
+    group.bench_function("robust_coarse", |b| {
+        b.iter(|| black_box(robust_coarse(&options, &robust, &nominal.arcs[0].solution)))
+    });
+    let warm = robust_coarse(&options, &robust, &nominal.arcs[0].solution);
+    let fine = ShootingWithJacobianIntegrator {
+        shooting: solver.clone(),
+        jacobian: loosened(&options, 1e-6),
+    };
+    group.bench_function("robust_fine", |b| {
+        b.iter(|| {
+            let s = fine
+                .solve_bvp(&robust, &Guess::Solution(&warm))
+                .expect("solves");
+            assert!(s.converged());
+            black_box(s)
+        })
+    });
     group.sampling_mode(SamplingMode::Flat);
     group.bench_function("former_ramp_from_nominal", |b| {
         b.iter(|| {
             let s = solver
-                .solve(&robust.nominal(), &Guess::Solution(&nominal.arcs[0].solution))
+                .solve(
+                    &robust.nominal(),
+                    &Guess::Solution(&nominal.arcs[0].solution),
+                )
                 .expect("solves");
-            let plan = ramp_from_nominal(&robust, s, &solver, &RobustOptions::default())
-                .expect("ramps");
+            let plan =
+                ramp_from_nominal(&robust, s, &solver, &RobustOptions::default()).expect("ramps");
             assert!(plan.robust.converged());
             black_box(plan)
         })
@@ -174,5 +237,11 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench);
+criterion_group! {
+    name = benches;
+    // The HTML plots (plotters backend) took about 4 s per benchmark, half of the run; the
+    // medians are in `target/criterion/*/*/new/estimates.json` without them.
+    config = Criterion::default().without_plots();
+    targets = bench
+}
 criterion_main!(benches);

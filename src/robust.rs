@@ -11,11 +11,16 @@
 //!    [`crate::continuation`] driver, warm starting each step from the last.
 //!
 //! A failed ramp returns [`crate::continuation::ContinuationError`] with the last good solution.
+//!
+//! [`ramp_from_nominal_with`] runs steps 2 and 3 on solvers of your choice: the embedding on the
+//! nodes of one [`MultipleShooting`], the σ-steps with any [`BvpSolver`], for example a coarse
+//! [`ShootingWithJacobianIntegrator`] (loose tolerances, looser Jacobians) whose plan a solve at
+//! the full tolerances then polishes, as `exact_friction::robust_vibration` does.
 
 use crate::collocation::Collocation;
 use crate::continuation::{ContinuationOptions, ContinuationRecord, continuation};
 use crate::error::{Error, ShootingError};
-use crate::integrate::integrate;
+use crate::integrate::{IntegratorOptions, integrate};
 use crate::plant::Plant;
 use crate::problem::Problem;
 use crate::shooting::{Guess, HamiltonianField, MultipleShooting, ShootingSystem};
@@ -33,6 +38,28 @@ pub trait BvpSolver {
 impl BvpSolver for MultipleShooting {
     fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
         Ok(self.solve(problem, guess)?)
+    }
+}
+
+/// Multiple shooting whose Newton matrices are integrated with their own tolerances
+/// ([`MultipleShooting::solve_with_jacobian_integrator`]), as a [`BvpSolver`]: σ-steps with
+/// looser Jacobians. The residuals, the convergence test and the solutions keep the accuracy of
+/// the shooting options; the looser Jacobian only slows Newton from quadratic to fast linear
+/// convergence, and each Jacobian evaluation (the variational equations, `d` directions) is
+/// much cheaper.
+#[derive(Clone, Debug)]
+pub struct ShootingWithJacobianIntegrator {
+    /// The solver (nodes, integrator of the residuals, nonlinear options).
+    pub shooting: MultipleShooting,
+    /// The integrator of the variational equations.
+    pub jacobian: IntegratorOptions,
+}
+
+impl BvpSolver for ShootingWithJacobianIntegrator {
+    fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
+        Ok(self
+            .shooting
+            .solve_with_jacobian_integrator(problem, guess, &self.jacobian)?)
     }
 }
 
@@ -197,6 +224,24 @@ pub fn ramp_from_nominal<P: Plant + Clone>(
         .map_err(|e| Error::Continuation(Box::new(e)))?;
     let nominal = require_converged("nominal plan", nominal)?;
     ramp(robust, nominal, solver, solver, options)
+}
+
+/// [`ramp_from_nominal`] with the nominal plan embedded on the nodes of `embedding` and every
+/// σ-step solved by `solver` (for example a [`ShootingWithJacobianIntegrator`], or a coarse
+/// solver whose result a finer one polishes).
+pub fn ramp_from_nominal_with<P: Plant + Clone, S: BvpSolver>(
+    robust: &Problem<P>,
+    nominal: Solution,
+    embedding: &MultipleShooting,
+    solver: &S,
+    options: &RobustOptions,
+) -> Result<RobustPlan, Error> {
+    options
+        .continuation
+        .validate()
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    let nominal = require_converged("nominal plan", nominal)?;
+    ramp(robust, nominal, embedding, solver, options)
 }
 
 /// Steps 2 and 3 of the chain: embed `nominal` on `embedding`'s nodes, then ramp the

@@ -335,6 +335,10 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     residual_evaluations: Cell<u64>,
     jacobian_evaluations: Cell<u64>,
     failure: RefCell<Option<ShootingError>>,
+    /// The unknowns and the recorded flows of the last residual-only evaluation, which
+    /// [`Self::build_solution`] reuses when it is asked for the same unknowns (the converged
+    /// iterate is normally the last point whose residual Newton evaluated).
+    last_flows: RefCell<Option<(DVector<f64>, Vec<crate::integrate::Flow>)>>,
 }
 
 impl<'a, P: Plant> ShootingSystem<'a, P> {
@@ -355,6 +359,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             residual_evaluations: Cell::new(0),
             jacobian_evaluations: Cell::new(0),
             failure: RefCell::new(None),
+            last_flows: RefCell::new(None),
         }
     }
 
@@ -443,9 +448,12 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         };
         let mut bc = vec![0.0; d];
         let s0 = x.rows(0, d);
+        // A residual-only evaluation records its steps for `build_solution`.
+        let record = !with_jacobian;
+        let mut flows = Vec::with_capacity(if record { kk } else { 0 });
         for k in 0..kk {
             let s = x.rows(k * d, d);
-            let flow = self.flow(k, s.as_slice(), with_jacobian, false)?;
+            let flow = self.flow(k, s.as_slice(), with_jacobian, record)?;
             if k + 1 < kk {
                 let row = half + k * d;
                 let next = x.rows((k + 1) * d, d);
@@ -475,6 +483,12 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
                     }
                 }
             }
+            if record {
+                flows.push(flow);
+            }
+        }
+        if record {
+            *self.last_flows.borrow_mut() = Some((x.clone(), flows));
         }
         Ok((r, jac))
     }
@@ -509,9 +523,20 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         let mut ddy = vec![0.0; d];
         let mut u = vec![0.0; m];
         let mut residual_norm = 0.0_f64;
+        // The flows of the last residual evaluation, if it was at `x` (same integrator, so the
+        // same flows as integrating again).
+        let mut cached = self
+            .last_flows
+            .borrow_mut()
+            .take()
+            .filter(|(at, _)| at == x)
+            .map(|(_, flows)| flows.into_iter());
         for k in 0..kk {
             let s = x.rows(k * d, d);
-            let flow = self.flow(k, s.as_slice(), false, true)?;
+            let flow = match cached.as_mut().and_then(Iterator::next) {
+                Some(flow) => flow,
+                None => self.flow(k, s.as_slice(), false, true)?,
+            };
             for (t, y) in &flow.steps {
                 let pmp = |e| ShootingError::Pmp {
                     interval: k,
@@ -519,7 +544,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
                 };
                 system.field(*t, y.as_slice(), &mut dy).map_err(pmp)?;
                 system
-                    .field_jacobian_vector(*t, y.as_slice(), &dy, &mut ddy)
+                    .field_jacobian_vector_forward(*t, y.as_slice(), &dy, &mut ddy)
                     .map_err(pmp)?;
                 system
                     .optimal_control(*t, y.as_slice(), &mut u)

@@ -407,7 +407,9 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     // The robust smoothed chain (vibration desensitized, S_θm(tf) free, as the exact robust
     // plan) is slow: opt in with --smoothed-robust.
     if std::env::args().any(|a| a == "--smoothed-robust") {
-        eprintln!("  smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)");
+        eprintln!(
+            "  smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)"
+        );
         let start = Instant::now();
         let options = SmoothedOptions {
             free_final_position: true,
@@ -426,7 +428,11 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
                             plan.solution.tf + RESIDUAL_WINDOW,
                             &StickSlipOptions::default(),
                         )?;
-                        peaks.push(peak_residual_vibration(&sim.trajectory, plan.solution.tf, c));
+                        peaks.push(peak_residual_vibration(
+                            &sim.trajectory,
+                            plan.solution.tf,
+                            c,
+                        ));
                     }
                     println!(
                         "smoothed robust ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 4 / 5 / 6 it leaves {:.3e} / {:.3e} / {:.3e} rad",
@@ -439,7 +445,8 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
                         peaks[2]
                     );
                     entry["robust_cost"] = json!(plan.cost());
-                    entry["robust_status"] = json!("converged (S_θm', S_Γ, S_Γ' = 0 at tf; S_θm free)");
+                    entry["robust_status"] =
+                        json!("converged (S_θm', S_Γ, S_Γ' = 0 at tf; S_θm free)");
                     entry["robust_boundary_residual"] = json!(plan.solution.boundary_residual);
                     entry["robust_intervals"] = json!(plan.nodes.len() - 1);
                     entry["robust_peak_residual_exact_plant_c4_c5_c6"] = json!(peaks);

@@ -39,7 +39,10 @@ use crate::error::{ProblemError, ShootingError};
 use crate::free_time::{Duration, FreeTime, free_time_problem};
 use crate::multi_arc::{Junction, MultiArc};
 use crate::problem::{Boundary, Problem};
-use crate::robust::{RobustOptions, ramp_from_nominal};
+use crate::robust::{
+    BvpSolver, RobustOptions, ShootingWithJacobianIntegrator, ramp_from_nominal,
+    ramp_from_nominal_with,
+};
 use crate::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
 use nalgebra::{DMatrix, DVector};
@@ -538,7 +541,18 @@ pub fn robust_one_mode(options: &ExactOptions) -> Result<ExactPlan, ExactFrictio
 /// `S_θm(tf) = 0` is left out on purpose: for a plan that ends in a stick it forces all four
 /// sensitivities to vanish before the stick (see [`crate::cases::direct_friction`]), and the
 /// plan that does so reverses ([`robust_one_mode`]), which the exact plant cannot follow.
+///
+/// The ramp runs coarse to fine (`docs/performance.md`, "Test case II, exact friction"): the
+/// nominal plan embedded on 4 intervals, the σ-ramp there at loose tolerances (integration 1e-6,
+/// Newton 1e-4, Jacobians integrated at 1e-3; the first step, σ = 1, succeeds), then Newton at
+/// the tolerances of [`ExactOptions::shooting`] on σ = 1 from that plan, its Jacobians
+/// integrated at 1e-6 (one step). Should either fail, the σ-ramp runs at the tolerances of
+/// [`ExactOptions::shooting`] (Jacobians at 1e-6) from the nominal plan instead.
 pub fn robust_vibration(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
+    const COARSE_TOLERANCE: f64 = 1e-6;
+    const COARSE_NEWTON_TOLERANCE: f64 = 1e-4;
+    const COARSE_JACOBIAN_TOLERANCE: f64 = 1e-3;
+    const FINE_JACOBIAN_TOLERANCE: f64 = 1e-6;
     let solver = MultipleShooting::new(options.shooting.clone())?;
     let mut robust = arc_problem(1.0, Duration::Free, true)?;
     robust.set_sensitivity_conditions(&[
@@ -549,16 +563,74 @@ pub fn robust_vibration(options: &ExactOptions) -> Result<ExactPlan, ExactFricti
         Boundary::Free,
     ])?;
     let nominal_plan = nominal(options)?;
-    let nominal_problem = robust.nominal();
-    let s = solver.solve(
-        &nominal_problem,
-        &Guess::Solution(&nominal_plan.arcs[0].solution),
-    )?;
-    let plan = ramp_from_nominal(&robust, s, &solver, &RobustOptions::default())
-        .map_err(|e| ExactFrictionError::Robust(e.to_string()))?;
     let mut counters = nominal_plan.counters;
-    counters.add(&plan.counters);
-    let result = one_arc_plan(robust, plan.robust, options.tf, true, counters);
+    // A free-duration plan already solves the robust problem's nominal problem on the nodes of
+    // `solver`; the moving plan (the horizon is shorter than `T*`) is re-solved with free `T`.
+    let s = if nominal_plan.motion_end() < options.tf {
+        let mut s = nominal_plan.arcs[0].solution.clone();
+        s.counters = SolveCounters::default();
+        s
+    } else {
+        solver.solve(
+            &robust.nominal(),
+            &Guess::Solution(&nominal_plan.arcs[0].solution),
+        )?
+    };
+    let loosened = |tol: f64| {
+        let mut integrator = options.shooting.integrator.clone();
+        integrator.rtol = integrator.rtol.max(tol);
+        integrator.atol = integrator.atol.max(tol);
+        integrator
+    };
+    let mut coarse = options.shooting.clone();
+    coarse.nodes = Nodes::Uniform(4);
+    coarse.integrator = loosened(COARSE_TOLERANCE);
+    coarse.nonlinear.tolerance = coarse.nonlinear.tolerance.max(COARSE_NEWTON_TOLERANCE);
+    let coarse = MultipleShooting::new(coarse)?;
+    let coarse_steps = ShootingWithJacobianIntegrator {
+        shooting: coarse.clone(),
+        jacobian: loosened(COARSE_JACOBIAN_TOLERANCE),
+    };
+    let fine_steps = ShootingWithJacobianIntegrator {
+        shooting: solver,
+        jacobian: loosened(FINE_JACOBIAN_TOLERANCE),
+    };
+    let mut target = robust.clone();
+    target.set_sensitivity_target(&vec![
+        0.0;
+        target.system().augmented_states()
+            - target.system().states()
+    ])?;
+    let mut fine = None;
+    if let Ok(c) = ramp_from_nominal_with(
+        &robust,
+        s.clone(),
+        &coarse,
+        &coarse_steps,
+        &RobustOptions::default(),
+    ) {
+        counters.add(&c.counters);
+        if let Ok(f) = fine_steps.solve_bvp(&target, &Guess::Solution(&c.robust)) {
+            counters.add(&f.counters);
+            fine = f.converged().then_some(f);
+        }
+    }
+    let solution = match fine {
+        Some(f) => f,
+        None => {
+            let plan = ramp_from_nominal_with(
+                &robust,
+                s,
+                &fine_steps.shooting,
+                &fine_steps,
+                &RobustOptions::default(),
+            )
+            .map_err(|e| ExactFrictionError::Robust(e.to_string()))?;
+            counters.add(&plan.counters);
+            plan.robust
+        }
+    };
+    let result = one_arc_plan(robust, solution, options.tf, true, counters);
     if result.motion_end() > options.tf {
         return Err(ExactFrictionError::NotConverged {
             stage: "robust plan (its motion does not fit in the horizon)",

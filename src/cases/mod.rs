@@ -13,8 +13,8 @@
 //! * [`event_sensitivity`]: forward sensitivities of that event-driven plant, with the jump maps
 //!   (saltation matrices) at its switches.
 
-pub mod event_sensitivity;
 pub mod direct_friction;
+pub mod event_sensitivity;
 pub mod exact_friction;
 pub mod flexible_link;
 pub mod mass_spring;
