@@ -11,7 +11,8 @@
 //! * an **independent check** of the indirect plans: with [`Desensitize::None`] it solves the
 //!   exact-friction nominal problem by a different method (its cost converges to the indirect
 //!   `J*` as the grid is refined);
-//! * the **robust exact-friction plan**, which the indirect friction homotopy has not reached.
+//! * a **second route to the robust exact-friction plan**: from the nominal plan's control it
+//!   lands on [`crate::cases::exact_friction::robust_vibration`] without knowing its structure.
 //!
 //! # Problem
 //!

@@ -32,6 +32,16 @@
 //! solution) to `-μr`, and the reversal sensitivities to zero, splitting again whenever a new
 //! sign change of `θm'` appears. The plans are checked on the event-driven plant of
 //! [`crate::cases::stick_slip`].
+//!
+//! Which planner to use:
+//!
+//! | function | plan | status |
+//! |---|---|---|
+//! | [`nominal`] | nominal: forward, then rest (`J = 0.3465961743`) | the optimum (confirmed by [`crate::cases::direct_friction`]) |
+//! | [`robust_vibration`] | robust: forward, then rest; `S_θm' = S_Γ = S_Γ' = 0` after the stick, `S_θm` free (`J = 0.3722497389`) | **the recommended robust plan** (confirmed by the direct method) |
+//! | [`robust_one_mode`] | all four `S(tf) = 0` with forward friction everywhere | reverses inside the stiction band: not a plan for the real plant |
+//! | [`robust`] | all four `S(tf) = 0`, friction homotopy from [`robust_one_mode`] | stalls at `λ ≈ 0.23` ([`ExactFrictionError::Stalled`] keeps the last good plan) |
+//! | [`nominal_moving`] | nominal, forward over the whole horizon | a local extremal, kept for comparison |
 
 use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink, Friction, RESIDUAL_WINDOW};
 use crate::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation};
