@@ -53,7 +53,7 @@
 //! [`DirectOptions::tolerance`].
 
 use crate::cases::exact_friction::Arc;
-use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink, RESIDUAL_WINDOW};
+use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink};
 use crate::cases::stick_slip::{self, Mode, StickSlipError, StickSlipOptions, StickSlipSimulation};
 use crate::error::ProblemError;
 use crate::integrate::IntegratorOptions;
@@ -248,19 +248,9 @@ impl DirectPlan {
 
     /// Applies the plan to the real plant with stiffness `c`, from 0 to `tf + 5 s`.
     pub fn simulate(&self, c: f64) -> Result<StickSlipSimulation, DirectError> {
-        let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
-        let options = StickSlipOptions {
-            breakpoints: self.nodes(),
-            ..Default::default()
-        };
-        Ok(stick_slip::simulate(
-            &p,
-            &[0.0; 4],
-            0.0,
-            self.tf + RESIDUAL_WINDOW,
-            |t| self.control(t),
-            &options,
-        )?)
+        Ok(stick_slip::apply_plan(c, self.tf, self.nodes(), |t| {
+            self.control(t)
+        })?)
     }
 
     /// Peak residual vibration `max |Γ|/c` over `[tf, tf + 5 s]` on the real plant.

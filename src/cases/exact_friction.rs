@@ -43,8 +43,8 @@
 //! | [`robust`] | all four `S(tf) = 0`, friction homotopy from [`robust_one_mode`] | stalls at `λ ≈ 0.23` ([`ExactFrictionError::Stalled`] keeps the last good plan) |
 //! | [`nominal_moving`] | nominal, forward over the whole horizon | a local extremal, kept for comparison |
 
-use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink, Friction, RESIDUAL_WINDOW};
-use crate::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation};
+use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink, Friction};
+use crate::cases::stick_slip::{self, Mode, StickSlipSimulation};
 use crate::error::{ProblemError, ShootingError};
 use crate::free_time::{Duration, FreeTime, free_time_problem};
 use crate::multi_arc::{Junction, MultiArc};
@@ -274,18 +274,11 @@ impl ExactPlan {
     /// Applies the plan to the exact plant with stiction with link stiffness `c`, from `0` to
     /// `tf + 5 s` (`u = 0` after the motion).
     pub fn simulate(&self, c: f64) -> Result<StickSlipSimulation, ExactFrictionError> {
-        let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
-        let options = StickSlipOptions {
-            breakpoints: self.breakpoints(),
-            ..Default::default()
-        };
-        Ok(stick_slip::simulate(
-            &p,
-            &[0.0; 4],
-            0.0,
-            self.tf + RESIDUAL_WINDOW,
+        Ok(stick_slip::apply_plan(
+            c,
+            self.tf,
+            self.breakpoints(),
             |t| self.control(t),
-            &options,
         )?)
     }
 

@@ -624,6 +624,38 @@ pub fn simulate<U: Fn(f64) -> f64>(
     Ok(sim)
 }
 
+/// Applies an open-loop control `u(t)` (a plan's, `0` after its `tf`) to the link with
+/// stiffness `c` and the other parameters nominal, from rest at `t = 0` over
+/// `[0, tf + RESIDUAL_WINDOW]`: the evaluation of test case II. `breakpoints` are the times
+/// where `u` jumps or has kinks (`tf` is added). A `c` that is not finite and positive is
+/// [`StickSlipError::InvalidParameter`].
+pub fn apply_plan<U: Fn(f64) -> f64>(
+    c: f64,
+    tf: f64,
+    mut breakpoints: Vec<f64>,
+    control: U,
+) -> Result<StickSlipSimulation, StickSlipError> {
+    let p = FlexibleLink::default()
+        .parameters_with(&[("c", c)])
+        .map_err(|_| StickSlipError::InvalidParameter {
+            name: "c",
+            value: c,
+        })?;
+    breakpoints.push(tf);
+    let options = StickSlipOptions {
+        breakpoints,
+        ..Default::default()
+    };
+    simulate(
+        &p,
+        &[0.0; 4],
+        0.0,
+        tf + crate::cases::flexible_link::RESIDUAL_WINDOW,
+        control,
+        &options,
+    )
+}
+
 /// Applies a plan's `u*(t)` on `[t0, tf]` and `u = 0` on `[tf, t_end]` to the exact plant with
 /// `parameters`, from the plan's initial state; `tf` is added to the breakpoints.
 pub fn feed_forward(
