@@ -218,12 +218,7 @@ pub fn ramp_from_nominal<P: Plant + Clone>(
     solver: &MultipleShooting,
     options: &RobustOptions,
 ) -> Result<RobustPlan, Error> {
-    options
-        .continuation
-        .validate()
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
-    let nominal = require_converged("nominal plan", nominal)?;
-    ramp(robust, nominal, solver, solver, options)
+    ramp_from_nominal_with(robust, nominal, solver, solver, options)
 }
 
 /// [`ramp_from_nominal`] with the nominal plan embedded on the nodes of `embedding` and every
