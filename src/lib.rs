@@ -16,6 +16,8 @@
 //! | [`problem`] | [`problem::ProblemBuilder`]: horizon, boundary conditions, parameters to desensitize |
 //! | [`problem_file`] | the built-in cases as JSON problem files (strict serde, errors name the field); checked loading of saved solutions |
 //! | [`free_time`] | free-duration arcs: a plant on scaled time with its duration as a state (`H ≡ 0`) |
+//! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD |
+//! | [`hybrid`] | hybrid plants: modes, guards, resets; saltation matrices |
 //! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities |
 //! | [`nonlinear`] | Newton (line search) and Levenberg–Marquardt as argmin solvers on nalgebra 0.35 |
 //! | [`shooting`] | multiple shooting for the TPBVP, with the block-structured Jacobian |
@@ -74,6 +76,8 @@ pub mod collocation;
 pub mod continuation;
 pub mod error;
 pub mod free_time;
+pub mod friction;
+pub mod hybrid;
 pub mod integrate;
 pub mod multi_arc;
 pub mod nonlinear;

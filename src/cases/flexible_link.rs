@@ -284,6 +284,50 @@ impl Plant for FlexibleLink {
     }
 }
 
+/// The flexible link as a [`crate::friction::FrictionPlant`]: the friction force is the
+/// Coulomb term `μr s` of the motor equation, in volts (the voltage that balances it), on the
+/// slip velocity `θm'`, with stiction equal to Coulomb (`μr`). The `friction` field is ignored:
+/// the friction layer picks the force.
+impl crate::friction::FrictionPlant for FlexibleLink {
+    fn state_names(&self) -> Vec<String> {
+        <Self as Plant>::state_names(self)
+    }
+    fn control_names(&self) -> Vec<String> {
+        <Self as Plant>::control_names(self)
+    }
+    fn parameter_names(&self) -> Vec<String> {
+        <Self as Plant>::parameter_names(self)
+    }
+    fn nominal_parameters(&self) -> Vec<f64> {
+        <Self as Plant>::nominal_parameters(self)
+    }
+    fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], friction: T, dx: &mut [T]) {
+        let q = Parameters::from_slice(p);
+        let (w, gamma) = (x[1], x[2]);
+        let acc =
+            -(q.v / q.jm) * w - gamma / (q.jm * q.n * q.n) + q.k / (q.jm * q.n) * (u[0] - friction);
+        dx[0] = x[1];
+        dx[1] = acc;
+        dx[2] = x[3];
+        dx[3] = q.c * acc - q.c / (q.m * q.length * q.length) * x[2];
+    }
+    fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
+        <Self as Plant>::running_cost(self, t, x, u)
+    }
+    fn control_affine(&self) -> bool {
+        true
+    }
+    fn cost_quadratic_in_control(&self) -> bool {
+        true
+    }
+    fn slip_velocity(&self) -> usize {
+        1
+    }
+    fn coulomb<T: Scalar>(&self, p: &[T]) -> T {
+        p[1]
+    }
+}
+
 /// Peak residual vibration `max |θm - θt| = max |Γ|/c` over `[tf, tf + 5 s]` of a simulated
 /// trajectory (state `[θm, θm', Γ, Γ']`) of the plant with stiffness `c`, searched on the
 /// trajectory's Hermite interpolant with 16 samples per step.

@@ -1,5 +1,7 @@
 //! The paper's two test cases as ready-made plants, defined exactly as in `docs/test-cases.md`.
 //!
+//! * [`cart_friction`]: a cart with Coulomb friction and stiction pulling a payload through a
+//!   spring, the second friction plant (planned only through the generic [`crate::friction`] API).
 //! * [`mass_spring`]: test case I, a Duffing spring–mass, `m q'' = -k q - k q³ + u`.
 //! * [`flexible_link`]: test case II, a flexible link on a geared motor with (smoothed or exact)
 //!   Coulomb friction.
@@ -13,6 +15,7 @@
 //! * [`event_sensitivity`]: forward sensitivities of that event-driven plant, with the jump maps
 //!   (saltation matrices) at its switches.
 
+pub mod cart_friction;
 pub mod direct_friction;
 pub mod event_sensitivity;
 pub mod exact_friction;
