@@ -1,0 +1,14 @@
+//! The integration tests, as one test crate (one link instead of one per file).
+//!
+//! Each module is one area: run one with `cargo test --release --test integration -- <module>::`.
+
+mod analysis;
+mod bad_input;
+mod cli;
+mod closed_form;
+mod collocation;
+mod event_sensitivity;
+mod mathematics;
+mod no_panic;
+mod test_case_one;
+mod test_case_two;
