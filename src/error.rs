@@ -9,77 +9,9 @@ pub use crate::continuation::ContinuationError;
 pub use crate::integrate::IntegrationError;
 pub use crate::nonlinear::NonlinearError;
 pub use crate::pmp::PmpError;
-
-/// Invalid problem definitions, found by [`crate::problem::ProblemBuilder::build`].
-#[derive(Debug, Clone, PartialEq, thiserror::Error)]
-#[non_exhaustive]
-pub enum ProblemError {
-    /// The plant has no state.
-    #[error("the plant has no states")]
-    NoStates,
-    /// The plant has no control.
-    #[error("the plant has no controls")]
-    NoControls,
-    /// `tf <= t0`.
-    #[error("tf must be greater than t0 (t0 = {t0}, tf = {tf})")]
-    EmptyHorizon {
-        /// Initial time.
-        t0: f64,
-        /// Final time.
-        tf: f64,
-    },
-    /// A vector has the wrong length.
-    #[error("{what}: expected {expected} values, found {found}")]
-    DimensionMismatch {
-        /// Which input.
-        what: &'static str,
-        /// Required length.
-        expected: usize,
-        /// Given length.
-        found: usize,
-    },
-    /// A value is NaN or infinite.
-    #[error("{what}: entry {index} is not finite")]
-    NonFinite {
-        /// Which input.
-        what: &'static str,
-        /// Index of the entry.
-        index: usize,
-    },
-    /// A parameter value is outside its valid range.
-    #[error("parameter {name} = {value} is invalid: {reason}")]
-    InvalidParameter {
-        /// The parameter.
-        name: String,
-        /// Its value.
-        value: f64,
-        /// What it must satisfy.
-        reason: &'static str,
-    },
-    /// A parameter to desensitize does not exist in the plant.
-    #[error("unknown parameter {name:?}; the plant has {available:?}")]
-    UnknownParameter {
-        /// The name asked for.
-        name: String,
-        /// The plant's parameter names.
-        available: Vec<String>,
-    },
-    /// A parameter was named twice.
-    #[error("parameter {name:?} is listed twice")]
-    DuplicateParameter {
-        /// The repeated name.
-        name: String,
-    },
-    /// A setting was given that the chosen plant does not have (e.g. a friction model for the
-    /// spring–mass case).
-    #[error("{setting} does not apply to the {case} case")]
-    NotApplicable {
-        /// The setting.
-        setting: &'static str,
-        /// The case it was given for.
-        case: &'static str,
-    },
-}
+pub use crate::problem::ProblemError;
+pub use crate::shooting::ShootingError;
+pub use crate::simulate::SimulationError;
 
 /// Failures to read, parse or write a file: a problem file, a saved solution, an output
 /// (the I/O layer). Every variant names the file.
@@ -135,55 +67,6 @@ fn field_prefix(field: &str) -> String {
     } else {
         format!("field `{field}`: ")
     }
-}
-
-/// Failures of the shooting method, found while solving.
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum ShootingError {
-    /// The shooting options are invalid.
-    #[error("invalid shooting option {name}: {reason}")]
-    InvalidOption {
-        /// Option name.
-        name: &'static str,
-        /// Why it is invalid.
-        reason: String,
-    },
-    /// The guess does not fit the problem.
-    #[error("guess: expected {expected} values per node, found {found}")]
-    GuessDimension {
-        /// Required length.
-        expected: usize,
-        /// Given length.
-        found: usize,
-    },
-    /// The guess contains NaN or infinity.
-    #[error("the guess is not finite at node {node}")]
-    GuessNonFinite {
-        /// Node index.
-        node: usize,
-    },
-    /// Integration of a shooting interval failed.
-    #[error("integration of shooting interval {interval} failed: {source}")]
-    Integration {
-        /// Interval index.
-        interval: usize,
-        /// The integrator's error.
-        #[source]
-        source: IntegrationError,
-    },
-    /// A pointwise evaluation of the Hamiltonian system failed.
-    #[error("shooting interval {interval}: {source}")]
-    Pmp {
-        /// Interval index.
-        interval: usize,
-        /// The PMP error.
-        #[source]
-        source: PmpError,
-    },
-    /// The nonlinear solver broke down.
-    #[error(transparent)]
-    Nonlinear(#[from] NonlinearError),
 }
 
 /// Any error of the library.
@@ -250,4 +133,17 @@ pub enum Error {
         #[source]
         source: serde_json::Error,
     },
+}
+
+/// A simulation's failure as the error of the layer that reports it: the integrator's and the
+/// control's errors as themselves, an inconsistent trajectory as an analysis error.
+impl From<crate::simulate::SimulationError> for Error {
+    fn from(e: crate::simulate::SimulationError) -> Self {
+        use crate::simulate::SimulationError as S;
+        match e {
+            S::Integration(e) => Error::Integration(e),
+            S::Control(e) => Error::Pmp(e),
+            other => Error::Analysis(other.into()),
+        }
+    }
 }

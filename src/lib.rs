@@ -12,6 +12,7 @@
 //! | module | what it is for |
 //! |---|---|
 //! | [`plant`] | the [`plant::Plant`] trait: dynamics and cost, generic over an AD scalar |
+//! | [`bvp`] | what the TPBVP methods share: [`bvp::Guess`], the cost quadrature, the [`bvp::BvpSolver`] trait |
 //! | [`pmp`] | automatic sensitivity augmentation, Hamiltonian, `u*`, costates, field Jacobian |
 //! | [`problem`] | [`problem::ProblemBuilder`]: horizon, boundary conditions, parameters to desensitize |
 //! | [`problem_file`] | the built-in cases as JSON problem files (strict serde, errors name the field); checked loading of saved solutions |
@@ -19,6 +20,7 @@
 //! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD |
 //! | [`hybrid`] | hybrid plants: modes, guards, resets; saltation matrices |
 //! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities |
+//! | [`linalg`] | the factor/solve trait and its banded, block-bordered and small dense LU factorisations |
 //! | [`nonlinear`] | Newton (line search) and Levenberg–Marquardt as argmin solvers on nalgebra 0.35 |
 //! | [`shooting`] | multiple shooting for the TPBVP, with the block-structured Jacobian |
 //! | [`multi_arc`] | multi-arc shooting: smooth arcs joined at unknown switching times, with junction conditions |
@@ -71,6 +73,7 @@
 //! ```
 
 pub mod analysis;
+pub mod bvp;
 pub mod cases;
 pub mod collocation;
 pub mod continuation;
@@ -79,6 +82,7 @@ pub mod free_time;
 pub mod friction;
 pub mod hybrid;
 pub mod integrate;
+pub mod linalg;
 pub mod multi_arc;
 pub mod nonlinear;
 pub mod plant;

@@ -88,3 +88,32 @@ pub trait Plant {
         self.parameter_names().len()
     }
 }
+
+/// The directional derivative of the dynamics in the state, `jv = f_x(t, x, u, p) · v`, by one
+/// forward-mode pass of the plant's generic [`Plant::dynamics`] on dual numbers
+/// (`x + ε v`, `u` and `p` held fixed).
+///
+/// This is the Jacobian–vector product that implicit integrators and forward sensitivities
+/// need; it costs about two evaluations of `f` and never forms `f_x`. The dual buffers live on
+/// the stack for up to 8 states, controls and parameters, so a hot loop does not allocate.
+/// `jv` must have `plant.states()` entries (a shorter `jv` receives the leading entries).
+pub fn jacobian_vector<P: Plant + ?Sized>(
+    plant: &P,
+    t: f64,
+    x: &[f64],
+    u: &[f64],
+    p: &[f64],
+    v: &[f64],
+    jv: &mut [f64],
+) {
+    use num_dual::Dual;
+    type DualBuf = smallvec::SmallVec<[Dual<f64>; 8]>;
+    let xd: DualBuf = x.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
+    let ud: DualBuf = u.iter().map(|&a| Dual::from_re(a)).collect();
+    let pd: DualBuf = p.iter().map(|&a| Dual::from_re(a)).collect();
+    let mut out: DualBuf = smallvec::SmallVec::from_elem(Dual::from_re(0.0), x.len());
+    plant.dynamics(t, &xd, &ud, &pd, &mut out);
+    for (j, o) in jv.iter_mut().zip(&out) {
+        *j = o.eps;
+    }
+}

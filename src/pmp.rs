@@ -23,6 +23,7 @@
 //! plant is evaluated with up to three nested [`num_dual::Dual`] levels. All buffers are
 //! `SmallVec`s with inline storage, so evaluations do not allocate for `2N ≤ 32`.
 
+use crate::linalg::dense::{lu_factor, lu_solve, positive_definite};
 use crate::plant::{Plant, Scalar};
 use nalgebra::{DMatrix, DVector};
 use num_dual::Dual;
@@ -146,68 +147,6 @@ impl<P: Plant + Clone> Clone for HamiltonianSystem<P> {
             jacobian_cache: RefCell::new(None),
         }
     }
-}
-
-/// Solves the small dense system `A x = b` (row-major `A`, `k × k`) in place; `false` if singular.
-fn solve_small(a: &mut [f64], b: &mut [f64], k: usize) -> bool {
-    // Gaussian elimination with partial pivoting.
-    for col in 0..k {
-        let mut piv = col;
-        for r in col + 1..k {
-            if a[r * k + col].abs() > a[piv * k + col].abs() {
-                piv = r;
-            }
-        }
-        if a[piv * k + col].abs() < 1e-300 || !a[piv * k + col].is_finite() {
-            return false;
-        }
-        if piv != col {
-            for c in 0..k {
-                a.swap(col * k + c, piv * k + c);
-            }
-            b.swap(col, piv);
-        }
-        let d = a[col * k + col];
-        for r in col + 1..k {
-            let factor = a[r * k + col] / d;
-            if factor != 0.0 {
-                for c in col..k {
-                    a[r * k + c] -= factor * a[col * k + c];
-                }
-                b[r] -= factor * b[col];
-            }
-        }
-    }
-    for col in (0..k).rev() {
-        let mut s = b[col];
-        for c in col + 1..k {
-            s -= a[col * k + c] * b[c];
-        }
-        b[col] = s / a[col * k + col];
-    }
-    true
-}
-
-/// Cholesky test of positive definiteness for a small symmetric matrix (row-major).
-fn positive_definite(a: &[f64], k: usize) -> bool {
-    buf!(l: f64 = [0.0; k * k]);
-    for i in 0..k {
-        for j in 0..=i {
-            let mut s = a[i * k + j];
-            for p in 0..j {
-                s -= l[i * k + p] * l[j * k + p];
-            }
-            if i == j {
-                if !(s > 0.0) {
-                    return false;
-                }
-                l[i * k + i] = s.sqrt();
-            } else {
-                l[i * k + j] = s / l[j * k + j];
-            }
-        }
-    }
-    true
 }
 
 impl<P: Plant> HamiltonianSystem<P> {
@@ -458,7 +397,10 @@ impl<P: Plant> HamiltonianSystem<P> {
             }
             let mut a = hess.clone();
             let mut delta: Buf<f64> = g.iter().map(|v| -v).collect();
-            if !solve_small(&mut a, &mut delta, m) {
+            buf!(pivots: usize = [0; m]);
+            if lu_factor(&mut a, &mut pivots, m).is_err()
+                || lu_solve(&a, &pivots, &mut delta, m).is_err()
+            {
                 return Err(PmpError::LegendreClebsch { time: t });
             }
             let dmax = delta.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
@@ -485,11 +427,15 @@ impl<P: Plant> HamiltonianSystem<P> {
         }
         // H_uu⁻¹ column by column.
         buf!(huu_inv: f64 = [0.0; m * m]);
+        let mut lu = hess.clone();
+        buf!(pivots: usize = [0; m]);
+        if lu_factor(&mut lu, &mut pivots, m).is_err() {
+            return Err(PmpError::LegendreClebsch { time: t });
+        }
         for col in 0..m {
-            let mut a = hess.clone();
             buf!(e: f64 = [0.0; m]);
             e[col] = 1.0;
-            if !solve_small(&mut a, &mut e, m) {
+            if lu_solve(&lu, &pivots, &mut e, m).is_err() {
                 return Err(PmpError::LegendreClebsch { time: t });
             }
             for r in 0..m {

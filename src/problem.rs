@@ -14,11 +14,81 @@
 //! paper eq. 15). [`Problem::set_sensitivity_target`] moves the terminal target, which is how
 //! the σ-continuation ramps the constraint in.
 
-use crate::error::ProblemError;
 use crate::plant::Plant;
 use crate::pmp::HamiltonianSystem;
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
+
+/// Invalid problem definitions, found by [`crate::problem::ProblemBuilder::build`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum ProblemError {
+    /// The plant has no state.
+    #[error("the plant has no states")]
+    NoStates,
+    /// The plant has no control.
+    #[error("the plant has no controls")]
+    NoControls,
+    /// `tf <= t0`.
+    #[error("tf must be greater than t0 (t0 = {t0}, tf = {tf})")]
+    EmptyHorizon {
+        /// Initial time.
+        t0: f64,
+        /// Final time.
+        tf: f64,
+    },
+    /// A vector has the wrong length.
+    #[error("{what}: expected {expected} values, found {found}")]
+    DimensionMismatch {
+        /// Which input.
+        what: &'static str,
+        /// Required length.
+        expected: usize,
+        /// Given length.
+        found: usize,
+    },
+    /// A value is NaN or infinite.
+    #[error("{what}: entry {index} is not finite")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+        /// Index of the entry.
+        index: usize,
+    },
+    /// A parameter value is outside its valid range.
+    #[error("parameter {name} = {value} is invalid: {reason}")]
+    InvalidParameter {
+        /// The parameter.
+        name: String,
+        /// Its value.
+        value: f64,
+        /// What it must satisfy.
+        reason: &'static str,
+    },
+    /// A parameter to desensitize does not exist in the plant.
+    #[error("unknown parameter {name:?}; the plant has {available:?}")]
+    UnknownParameter {
+        /// The name asked for.
+        name: String,
+        /// The plant's parameter names.
+        available: Vec<String>,
+    },
+    /// A parameter was named twice.
+    #[error("parameter {name:?} is listed twice")]
+    DuplicateParameter {
+        /// The repeated name.
+        name: String,
+    },
+    /// A setting was given that the chosen plant does not have (e.g. a friction model for the
+    /// spring–mass case).
+    #[error("{setting} does not apply to the {case} case")]
+    NotApplicable {
+        /// The setting.
+        setting: &'static str,
+        /// The case it was given for.
+        case: &'static str,
+    },
+}
 
 /// A boundary condition on one state component at one end of the horizon.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

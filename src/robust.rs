@@ -28,14 +28,10 @@ use crate::solution::{Solution, SolveCounters};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
-/// A TPBVP method the robust chain can run on: multiple shooting or collocation. Both take the
-/// same [`Problem`] and [`Guess`], and return a [`Solution`] that warm-starts either of them.
-pub trait BvpSolver {
-    /// Solves `problem` from `guess`; non-convergence is a solution with its termination.
-    fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error>;
-}
+pub use crate::bvp::BvpSolver;
 
 impl BvpSolver for MultipleShooting {
+    type Error = Error;
     fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
         Ok(self.solve(problem, guess)?)
     }
@@ -56,6 +52,7 @@ pub struct ShootingWithJacobianIntegrator {
 }
 
 impl BvpSolver for ShootingWithJacobianIntegrator {
+    type Error = Error;
     fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
         Ok(self
             .shooting
@@ -64,6 +61,7 @@ impl BvpSolver for ShootingWithJacobianIntegrator {
 }
 
 impl BvpSolver for Collocation {
+    type Error = Error;
     fn solve_bvp<P: Plant>(&self, problem: &Problem<P>, guess: &Guess) -> Result<Solution, Error> {
         Ok(self.solve(problem, guess)?)
     }
@@ -72,7 +70,7 @@ impl BvpSolver for Collocation {
 /// The chain of [`solve_robust`] on any [`BvpSolver`]: the nominal solve and every σ-step run on
 /// `solver`; the embedding (step 2) integrates the sensitivities along the nominal plan on the
 /// nodes of `MultipleShooting::default()` and hands the result to `solver` as a warm start.
-pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver>(
+pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
     robust: &Problem<P>,
     solver: &S,
     options: &RobustOptions,
@@ -224,7 +222,7 @@ pub fn ramp_from_nominal<P: Plant + Clone>(
 /// [`ramp_from_nominal`] with the nominal plan embedded on the nodes of `embedding` and every
 /// σ-step solved by `solver` (for example a [`ShootingWithJacobianIntegrator`], or a coarse
 /// solver whose result a finer one polishes).
-pub fn ramp_from_nominal_with<P: Plant + Clone, S: BvpSolver>(
+pub fn ramp_from_nominal_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
     robust: &Problem<P>,
     nominal: Solution,
     embedding: &MultipleShooting,
@@ -241,7 +239,7 @@ pub fn ramp_from_nominal_with<P: Plant + Clone, S: BvpSolver>(
 
 /// Steps 2 and 3 of the chain: embed `nominal` on `embedding`'s nodes, then ramp the
 /// sensitivity target in with `solver`.
-fn ramp<P: Plant + Clone, S: BvpSolver>(
+fn ramp<P: Plant + Clone, S: BvpSolver<Error = Error>>(
     robust: &Problem<P>,
     nominal: Solution,
     embedding: &MultipleShooting,

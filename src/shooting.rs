@@ -42,9 +42,8 @@
 //! strongly unstable costate dynamics use more nodes; for stiff plants choose
 //! [`crate::integrate::Method::Bdf`] or [`crate::integrate::Method::Esdirk34`].
 
-use crate::error::ShootingError;
-use crate::integrate::{IntegratorOptions, VectorField, WorkCounters, integrate};
-use crate::nonlinear::{self, LinearSolve, NonlinearOptions};
+use crate::integrate::{IntegrationError, IntegratorOptions, VectorField, WorkCounters, integrate};
+use crate::nonlinear::{self, NonlinearError, NonlinearOptions};
 use crate::plant::Plant;
 use crate::pmp::{HamiltonianSystem, PmpError};
 use crate::problem::Problem;
@@ -52,6 +51,55 @@ use crate::solution::{GAUSS5, Knot, Solution, SolveCounters};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};
+
+/// Failures of the shooting method, found while solving.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum ShootingError {
+    /// The shooting options are invalid.
+    #[error("invalid shooting option {name}: {reason}")]
+    InvalidOption {
+        /// Option name.
+        name: &'static str,
+        /// Why it is invalid.
+        reason: String,
+    },
+    /// The guess does not fit the problem.
+    #[error("guess: expected {expected} values per node, found {found}")]
+    GuessDimension {
+        /// Required length.
+        expected: usize,
+        /// Given length.
+        found: usize,
+    },
+    /// The guess contains NaN or infinity.
+    #[error("the guess is not finite at node {node}")]
+    GuessNonFinite {
+        /// Node index.
+        node: usize,
+    },
+    /// Integration of a shooting interval failed.
+    #[error("integration of shooting interval {interval} failed: {source}")]
+    Integration {
+        /// Interval index.
+        interval: usize,
+        /// The integrator's error.
+        #[source]
+        source: IntegrationError,
+    },
+    /// A pointwise evaluation of the Hamiltonian system failed.
+    #[error("shooting interval {interval}: {source}")]
+    Pmp {
+        /// Interval index.
+        interval: usize,
+        /// The PMP error.
+        #[source]
+        source: PmpError,
+    },
+    /// The nonlinear solver broke down.
+    #[error(transparent)]
+    Nonlinear(#[from] NonlinearError),
+}
 
 /// Placement of the shooting nodes.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -138,27 +186,7 @@ impl ShootingOptions {
     }
 }
 
-/// An initial guess for a solve.
-pub enum Guess<'a> {
-    /// The problem's default guess: straight lines between the fixed boundary values, zero
-    /// sensitivities and costates ([`Problem::default_guess`]).
-    Default,
-    /// A previous solution of the same dimension (warm start).
-    Solution(&'a Solution),
-    /// Any function of time returning `y = [z, λ]`.
-    Function(&'a dyn Fn(f64) -> DVector<f64>),
-}
-
-impl Guess<'_> {
-    /// Value of the guess at `t`.
-    pub fn at<P: Plant>(&self, problem: &Problem<P>, t: f64) -> DVector<f64> {
-        match self {
-            Guess::Default => problem.default_guess(t),
-            Guess::Solution(s) => s.evaluate(t),
-            Guess::Function(f) => f(t),
-        }
-    }
-}
+pub use crate::bvp::Guess;
 
 /// Adapter from the Hamiltonian system to the integrator's [`VectorField`], remembering the
 /// first pointwise failure (see [`HamiltonianField::take_failure`]) so that it can be reported as
@@ -240,86 +268,8 @@ pub fn jacobian_pattern(intervals: usize, b0: &DMatrix<f64>, bf: &DMatrix<f64>) 
 }
 
 /// Linear solver for the almost-block-diagonal shooting Jacobian: LU with partial pivoting
-/// confined to the band.
-///
-/// With the row order above, row `r` of a continuity block `k` has nonzeros only in column
-/// blocks `k` and `k+1`, so the matrix is banded with lower bandwidth `d/2 + d - 1` and upper
-/// bandwidth `2d - d/2 - 1`. Partial pivoting widens the upper band of `U` to their sum, and the
-/// factorisation costs `O(K d³)` instead of the dense `O(K³ d³)`.
-#[derive(Clone, Debug)]
-pub struct BandedSolve {
-    /// Lower bandwidth.
-    pub lower: usize,
-    /// Upper bandwidth.
-    pub upper: usize,
-}
-
-impl BandedSolve {
-    /// The band of the shooting Jacobian with block size `d` (the Hamiltonian dimension).
-    pub fn for_shooting(d: usize) -> Self {
-        let half = d / 2;
-        Self {
-            lower: half + d - 1,
-            upper: (2 * d).saturating_sub(half + 1),
-        }
-    }
-}
-
-impl LinearSolve for BandedSolve {
-    fn solve(&self, j: &DMatrix<f64>, rhs: &DVector<f64>) -> Option<DVector<f64>> {
-        let size = j.nrows();
-        if size != j.ncols() || size != rhs.len() {
-            return None;
-        }
-        let (kl, ku) = (self.lower, self.upper);
-        let mut a = j.clone();
-        let mut b = rhs.clone();
-        for c in 0..size {
-            let row_end = (c + kl + 1).min(size);
-            let col_end = (c + kl + ku + 1).min(size);
-            let mut piv = c;
-            let mut best = a[(c, c)].abs();
-            for r in c + 1..row_end {
-                let v = a[(r, c)].abs();
-                if v > best {
-                    best = v;
-                    piv = r;
-                }
-            }
-            if !(best > 0.0 && best.is_finite()) {
-                return None;
-            }
-            if piv != c {
-                for k in c..col_end {
-                    a.swap((c, k), (piv, k));
-                }
-                b.swap_rows(c, piv);
-            }
-            let pivot = a[(c, c)];
-            for r in c + 1..row_end {
-                let f = a[(r, c)] / pivot;
-                if f != 0.0 {
-                    a[(r, c)] = 0.0;
-                    for k in c + 1..col_end {
-                        let v = a[(c, k)];
-                        a[(r, k)] -= f * v;
-                    }
-                    let v = b[c];
-                    b[r] -= f * v;
-                }
-            }
-        }
-        for c in (0..size).rev() {
-            let col_end = (c + kl + ku + 1).min(size);
-            let mut s = b[c];
-            for k in c + 1..col_end {
-                s -= a[(c, k)] * b[k];
-            }
-            b[c] = s / a[(c, c)];
-        }
-        b.iter().all(|v| v.is_finite()).then_some(b)
-    }
-}
+/// confined to the band (see [`crate::linalg::banded`]).
+pub use crate::linalg::banded::BandedSolve;
 
 /// The shooting residual and Jacobian as an argmin problem.
 pub(crate) struct ShootingSystem<'a, P: Plant> {
@@ -608,29 +558,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
     }
 }
 
-/// `J = φ(x(tf)) + ∫ L dt` by five-point Gauss–Legendre quadrature on every dense-output segment.
-pub(crate) fn quadrature_cost<P: Plant>(
-    problem: &Problem<P>,
-    solution: &Solution,
-) -> Result<f64, PmpError> {
-    let system = problem.system();
-    let mut total = 0.0;
-    for w in solution.knots.windows(2) {
-        let (a, b) = (w[0].t, w[1].t);
-        if b <= a {
-            continue;
-        }
-        let half = 0.5 * (b - a);
-        let mid = 0.5 * (a + b);
-        for (xi, wi) in GAUSS5 {
-            let t = mid + half * xi;
-            let y = solution.evaluate(t);
-            total += half * wi * system.running_cost_at(t, y.as_slice())?;
-        }
-    }
-    let xf = solution.state(solution.tf);
-    Ok(total + system.terminal_cost(xf.as_slice()))
-}
+pub(crate) use crate::bvp::quadrature_cost;
 
 impl<P: Plant> argmin::core::Operator for ShootingSystem<'_, P> {
     type Param = DVector<f64>;
@@ -828,6 +756,7 @@ impl MultipleShooting {
 mod tests {
     use super::*;
     use crate::cases::mass_spring;
+    use crate::nonlinear::LinearSolve;
 
     #[test]
     fn banded_solve_matches_dense_lu_on_the_shooting_jacobian() {

@@ -6,17 +6,38 @@
 //! two pieces are integrated separately so that the kink of `u` at `tf` falls on a step
 //! boundary. A [`Trajectory`] has cubic Hermite dense output and peak search.
 
-use crate::analysis::AnalysisError;
-use crate::error::Error;
 use crate::integrate::{IntegrationError, IntegratorOptions, VectorField, integrate};
-use crate::plant::Plant;
+use crate::plant::{Plant, jacobian_vector};
 use crate::pmp::Buf;
+use crate::pmp::PmpError;
 use crate::problem::Problem;
 use crate::solution::Solution;
 use nalgebra::DVector;
 use num_dual::Dual;
 use smallvec::SmallVec;
 use std::cell::RefCell;
+
+/// Failures of a simulation (the layer below [`crate::analysis`]).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum SimulationError {
+    /// The integration failed.
+    #[error(transparent)]
+    Integration(#[from] IntegrationError),
+    /// A plan's `u*(t)` could not be evaluated.
+    #[error("the plan's control failed: {0}")]
+    Control(#[from] PmpError),
+    /// A trajectory with inconsistent lengths.
+    #[error("dimension mismatch in {what}: expected {expected}, found {found}")]
+    DimensionMismatch {
+        /// Which input.
+        what: &'static str,
+        /// Expected length.
+        expected: usize,
+        /// Actual length.
+        found: usize,
+    },
+}
 
 /// The plant in closed form with a given control function, as a vector field.
 struct PlantField<'a, P: Plant, U: Fn(f64, &mut [f64])> {
@@ -41,14 +62,7 @@ impl<P: Plant, U: Fn(f64, &mut [f64])> VectorField for PlantField<'_, P, U> {
     fn jacobian_vector(&self, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
         let mut u = self.u.borrow_mut();
         (self.control)(t, &mut u);
-        let yd: Buf<Dual<f64>> = y.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
-        let ud: Buf<Dual<f64>> = u.iter().map(|&a| Dual::from_re(a)).collect();
-        let pd: Buf<Dual<f64>> = self.parameters.iter().map(|&a| Dual::from_re(a)).collect();
-        let mut out: Buf<Dual<f64>> = SmallVec::from_elem(Dual::from_re(0.0), self.n);
-        self.plant.dynamics(t, &yd, &ud, &pd, &mut out);
-        for (j, o) in jv.iter_mut().zip(&out) {
-            *j = o.eps;
-        }
+        jacobian_vector(self.plant, t, y, &u, self.parameters, v, jv);
     }
 }
 
@@ -73,11 +87,11 @@ impl Trajectory {
 
     /// Checks that every step time has a state and a derivative, all of one length `n`, and
     /// returns `n` (0 for an empty trajectory). Errors are
-    /// [`AnalysisError::DimensionMismatch`].
-    pub fn validate(&self) -> Result<usize, AnalysisError> {
+    /// [`SimulationError::DimensionMismatch`].
+    pub fn validate(&self) -> Result<usize, SimulationError> {
         let k = self.times.len();
         let mismatch = |what, expected, found| {
-            Err(AnalysisError::DimensionMismatch {
+            Err(SimulationError::DimensionMismatch {
                 what,
                 expected,
                 found,
@@ -231,7 +245,7 @@ pub fn feed_forward<P: Plant>(
     parameters: &[f64],
     t_end: f64,
     options: &IntegratorOptions,
-) -> Result<Trajectory, Error> {
+) -> Result<Trajectory, SimulationError> {
     let plant = problem.plant();
     let x0 = plan.state(plan.t0);
     let failure = RefCell::new(None);

@@ -3,9 +3,8 @@
 
 use super::AnalysisError;
 use super::evaluate::{Command, FeedForward};
-use crate::cases::mass_spring::MassSpring;
 use crate::integrate::{IntegratorOptions, Method, VectorField, WorkCounters, integrate};
-use crate::plant::{Plant, Scalar};
+use crate::plant::{Plant, Scalar, jacobian_vector};
 use crate::pmp::Buf;
 use crate::simulate::simulate;
 use diffsol::{
@@ -27,17 +26,6 @@ type Lu = NalgebraLU<f64>;
 pub trait ResidualEnergy {
     /// `E(x, p)`.
     fn residual_energy<T: Scalar>(&self, x: &[T], p: &[T]) -> T;
-}
-
-/// Test case I (paper eq. 23–25): `E = m q'²/2 + k (q²/2 + q⁴/4)` of `x = [q', q]`,
-/// `p = [k, m]`.
-impl ResidualEnergy for MassSpring {
-    fn residual_energy<T: Scalar>(&self, x: &[T], p: &[T]) -> T {
-        let (v, q) = (x[0], x[1]);
-        let (k, m) = (p[0], p[1]);
-        let q2 = q * q;
-        m * v * v * 0.5 + k * (q2 * 0.5 + q2 * q2 * 0.25)
-    }
 }
 
 /// How [`FeedForward::energy_sensitivity`] differentiates.
@@ -174,14 +162,7 @@ impl<P: Plant, C: Command> VectorField for SensitivityField<'_, P, C> {
         jv.fill(0.0);
         self.passes.set(self.passes.get() + self.wrt.len().max(1));
         if self.wrt.is_empty() {
-            let xd: Buf<Dual<f64>> = z.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
-            let ud: Buf<Dual<f64>> = u.iter().map(|&a| Dual::from_re(a)).collect();
-            let pd: Buf<Dual<f64>> = self.parameters.iter().map(|&a| Dual::from_re(a)).collect();
-            let mut out: Buf<Dual<f64>> = SmallVec::from_elem(Dual::from_re(0.0), n);
-            plant.dynamics(t, &xd, &ud, &pd, &mut out);
-            for (j, o) in jv.iter_mut().zip(&out) {
-                *j = o.eps;
-            }
+            jacobian_vector(plant, t, &z[..n], &u, &self.parameters, v, jv);
             return;
         }
         let uh: Buf<HyperDual<f64>> = u.iter().map(|&a| HyperDual::from_re(a)).collect();
@@ -455,14 +436,7 @@ impl<P: Plant, C: Command> FeedForward<P, C> {
             passes.set(passes.get() + 1);
             let u = control(t);
             let pf = full(p);
-            let xd: Buf<Dual<f64>> = x.iter().zip(v).map(|(&a, &b)| Dual::new(a, b)).collect();
-            let pd: Buf<Dual<f64>> = pf.iter().map(|&a| Dual::from_re(a)).collect();
-            let ud: Buf<Dual<f64>> = u.iter().map(|&a| Dual::from_re(a)).collect();
-            let mut f: Buf<Dual<f64>> = SmallVec::from_elem(Dual::from_re(0.0), n);
-            plant.dynamics(t, &xd, &ud, &pd, &mut f);
-            for (o, fi) in y.iter_mut().zip(&f) {
-                *o = fi.eps;
-            }
+            jacobian_vector(plant, t, x, &u, &pf, v, y);
         };
         // diffsol's convention: the adjoint callbacks return minus the transposed products.
         let jac_adjoint = |x: &[f64], p: &[f64], t: f64, v: &[f64], y: &mut [f64]| {

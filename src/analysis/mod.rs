@@ -125,3 +125,22 @@ pub enum AnalysisError {
         source: Box<AnalysisError>,
     },
 }
+
+impl From<crate::simulate::SimulationError> for AnalysisError {
+    fn from(e: crate::simulate::SimulationError) -> Self {
+        use crate::simulate::SimulationError as S;
+        match e {
+            S::Integration(e) => AnalysisError::Integration(e),
+            S::Control(e) => AnalysisError::Control(e),
+            S::DimensionMismatch {
+                what,
+                expected,
+                found,
+            } => AnalysisError::DimensionMismatch {
+                what,
+                expected,
+                found,
+            },
+        }
+    }
+}

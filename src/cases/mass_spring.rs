@@ -98,3 +98,13 @@ pub fn problem_with(
         .desensitize(desensitize)
         .build()
 }
+/// Test case I (paper eq. 23–25): `E = m q'²/2 + k (q²/2 + q⁴/4)` of `x = [q', q]`,
+/// `p = [k, m]`.
+impl crate::analysis::ResidualEnergy for MassSpring {
+    fn residual_energy<T: Scalar>(&self, x: &[T], p: &[T]) -> T {
+        let (v, q) = (x[0], x[1]);
+        let (k, m) = (p[0], p[1]);
+        let q2 = q * q;
+        m * v * v * 0.5 + k * (q2 * 0.5 + q2 * q2 * 0.25)
+    }
+}

@@ -1,0 +1,182 @@
+//! Levenberg–Marquardt with Nielsen's damping update (see the [module docs](super)).
+
+use super::*;
+
+/// Relative damping limit: LM stagnates when `μ > LM_MAX_DAMPING · max(1, max diag(JᵀJ))`.
+pub const LM_MAX_DAMPING: f64 = 1e16;
+
+/// Hard cap on step trials within one LM iteration (the damping limit normally ends it first).
+const LM_MAX_TRIALS: u32 = 200;
+
+/// Levenberg–Marquardt with Nielsen's damping update (see the module docs).
+///
+/// `LevenbergMarquardt::new().with_tolerance(1e-12)?.with_initial_damping(1e-3)?`.
+#[derive(Clone, Debug)]
+pub struct LevenbergMarquardt {
+    tolerance: f64,
+    initial_damping: f64,
+    mu: Option<f64>,
+    nu: f64,
+    dims: Option<(usize, usize)>,
+}
+
+impl LevenbergMarquardt {
+    /// Default options: tolerance `1e-10`, initial damping `τ = 1e-3`.
+    pub fn new() -> Self {
+        let d = NonlinearOptions::default();
+        LevenbergMarquardt {
+            tolerance: d.tolerance,
+            initial_damping: d.initial_damping,
+            mu: None,
+            nu: 2.0,
+            dims: None,
+        }
+    }
+
+    /// Convergence threshold on `‖r‖∞`: finite, `> 0`.
+    pub fn with_tolerance(mut self, tolerance: f64) -> Result<Self, NonlinearError> {
+        self.tolerance = check_tolerance(tolerance)?;
+        Ok(self)
+    }
+
+    /// `τ` in `μ₀ = τ·max diag(JᵀJ)`: finite, `> 0`.
+    pub fn with_initial_damping(mut self, tau: f64) -> Result<Self, NonlinearError> {
+        self.initial_damping = check_initial_damping(tau)?;
+        Ok(self)
+    }
+
+    /// Convergence threshold on `‖r‖∞`.
+    pub fn tolerance(&self) -> f64 {
+        self.tolerance
+    }
+}
+
+impl Default for LevenbergMarquardt {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<O> Solver<O, NonlinearState> for LevenbergMarquardt
+where
+    O: ResidualSystem,
+{
+    fn name(&self) -> &str {
+        "Levenberg-Marquardt (Nielsen damping)"
+    }
+
+    fn init(
+        &mut self,
+        problem: &mut Problem<O>,
+        state: NonlinearState,
+    ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
+        let (x, r) = initial_point(problem, &state)?;
+        self.dims = Some((r.len(), x.len()));
+        self.mu = None;
+        self.nu = 2.0;
+        let kv = initial_kv(&r);
+        let cost = merit(&r);
+        Ok((state.residuals(r).cost(cost), Some(kv)))
+    }
+
+    fn next_iter(
+        &mut self,
+        problem: &mut Problem<O>,
+        state: NonlinearState,
+    ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
+        let iteration = state.get_iter() + 1;
+        let dims @ (m, _) = self
+            .dims
+            .ok_or_else(|| internal("LevenbergMarquardt::next_iter called before init"))?;
+        let x = state
+            .get_param()
+            .cloned()
+            .ok_or_else(|| internal("state has no parameter"))?;
+        let r = state
+            .get_residuals()
+            .cloned()
+            .ok_or_else(|| internal("state has no residual"))?;
+
+        let j = eval_jacobian(problem, &x, dims, iteration)?;
+        let a = j.tr_mul(&j);
+        let g = j.tr_mul(&r);
+        if !(a.iter().all(|e| e.is_finite()) && all_finite(&g)) {
+            return Err(NonlinearError::NonFiniteJacobian { iteration }.into());
+        }
+        let a_max = max_diag(&a);
+        let mut mu = match self.mu {
+            Some(mu) => mu,
+            None if a_max > 0.0 => self.initial_damping * a_max,
+            None => self.initial_damping,
+        };
+        let mu_cap = LM_MAX_DAMPING * a_max.max(1.0);
+        let phi0 = merit(&r);
+
+        let stagnated = |state: NonlinearState, mu: f64| {
+            let kv = no_step_kv(&r, Some(mu));
+            let state =
+                state.terminate_with(TerminationReason::SolverExit(EXIT_STAGNATED.to_owned()));
+            Ok((state, Some(kv)))
+        };
+
+        if inf_norm(&g) == 0.0 {
+            self.mu = Some(mu);
+            return stagnated(state, mu);
+        }
+
+        let x_norm = x.norm();
+        let mut rejections: u32 = 0;
+        for _ in 0..LM_MAX_TRIALS {
+            if !(mu.is_finite() && mu <= mu_cap) {
+                break;
+            }
+            let Some(h) = damped_solve(&a, &g, mu) else {
+                mu *= self.nu;
+                self.nu *= 2.0;
+                rejections += 1;
+                continue;
+            };
+            let h_norm = h.norm();
+            if h_norm <= f64::EPSILON * (x_norm + f64::EPSILON) {
+                break;
+            }
+            let xt = &x + &h;
+            let rt = eval_residual(problem, &xt, Some(m), iteration)?;
+            let predicted = 0.5 * h.dot(&(&h * mu - &g));
+            let rho = if usable(&rt) && predicted > 0.0 {
+                (phi0 - merit(&rt)) / predicted
+            } else {
+                f64::NEG_INFINITY
+            };
+            if rho > 0.0 {
+                let residual_norm = inf_norm(&rt);
+                let used_mu = mu;
+                let t = 2.0 * rho - 1.0;
+                mu *= (1.0f64 / 3.0).max(1.0 - t * t * t);
+                self.nu = 2.0;
+                self.mu = Some(mu);
+                let cost = merit(&rt);
+                let kv = argmin::kv!(
+                    "residual_norm" => residual_norm;
+                    "merit" => cost;
+                    "step_length" => 1.0;
+                    "step_norm" => h_norm;
+                    "damping" => used_mu;
+                    "gain_ratio" => rho;
+                    "rejections" => rejections;
+                );
+                let state = state.param(xt).residuals(rt).cost(cost);
+                return Ok((state, Some(kv)));
+            }
+            mu *= self.nu;
+            self.nu *= 2.0;
+            rejections += 1;
+        }
+        self.mu = Some(mu);
+        stagnated(state, mu)
+    }
+
+    fn terminate(&mut self, state: &NonlinearState) -> TerminationStatus {
+        converged_status(state, self.tolerance)
+    }
+}
