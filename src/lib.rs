@@ -72,6 +72,8 @@
 //! # Ok::<(), desens::error::Error>(())
 //! ```
 
+#![warn(missing_docs)]
+
 pub mod analysis;
 pub mod bvp;
 pub mod cases;

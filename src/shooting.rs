@@ -47,7 +47,7 @@ use crate::nonlinear::{self, NonlinearError, NonlinearOptions};
 use crate::plant::Plant;
 use crate::pmp::{HamiltonianSystem, PmpError};
 use crate::problem::Problem;
-use crate::solution::{GAUSS5, Knot, Solution, SolveCounters};
+use crate::solution::{Knot, Solution, SolveCounters};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 use std::cell::{Cell, RefCell};

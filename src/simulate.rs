@@ -13,7 +13,6 @@ use crate::pmp::PmpError;
 use crate::problem::Problem;
 use crate::solution::Solution;
 use nalgebra::DVector;
-use num_dual::Dual;
 use smallvec::SmallVec;
 use std::cell::RefCell;
 
