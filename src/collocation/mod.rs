@@ -76,7 +76,8 @@
 //! `y_j` (`N` rows carried over from block `j - 1` and the `d` rows of `c_j`) are reduced
 //! together, which is exactly banded partial pivoting, but only the `(N + d) × 2d` panels are
 //! stored and touched: `O(M d³)` time, `O(M d²)` memory, never a dense `dM × dM` matrix (a
-//! singular Jacobian, i.e. a zero pivot, is a [`CollocationError::SingularJacobian`]). One
+//! singular Jacobian, i.e. a zero pivot, is a [`CollocationError::SingularJacobian`]; the
+//! solver is [`crate::linalg::block_bordered::BlockLu`]). One
 //! factorisation serves several solves (simplified Newton steps and the damping test below),
 //! which is why this module runs its own damped Newton iteration rather than
 //! [`crate::nonlinear::solve_with_linear_solver`], whose [`crate::nonlinear::LinearSolve`]
@@ -156,6 +157,13 @@
 //!   reuse described above this happens mostly on the first, coarse mesh. The method shines
 //!   with smooth solutions and good guesses (continuation, warm starts from a solution, whose
 //!   mesh is reused when [`CollocationOptions::reuse_guess_mesh`] is set).
+//!
+//! # Layout
+//!
+//! `mod.rs` holds the options, outcomes, errors and the driver [`Collocation::solve`];
+//! `system.rs` the discretised system on one mesh (residual, Jacobian blocks, dense output);
+//! `newton.rs` the damped Newton iteration; `mesh.rs` the residual estimate and refinement; the
+//! almost-block-diagonal LU is [`crate::linalg::block_bordered`].
 //!
 //! # References
 //!

@@ -1,5 +1,6 @@
 //! Tests of the collocation internals.
 
+use super::system::*;
 use super::*;
 use crate::cases::mass_spring;
 use nalgebra::DVector;

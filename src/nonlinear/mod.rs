@@ -110,6 +110,13 @@
 //! take `&self`, so counters inside a problem need interior mutability (`Cell`, `RefCell`).
 //! The driver wraps the reference in a private adapter before it hands it to argmin.
 //!
+//! # Layout
+//!
+//! `mod.rs` holds the problem interface, errors, options, outcome and the driver [`solve`];
+//! `newton.rs` [`Newton`], `levenberg_marquardt.rs` [`LevenbergMarquardt`], `linear.rs` the
+//! Newton-step strategy [`LinearSolve`] (dense, and banded through [`crate::linalg::banded`]),
+//! `observer.rs` the [`IterationLog`] observer.
+//!
 //! # References
 //!
 //! * J. Nocedal, S. J. Wright, *Numerical Optimization*, 2nd ed., Springer 2006:

@@ -233,4 +233,79 @@ mod tests {
         ));
         assert!(lu.assign_dense(&DMatrix::zeros(2, 2)).is_err());
     }
+
+    /// The dense-storage banded elimination that shooting used before band storage (its
+    /// `BandedSolve::solve`, verbatim): the band-stored factorisation must reproduce it to the
+    /// last bit, so that no shooting number changes.
+    fn previous_dense_banded(
+        j: &DMatrix<f64>,
+        rhs: &DVector<f64>,
+        kl: usize,
+        ku: usize,
+    ) -> DVector<f64> {
+        let size = j.nrows();
+        let mut a = j.clone();
+        let mut b = rhs.clone();
+        for c in 0..size {
+            let row_end = (c + kl + 1).min(size);
+            let col_end = (c + kl + ku + 1).min(size);
+            let mut piv = c;
+            let mut best = a[(c, c)].abs();
+            for r in c + 1..row_end {
+                let v = a[(r, c)].abs();
+                if v > best {
+                    best = v;
+                    piv = r;
+                }
+            }
+            assert!(best > 0.0 && best.is_finite());
+            if piv != c {
+                for k in c..col_end {
+                    a.swap((c, k), (piv, k));
+                }
+                b.swap_rows(c, piv);
+            }
+            let pivot = a[(c, c)];
+            for r in c + 1..row_end {
+                let f = a[(r, c)] / pivot;
+                if f != 0.0 {
+                    a[(r, c)] = 0.0;
+                    for k in c + 1..col_end {
+                        let v = a[(c, k)];
+                        a[(r, k)] -= f * v;
+                    }
+                    let v = b[c];
+                    b[r] -= f * v;
+                }
+            }
+        }
+        for c in (0..size).rev() {
+            let col_end = (c + kl + ku + 1).min(size);
+            let mut s = b[c];
+            for k in c + 1..col_end {
+                s -= a[(c, k)] * b[k];
+            }
+            b[c] = s / a[(c, c)];
+        }
+        b
+    }
+
+    #[test]
+    fn bitwise_equal_to_the_previous_dense_storage_elimination() {
+        for (n, kl, ku) in [(13, 3, 2), (24, 5, 6), (9, 0, 3), (10, 4, 0)] {
+            let a = banded(n, kl, ku);
+            let rhs = DVector::from_fn(n, |i, _| (1.0 + i as f64).ln() - 0.7);
+            let mut lu = BandedLu::new(n, kl, ku);
+            lu.assign_dense(&a).unwrap();
+            lu.factor().unwrap();
+            let mut x = rhs.as_slice().to_vec();
+            lu.solve_in_place(&mut x).unwrap();
+            let reference = previous_dense_banded(&a, &rhs, kl, ku);
+            assert_eq!(
+                x.as_slice(),
+                reference.as_slice(),
+                "n = {n}, kl = {kl}, ku = {ku}"
+            );
+        }
+    }
 }

@@ -170,4 +170,62 @@ mod tests {
         let mut nan = DenseLu::from_row_major(1, &[f64::NAN]).unwrap();
         assert_eq!(nan.factor(), Err(LinalgError::Singular { column: 0 }));
     }
+
+    /// `pmp`'s previous combined elimination (`solve_small`, verbatim): the factor/solve
+    /// split must reproduce it to the last bit, so that no `u*` changes.
+    fn previous_solve_small(a: &mut [f64], b: &mut [f64], k: usize) -> bool {
+        for col in 0..k {
+            let mut piv = col;
+            for r in col + 1..k {
+                if a[r * k + col].abs() > a[piv * k + col].abs() {
+                    piv = r;
+                }
+            }
+            if a[piv * k + col].abs() < 1e-300 || !a[piv * k + col].is_finite() {
+                return false;
+            }
+            if piv != col {
+                for c in 0..k {
+                    a.swap(col * k + c, piv * k + c);
+                }
+                b.swap(col, piv);
+            }
+            let d = a[col * k + col];
+            for r in col + 1..k {
+                let factor = a[r * k + col] / d;
+                if factor != 0.0 {
+                    for c in col..k {
+                        a[r * k + c] -= factor * a[col * k + c];
+                    }
+                    b[r] -= factor * b[col];
+                }
+            }
+        }
+        for col in (0..k).rev() {
+            let mut s = b[col];
+            for c in col + 1..k {
+                s -= a[col * k + c] * b[c];
+            }
+            b[col] = s / a[col * k + col];
+        }
+        true
+    }
+
+    #[test]
+    fn bitwise_equal_to_the_previous_combined_elimination() {
+        for k in 1..=5 {
+            let a: Vec<f64> = (0..k * k)
+                .map(|i| {
+                    ((7 * i + 3) % 11) as f64 - 5.0 + if i % (k + 1) == 0 { 0.01 } else { 0.0 }
+                })
+                .collect();
+            let b: Vec<f64> = (0..k).map(|i| (i as f64 + 0.5).sin()).collect();
+            let (mut a_old, mut x_old) = (a.clone(), b.clone());
+            assert!(previous_solve_small(&mut a_old, &mut x_old, k));
+            let (mut f, mut pivots, mut x) = (a.clone(), vec![0; k], b.clone());
+            lu_factor(&mut f, &mut pivots, k).unwrap();
+            lu_solve(&f, &pivots, &mut x, k).unwrap();
+            assert_eq!(x, x_old, "k = {k}");
+        }
+    }
 }
