@@ -14,6 +14,7 @@
 //! | [`plant`] | the [`plant::Plant`] trait: dynamics and cost, generic over an AD scalar |
 //! | [`pmp`] | automatic sensitivity augmentation, Hamiltonian, `u*`, costates, field Jacobian |
 //! | [`problem`] | [`problem::ProblemBuilder`]: horizon, boundary conditions, parameters to desensitize |
+//! | [`expr`] | plants given as equations: a parser and a compiled evaluator over the AD scalar ([`expr::ExprPlant`]) |
 //! | [`problem_file`] | the built-in cases as JSON problem files (strict serde, errors name the field); checked loading of saved solutions |
 //! | [`free_time`] | free-duration arcs: a plant on scaled time with its duration as a state (`H ≡ 0`) |
 //! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD |
@@ -75,6 +76,7 @@ pub mod cases;
 pub mod collocation;
 pub mod continuation;
 pub mod error;
+pub mod expr;
 pub mod free_time;
 pub mod friction;
 pub mod hybrid;

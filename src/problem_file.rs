@@ -44,7 +44,9 @@ use crate::cases::flexible_link::{self, FlexibleLink, Friction};
 use crate::cases::mass_spring::{self, MassSpring};
 use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
 use crate::continuation::ContinuationOptions;
+use crate::analysis::Output;
 use crate::error::{Error, FileError, ProblemError};
+use crate::expr::{Equations, ExprError, ExprErrorKind, ExprPlant};
 use crate::integrate::{IntegratorOptions, Method};
 use crate::nonlinear::NonlinearOptions;
 use crate::plant::Plant;
@@ -175,18 +177,150 @@ impl From<FrictionSpec> for Friction {
     }
 }
 
-/// The plant of a problem file.
+/// The plant of a problem file: a built-in [`Case`] (`case`, with `parameters` overriding its
+/// nominal values), or a plant given as equations (`states`, `controls`, `parameters` declaring
+/// every parameter with its nominal value, `dynamics`, `running_cost`, `terminal_cost`; see
+/// [`crate::expr`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PlantSpec {
-    /// Which built-in plant.
-    pub case: Case,
-    /// Parameter values by name; the others keep their nominal values.
-    #[serde(default)]
+    /// Which built-in plant (absent for a plant given as equations).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub case: Option<Case>,
+    /// Equations: the state names, in the order of the state vector.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub states: Vec<String>,
+    /// Equations: the control names.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub controls: Vec<String>,
+    /// A case: parameter values by name, the others keep their nominal values. Equations: every
+    /// parameter with its nominal value (the parameter vector is in name order). A name given
+    /// twice is an error.
+    #[serde(default, deserialize_with = "unique_keys")]
     pub parameters: BTreeMap<String, f64>,
+    /// Equations: `x_i' = f_i(t, x, u, p)`, one expression per state.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub dynamics: Vec<String>,
+    /// Equations: the running cost `L(t, x, u)`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub running_cost: Option<String>,
+    /// Equations: the terminal cost `φ(x(tf))` (default 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub terminal_cost: Option<String>,
+    /// Equations: the state whose residual vibration `sweep` and `simulate` measure (default
+    /// the first state).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub output: Option<String>,
     /// Friction model (flexible link only; default [`FrictionSpec::default`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub friction: Option<FrictionSpec>,
+}
+
+impl PlantSpec {
+    /// A built-in case with its nominal parameters.
+    pub fn case(case: Case) -> Self {
+        Self {
+            case: Some(case),
+            states: Vec::new(),
+            controls: Vec::new(),
+            parameters: BTreeMap::new(),
+            dynamics: Vec::new(),
+            running_cost: None,
+            terminal_cost: None,
+            output: None,
+            friction: match case {
+                Case::MassSpring => None,
+                Case::FlexibleLink => Some(FrictionSpec::default()),
+            },
+        }
+    }
+
+    /// `"mass-spring"`, `"flexible-link"`, or `"equations"` for a plant given as equations.
+    pub fn label(&self) -> &'static str {
+        self.case.map_or("equations", Case::name)
+    }
+
+    /// The equations of a plant given as equations, checked for the fields that must or must
+    /// not be there ([`ExprError::MissingField`], [`ExprError::NotApplicable`]).
+    pub fn equations(&self) -> Result<Equations, ExprError> {
+        if self.friction.is_some() {
+            return Err(ExprError::NotApplicable {
+                field: "plant.friction",
+                reason: "a plant given as equations writes its friction in its dynamics",
+            });
+        }
+        if self.states.is_empty() {
+            return Err(ExprError::MissingField {
+                field: "plant.states",
+            });
+        }
+        if self.dynamics.is_empty() {
+            return Err(ExprError::MissingField {
+                field: "plant.dynamics",
+            });
+        }
+        let Some(running_cost) = self.running_cost.clone() else {
+            return Err(ExprError::MissingField {
+                field: "plant.running_cost",
+            });
+        };
+        Ok(Equations {
+            states: self.states.clone(),
+            controls: self.controls.clone(),
+            parameters: self
+                .parameters
+                .iter()
+                .map(|(n, v)| (n.clone(), *v))
+                .collect(),
+            dynamics: self.dynamics.clone(),
+            running_cost,
+            terminal_cost: self.terminal_cost.clone(),
+        })
+    }
+
+    /// Rejects the equation fields on a built-in case.
+    fn check_case_fields(&self) -> Result<(), ExprError> {
+        let given: [(&'static str, bool); 6] = [
+            ("plant.states", !self.states.is_empty()),
+            ("plant.controls", !self.controls.is_empty()),
+            ("plant.dynamics", !self.dynamics.is_empty()),
+            ("plant.running_cost", self.running_cost.is_some()),
+            ("plant.terminal_cost", self.terminal_cost.is_some()),
+            ("plant.output", self.output.is_some()),
+        ];
+        match given.iter().find(|g| g.1) {
+            Some(&(field, _)) => Err(ExprError::NotApplicable {
+                field,
+                reason: "a built-in case has its own equations: give either plant.case or the plant's equations",
+            }),
+            None => Ok(()),
+        }
+    }
+}
+
+/// A map that rejects a key given twice (serde's maps keep the last silently).
+fn unique_keys<'de, D: Deserializer<'de>>(d: D) -> Result<BTreeMap<String, f64>, D::Error> {
+    struct UniqueKeys;
+    impl<'de> Visitor<'de> for UniqueKeys {
+        type Value = BTreeMap<String, f64>;
+        fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+            f.write_str("a map from parameter names to numbers")
+        }
+        fn visit_map<A: de::MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+            let mut out = BTreeMap::new();
+            while let Some(key) = map.next_key::<String>()? {
+                if out.contains_key(&key) {
+                    return Err(de::Error::custom(format_args!(
+                        "duplicate parameter {key:?}"
+                    )));
+                }
+                let value = map.next_value::<f64>()?;
+                out.insert(key, value);
+            }
+            Ok(out)
+        }
+    }
+    d.deserialize_map(UniqueKeys)
 }
 
 /// One boundary condition: a number fixes the component, `"free"` leaves it free.
@@ -421,10 +555,12 @@ pub struct ProblemFile {
     pub t0: f64,
     /// Final time (required).
     pub tf: f64,
-    /// Conditions on the state at `t0`, one per state (default: the case's).
+    /// Conditions on the state at `t0`, one per state (default: the case's; required for a plant
+    /// given as equations).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initial: Option<Vec<BoundarySpec>>,
-    /// Conditions on the state at `tf`, one per state (default: the case's).
+    /// Conditions on the state at `tf`, one per state (default: the case's; required for a plant
+    /// given as equations).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub terminal: Option<Vec<BoundarySpec>>,
     /// Parameters whose sensitivities are driven to zero (default none: the nominal problem).
@@ -435,21 +571,24 @@ pub struct ProblemFile {
     pub solver: SolverSpec,
 }
 
-/// A built problem of one of the [`Case`]s.
+/// A built problem: one of the [`Case`]s or a plant given as equations.
 #[derive(Clone, Debug)]
 pub enum CaseProblem {
     /// Test case I.
     MassSpring(Problem<MassSpring>),
     /// Test case II (smoothed friction).
     FlexibleLink(Problem<FlexibleLink>),
+    /// A plant given as equations.
+    Equations(Problem<ExprPlant>),
 }
 
 impl CaseProblem {
-    /// Which case.
-    pub fn case(&self) -> Case {
+    /// Which case (`None` for a plant given as equations).
+    pub fn case(&self) -> Option<Case> {
         match self {
-            CaseProblem::MassSpring(_) => Case::MassSpring,
-            CaseProblem::FlexibleLink(_) => Case::FlexibleLink,
+            CaseProblem::MassSpring(_) => Some(Case::MassSpring),
+            CaseProblem::FlexibleLink(_) => Some(Case::FlexibleLink),
+            CaseProblem::Equations(_) => None,
         }
     }
     /// Names of the desensitized parameters.
@@ -457,6 +596,7 @@ impl CaseProblem {
         match self {
             CaseProblem::MassSpring(p) => p.desensitized_names(),
             CaseProblem::FlexibleLink(p) => p.desensitized_names(),
+            CaseProblem::Equations(p) => p.desensitized_names(),
         }
     }
     /// Dimension `2N` of the Hamiltonian state.
@@ -464,6 +604,7 @@ impl CaseProblem {
         match self {
             CaseProblem::MassSpring(p) => p.dimension(),
             CaseProblem::FlexibleLink(p) => p.dimension(),
+            CaseProblem::Equations(p) => p.dimension(),
         }
     }
 }
@@ -520,14 +661,7 @@ impl ProblemFile {
     /// spring–mass, 20 for the flexible link).
     pub fn for_case(case: Case) -> Self {
         Self {
-            plant: PlantSpec {
-                case,
-                parameters: BTreeMap::new(),
-                friction: match case {
-                    Case::MassSpring => None,
-                    Case::FlexibleLink => Some(FrictionSpec::default()),
-                },
-            },
+            plant: PlantSpec::case(case),
             t0: 0.0,
             tf: case.final_time(),
             initial: None,
@@ -563,11 +697,77 @@ impl ProblemFile {
         serde_json::to_string_pretty(self).unwrap_or_default()
     }
 
+    /// The parameter names, in the order of the parameter vector: the case's, or the declared
+    /// ones (in name order) of a plant given as equations.
+    pub fn parameter_names(&self) -> Vec<String> {
+        match self.plant.case {
+            Some(case) => case.parameter_names(),
+            None => self.plant.parameters.keys().cloned().collect(),
+        }
+    }
+
+    /// The parameter that `--robust` and `sweep` use when none is named: the case's uncertain
+    /// parameter, or the first of `desensitize` for a plant given as equations.
+    pub fn uncertain_parameter(&self) -> Option<String> {
+        match self.plant.case {
+            Some(case) => Some(case.uncertain_parameter().to_string()),
+            None => self.desensitize.first().cloned(),
+        }
+    }
+
+    /// The window after `tf` in which residual vibration is measured: the case's, or five
+    /// times the horizon for a plant given as equations.
+    pub fn residual_window(&self) -> f64 {
+        match self.plant.case {
+            Some(case) => case.residual_window(),
+            None => 5.0 * (self.tf - self.t0),
+        }
+    }
+
+    /// The output whose residual vibration is measured: `q` for the spring–mass, the
+    /// deflection `Γ/c` (with the perturbed `c`) for the flexible link, `plant.output` (default
+    /// the first state) for a plant given as equations.
+    pub fn response_output(&self) -> Result<Output, ExprError> {
+        Ok(match self.plant.case {
+            Some(Case::MassSpring) => Output::State(1),
+            Some(Case::FlexibleLink) => Output::Function(|x, p| x[2] / p[0]),
+            None => match &self.plant.output {
+                None => Output::State(0),
+                Some(name) => match self.plant.states.iter().position(|s| s == name) {
+                    Some(i) => Output::State(i),
+                    None => {
+                        return Err(ExprError::at(
+                            "plant.output",
+                            name,
+                            0,
+                            ExprErrorKind::UnknownName {
+                                name: name.clone(),
+                                available: self.plant.states.clone(),
+                            },
+                        ));
+                    }
+                },
+            },
+        })
+    }
+
     /// The full parameter vector: nominal values with the file's overrides, checked by name and
     /// for finiteness, and the divisors of the dynamics (masses, inertias, lengths, the gear
-    /// ratio, the link stiffness) for positivity.
+    /// ratio, the link stiffness) for positivity. For a plant given as equations, the declared
+    /// values (checked for finiteness).
     pub fn parameter_values(&self) -> Result<Vec<f64>, ProblemError> {
-        let case = self.plant.case;
+        let Some(case) = self.plant.case else {
+            for (name, &value) in &self.plant.parameters {
+                if !value.is_finite() {
+                    return Err(ProblemError::InvalidParameter {
+                        name: name.clone(),
+                        value,
+                        reason: "must be finite",
+                    });
+                }
+            }
+            return Ok(self.plant.parameters.values().copied().collect());
+        };
         let names = case.parameter_names();
         let mut values = match case {
             Case::MassSpring => MassSpring::default().nominal_parameters(),
@@ -605,8 +805,34 @@ impl ProblemFile {
         Ok(values)
     }
 
+    /// The file with every default made explicit: all parameter values, `initial`, `terminal`
+    /// and the friction model of the flexible link. `solve --out` writes this, so that the
+    /// problem solved can be read back exactly.
+    pub fn completed(&self) -> Result<ProblemFile, ProblemError> {
+        let mut full = self.clone();
+        let values = self.parameter_values()?;
+        full.plant.parameters = self.parameter_names().into_iter().zip(values).collect();
+        if let Some(case) = self.plant.case {
+            let (x0, xf) = case.boundary_states();
+            let fixed = |x: Vec<f64>| {
+                x.into_iter()
+                    .map(|v| BoundarySpec(Boundary::Fixed(v)))
+                    .collect::<Vec<_>>()
+            };
+            full.initial.get_or_insert_with(|| fixed(x0));
+            full.terminal.get_or_insert_with(|| fixed(xf));
+            if case == Case::FlexibleLink {
+                full.plant.friction.get_or_insert_with(FrictionSpec::default);
+            }
+        }
+        Ok(full)
+    }
+
     fn builder<P: Plant>(&self, plant: P) -> ProblemBuilder<P> {
-        let (x0, xf) = self.plant.case.boundary_states();
+        let (x0, xf) = self
+            .plant
+            .case
+            .map_or_else(Default::default, Case::boundary_states);
         let fixed = |x: Vec<f64>| x.into_iter().map(Boundary::Fixed).collect::<Vec<_>>();
         let unwrap = |b: &Vec<BoundarySpec>| b.iter().map(|s| s.0).collect::<Vec<_>>();
         let names: Vec<&str> = self.desensitize.iter().map(String::as_str).collect();
@@ -617,10 +843,39 @@ impl ProblemFile {
             .desensitize(&names)
     }
 
+    /// The plant given as equations, compiled, with its `desensitize` and boundary fields
+    /// checked against it.
+    pub fn expression_plant(&self) -> Result<ExprPlant, ExprError> {
+        let plant = ExprPlant::new(&self.plant.equations()?, "plant")?;
+        self.response_output()?;
+        let declared = plant.parameter_names();
+        for (i, name) in self.desensitize.iter().enumerate() {
+            if !declared.contains(name) {
+                return Err(ExprError::UndeclaredParameter {
+                    field: format!("desensitize[{i}]"),
+                    name: name.clone(),
+                    declared,
+                });
+            }
+        }
+        if self.initial.is_none() {
+            return Err(ExprError::MissingField { field: "initial" });
+        }
+        if self.terminal.is_none() {
+            return Err(ExprError::MissingField { field: "terminal" });
+        }
+        Ok(plant)
+    }
+
     /// The validated problem alone.
     pub fn problem(&self) -> Result<CaseProblem, ProblemError> {
+        let Some(case) = self.plant.case else {
+            let plant = self.expression_plant()?;
+            return Ok(CaseProblem::Equations(self.builder(plant).build()?));
+        };
+        self.plant.check_case_fields()?;
         let p = self.parameter_values()?;
-        match self.plant.case {
+        match case {
             Case::MassSpring => {
                 if self.plant.friction.is_some() {
                     return Err(ProblemError::NotApplicable {
@@ -723,7 +978,7 @@ mod tests {
             let back = ProblemFile::from_json(&file.to_json(), "test").expect("parses");
             assert_eq!(back, file);
             let built = back.build().expect("valid");
-            assert_eq!(built.problem.case(), case);
+            assert_eq!(built.problem.case(), Some(case));
         }
     }
 

@@ -1,0 +1,293 @@
+//! [`ExprPlant`]: a [`Plant`] compiled from [`Equations`].
+
+use super::compile::{Env, Program, control_degree, fold};
+use super::parse::parse;
+use super::{ExprError, ExprErrorKind, Var, is_identifier, is_reserved};
+use crate::plant::{Plant, Scalar};
+
+/// A plant as text: names, nominal parameter values and one expression per state.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Equations {
+    /// State names, in the order of the state vector.
+    pub states: Vec<String>,
+    /// Control names.
+    pub controls: Vec<String>,
+    /// Parameter names and nominal values, in the order of the parameter vector.
+    pub parameters: Vec<(String, f64)>,
+    /// `x_i' = f_i(t, x, u, p)`, one per state.
+    pub dynamics: Vec<String>,
+    /// `L(t, x, u)` (parameters enter as their values).
+    pub running_cost: String,
+    /// `φ(x(tf))` (states and parameter values only), zero when absent.
+    pub terminal_cost: Option<String>,
+}
+
+/// A plant compiled from [`Equations`]: every expression parsed once, folded and compiled to
+/// stack-machine code evaluated over any AD scalar without allocating.
+///
+/// ```
+/// use desens::expr::{Equations, ExprPlant};
+/// use desens::plant::Plant;
+///
+/// let pendulum = ExprPlant::new(&Equations {
+///     states: vec!["th".into(), "w".into()],
+///     controls: vec!["u".into()],
+///     parameters: vec![("g".into(), 9.81), ("l".into(), 1.0), ("b".into(), 0.1)],
+///     dynamics: vec!["w".into(), "-(g/l)*sin(th) - b*w + u".into()],
+///     running_cost: "0.5*u^2".into(),
+///     terminal_cost: None,
+/// }, "plant")?;
+/// assert!(pendulum.control_affine() && pendulum.cost_quadratic_in_control());
+/// let mut dx = [0.0; 2];
+/// pendulum.dynamics(0.0, &[0.5, 0.0], &[1.0], &[9.81, 1.0, 0.1], &mut dx);
+/// assert!((dx[1] - (1.0 - 9.81 * 0.5_f64.sin())).abs() < 1e-15);
+/// # Ok::<(), desens::expr::ExprError>(())
+/// ```
+#[derive(Clone, Debug, PartialEq)]
+pub struct ExprPlant {
+    equations: Equations,
+    dynamics: Vec<Program>,
+    running_cost: Program,
+    terminal_cost: Option<Program>,
+    control_affine: bool,
+    cost_quadratic: bool,
+}
+
+/// Where an expression is and which names it may use.
+#[derive(Clone, Copy, PartialEq)]
+enum Site {
+    Dynamics,
+    RunningCost,
+    TerminalCost,
+}
+
+impl ExprPlant {
+    /// Checks the names and compiles every expression. `prefix` names the plant's field in
+    /// errors (`"plant"` gives `plant.dynamics[1]`).
+    pub fn new(equations: &Equations, prefix: &str) -> Result<Self, ExprError> {
+        check_names(equations, prefix)?;
+        if equations.dynamics.len() != equations.states.len() {
+            return Err(ExprError::WrongNumberOfDynamics {
+                field: format!("{prefix}.dynamics"),
+                expected: equations.states.len(),
+                found: equations.dynamics.len(),
+            });
+        }
+        let compile = |site: Site, field: String, text: &str| {
+            let node = parse(text, &|name| resolve(equations, site, name))
+                .map_err(|(offset, cause)| ExprError::at(&field, text, offset, cause))?;
+            let node = match site {
+                Site::Dynamics => node,
+                // The costs take no parameters: substitute their values before folding.
+                Site::RunningCost | Site::TerminalCost => substitute(node, equations),
+            };
+            let node = fold(node);
+            let degree = control_degree(&node);
+            let program = Program::compile(&node)
+                .map_err(|cause| ExprError::at(&field, text, 0, cause))?;
+            Ok::<_, ExprError>((program, degree))
+        };
+        let mut dynamics = Vec::with_capacity(equations.states.len());
+        let mut control_affine = true;
+        for (i, text) in equations.dynamics.iter().enumerate() {
+            let (program, degree) =
+                compile(Site::Dynamics, format!("{prefix}.dynamics[{i}]"), text)?;
+            control_affine &= degree.is_some_and(|d| d <= 1);
+            dynamics.push(program);
+        }
+        let (running_cost, degree) = compile(
+            Site::RunningCost,
+            format!("{prefix}.running_cost"),
+            &equations.running_cost,
+        )?;
+        let terminal_cost = match &equations.terminal_cost {
+            Some(text) => Some(
+                compile(
+                    Site::TerminalCost,
+                    format!("{prefix}.terminal_cost"),
+                    text,
+                )?
+                .0,
+            ),
+            None => None,
+        };
+        Ok(Self {
+            equations: equations.clone(),
+            dynamics,
+            running_cost,
+            terminal_cost,
+            control_affine,
+            cost_quadratic: degree.is_some_and(|d| d <= 2),
+        })
+    }
+
+    /// The equations the plant was compiled from.
+    pub fn equations(&self) -> &Equations {
+        &self.equations
+    }
+
+    /// The compiled dynamics, one program per state.
+    pub fn programs(&self) -> &[Program] {
+        &self.dynamics
+    }
+}
+
+fn check_names(eq: &Equations, prefix: &str) -> Result<(), ExprError> {
+    let mut seen: Vec<(&str, String)> = Vec::new();
+    let groups = [
+        ("states", eq.states.iter().collect::<Vec<_>>()),
+        ("controls", eq.controls.iter().collect()),
+        ("parameters", eq.parameters.iter().map(|(n, _)| n).collect()),
+    ];
+    for (group, names) in groups {
+        for (i, name) in names.into_iter().enumerate() {
+            let field = if group == "parameters" {
+                format!("{prefix}.parameters.{name}")
+            } else {
+                format!("{prefix}.{group}[{i}]")
+            };
+            if !is_identifier(name) {
+                return Err(ExprError::InvalidName {
+                    field,
+                    name: name.clone(),
+                });
+            }
+            if is_reserved(name) {
+                return Err(ExprError::ReservedName {
+                    field,
+                    name: name.clone(),
+                });
+            }
+            if let Some((_, first)) = seen.iter().find(|(n, _)| *n == name.as_str()) {
+                return Err(ExprError::DuplicateName {
+                    field,
+                    name: name.clone(),
+                    first: first.clone(),
+                });
+            }
+            seen.push((name.as_str(), field));
+        }
+    }
+    for (name, value) in &eq.parameters {
+        if !value.is_finite() {
+            return Err(ExprError::NonFiniteParameter {
+                field: format!("{prefix}.parameters.{name}"),
+                value: *value,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn resolve(eq: &Equations, site: Site, name: &str) -> Result<Var, ExprErrorKind> {
+    let var = if name == "t" {
+        Some(Var::Time)
+    } else if let Some(i) = eq.states.iter().position(|n| n == name) {
+        Some(Var::State(i))
+    } else if let Some(i) = eq.controls.iter().position(|n| n == name) {
+        Some(Var::Control(i))
+    } else {
+        eq.parameters
+            .iter()
+            .position(|(n, _)| n == name)
+            .map(Var::Param)
+    };
+    match (var, site) {
+        (Some(Var::Time), Site::TerminalCost) => Err(ExprErrorKind::NotAvailable {
+            name: name.to_string(),
+            reason: "the terminal cost is a function of the states at tf only",
+        }),
+        (Some(Var::Control(_)), Site::TerminalCost) => Err(ExprErrorKind::NotAvailable {
+            name: name.to_string(),
+            reason: "the terminal cost is a function of the states at tf only",
+        }),
+        (Some(v), _) => Ok(v),
+        (None, _) => {
+            let mut available: Vec<String> = eq.states.clone();
+            if site != Site::TerminalCost {
+                available.extend(eq.controls.iter().cloned());
+            }
+            available.extend(eq.parameters.iter().map(|(n, _)| n.clone()));
+            if site != Site::TerminalCost {
+                available.push("t".into());
+            }
+            available.push("pi".into());
+            Err(ExprErrorKind::UnknownName {
+                name: name.to_string(),
+                available,
+            })
+        }
+    }
+}
+
+/// Replaces every parameter by its value.
+fn substitute(node: super::Node, eq: &Equations) -> super::Node {
+    use super::Node;
+    match node {
+        Node::Var(Var::Param(i)) => Node::Num(eq.parameters.get(i).map_or(f64::NAN, |p| p.1)),
+        Node::Num(_) | Node::Var(_) => node,
+        Node::Neg(a) => Node::Neg(Box::new(substitute(*a, eq))),
+        Node::Bin(op, a, b) => Node::Bin(
+            op,
+            Box::new(substitute(*a, eq)),
+            Box::new(substitute(*b, eq)),
+        ),
+        Node::Call(f, args) => {
+            Node::Call(f, args.into_iter().map(|a| substitute(a, eq)).collect())
+        }
+    }
+}
+
+impl Plant for ExprPlant {
+    fn state_names(&self) -> Vec<String> {
+        self.equations.states.clone()
+    }
+    fn control_names(&self) -> Vec<String> {
+        self.equations.controls.clone()
+    }
+    fn parameter_names(&self) -> Vec<String> {
+        self.equations
+            .parameters
+            .iter()
+            .map(|(n, _)| n.clone())
+            .collect()
+    }
+    fn nominal_parameters(&self) -> Vec<f64> {
+        self.equations.parameters.iter().map(|p| p.1).collect()
+    }
+    fn dynamics<T: Scalar>(&self, t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]) {
+        let env = Env { t, x, u, p };
+        for (d, program) in dx.iter_mut().zip(&self.dynamics) {
+            *d = program.eval(&env);
+        }
+    }
+    fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
+        self.running_cost.eval(&Env { t, x, u, p: &[] })
+    }
+    fn terminal_cost<T: Scalar>(&self, x: &[T]) -> T {
+        match &self.terminal_cost {
+            Some(program) => program.eval(&Env {
+                t: 0.0,
+                x,
+                u: &[],
+                p: &[],
+            }),
+            None => T::from(0.0),
+        }
+    }
+    fn control_affine(&self) -> bool {
+        self.control_affine
+    }
+    fn cost_quadratic_in_control(&self) -> bool {
+        self.cost_quadratic
+    }
+    fn states(&self) -> usize {
+        self.equations.states.len()
+    }
+    fn controls(&self) -> usize {
+        self.equations.controls.len()
+    }
+    fn parameters(&self) -> usize {
+        self.equations.parameters.len()
+    }
+}
