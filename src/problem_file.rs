@@ -40,11 +40,11 @@
 //! [`load_solution`] reads a [`Solution`] saved with [`Solution::to_json`] and checks that its
 //! knots are consistent (lengths, finite values, increasing times) before anything evaluates it.
 
+use crate::analysis::Output;
 use crate::cases::flexible_link::{self, FlexibleLink, Friction};
 use crate::cases::mass_spring::{self, MassSpring};
 use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
 use crate::continuation::ContinuationOptions;
-use crate::analysis::Output;
 use crate::error::{Error, FileError, ProblemError};
 use crate::expr::{Equations, ExprError, ExprErrorKind, ExprPlant};
 use crate::integrate::{IntegratorOptions, Method};
@@ -822,7 +822,9 @@ impl ProblemFile {
             full.initial.get_or_insert_with(|| fixed(x0));
             full.terminal.get_or_insert_with(|| fixed(xf));
             if case == Case::FlexibleLink {
-                full.plant.friction.get_or_insert_with(FrictionSpec::default);
+                full.plant
+                    .friction
+                    .get_or_insert_with(FrictionSpec::default);
             }
         }
         Ok(full)

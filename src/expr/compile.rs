@@ -423,15 +423,27 @@ mod tests {
     fn evaluates_like_rust() {
         let (x, u) = (0.7_f64, -1.3_f64);
         let cases: [(&str, f64); 14] = [
-            ("-(k/2)*sin(x) - 0.1*x + u", -(3.0 / 2.0) * x.sin() - 0.1 * x + u),
-            ("x^2 + x^3 + x^0.5 + 2^x", x * x + x.powi(3) + x.sqrt() + 2f64.powf(x)),
-            ("(-k*x - k*x^3 + u)/k", (-3.0 * x - 3.0 * x.powi(3) + u) / 3.0),
+            (
+                "-(k/2)*sin(x) - 0.1*x + u",
+                -(3.0 / 2.0) * x.sin() - 0.1 * x + u,
+            ),
+            (
+                "x^2 + x^3 + x^0.5 + 2^x",
+                x * x + x.powi(3) + x.sqrt() + 2f64.powf(x),
+            ),
+            (
+                "(-k*x - k*x^3 + u)/k",
+                (-3.0 * x - 3.0 * x.powi(3) + u) / 3.0,
+            ),
             ("1 - x - 2", 1.0 - x - 2.0),
             ("atan2(u, x) + min(x, u) + max(x, u)", u.atan2(x) + u + x),
             ("pow(x, u) + pow(x, 3)", x.powf(u) + x.powi(3)),
             ("sign(u) + sign(0) + abs(u)", -1.0 + 0.0 + 1.3),
             ("exp(x) * log(x) / sqrt(x)", x.exp() * x.ln() / x.sqrt()),
-            ("tanh(x) + sinh(x) + cosh(x) + atan(x) + tan(x)", x.tanh() + x.sinh() + x.cosh() + x.atan() + x.tan()),
+            (
+                "tanh(x) + sinh(x) + cosh(x) + atan(x) + tan(x)",
+                x.tanh() + x.sinh() + x.cosh() + x.atan() + x.tan(),
+            ),
             ("t * x - -u", 0.5 * x + u),
             ("2 / x + 3 * 4", 2.0 / x + 12.0),
             ("-x^2", -(x * x)),
@@ -440,7 +452,10 @@ mod tests {
         ];
         for (text, expected) in cases {
             let v = value(text, x, u);
-            assert!((v - expected).abs() <= 1e-14 * expected.abs().max(1.0), "{text}: {v} vs {expected}");
+            assert!(
+                (v - expected).abs() <= 1e-14 * expected.abs().max(1.0),
+                "{text}: {v} vs {expected}"
+            );
         }
     }
 

@@ -286,7 +286,9 @@ pub enum ExprError {
         name: String,
     },
     /// A name that is not an identifier.
-    #[error("{field}: {name:?} is not a valid name (letters, digits and _, not starting with a digit)")]
+    #[error(
+        "{field}: {name:?} is not a valid name (letters, digits and _, not starting with a digit)"
+    )]
     InvalidName {
         /// The field.
         field: String,

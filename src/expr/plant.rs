@@ -83,8 +83,8 @@ impl ExprPlant {
             };
             let node = fold(node);
             let degree = control_degree(&node);
-            let program = Program::compile(&node)
-                .map_err(|cause| ExprError::at(&field, text, 0, cause))?;
+            let program =
+                Program::compile(&node).map_err(|cause| ExprError::at(&field, text, 0, cause))?;
             Ok::<_, ExprError>((program, degree))
         };
         let mut dynamics = Vec::with_capacity(equations.states.len());
@@ -101,14 +101,9 @@ impl ExprPlant {
             &equations.running_cost,
         )?;
         let terminal_cost = match &equations.terminal_cost {
-            Some(text) => Some(
-                compile(
-                    Site::TerminalCost,
-                    format!("{prefix}.terminal_cost"),
-                    text,
-                )?
-                .0,
-            ),
+            Some(text) => {
+                Some(compile(Site::TerminalCost, format!("{prefix}.terminal_cost"), text)?.0)
+            }
             None => None,
         };
         Ok(Self {
@@ -232,9 +227,7 @@ fn substitute(node: super::Node, eq: &Equations) -> super::Node {
             Box::new(substitute(*a, eq)),
             Box::new(substitute(*b, eq)),
         ),
-        Node::Call(f, args) => {
-            Node::Call(f, args.into_iter().map(|a| substitute(a, eq)).collect())
-        }
+        Node::Call(f, args) => Node::Call(f, args.into_iter().map(|a| substitute(a, eq)).collect()),
     }
 }
 

@@ -218,8 +218,8 @@ fn problem_file(args: &ProblemArgs, fallback: Option<&Path>) -> Result<ProblemFi
     if (args.friction.is_some() && args.friction != Some(FrictionArg::Exact)) || args.eps.is_some()
     {
         let current = match case {
-            Case::MassSpring => spec.plant.friction,
-            Case::FlexibleLink => Some(spec.plant.friction.unwrap_or_default()),
+            Some(Case::FlexibleLink) => Some(spec.plant.friction.unwrap_or_default()),
+            _ => spec.plant.friction,
         };
         // For the spring–mass this is reported as not applicable when the problem is built.
         let eps_now = match current {
@@ -241,7 +241,12 @@ fn problem_file(args: &ProblemArgs, fallback: Option<&Path>) -> Result<ProblemFi
     if !args.desensitize.is_empty() {
         spec.desensitize = args.desensitize.clone();
     } else if args.robust && spec.desensitize.is_empty() {
-        spec.desensitize = vec![case.uncertain_parameter().to_string()];
+        let Some(name) = spec.uncertain_parameter() else {
+            return Err(Failure::Input(
+                "--robust: name the parameters to desensitize (--desensitize or the file's desensitize) for a plant given as equations".into(),
+            ));
+        };
+        spec.desensitize = vec![name];
     }
     if let Some(s) = args.solver {
         spec.solver.method = match s {
@@ -292,6 +297,7 @@ macro_rules! on_case {
         match $problem {
             CaseProblem::MassSpring($p) => $body,
             CaseProblem::FlexibleLink($p) => $body,
+            CaseProblem::Equations($p) => $body,
         }
     };
 }
@@ -439,11 +445,11 @@ fn control_at<P: Plant>(problem: Option<&Problem<P>>, plan: &Solution, t: f64) -
 }
 
 /// The report of a solve, as JSON.
-fn report<P: Plant + Clone>(problem: &Problem<P>, case: Case, planned: &Planned) -> Value {
+fn report<P: Plant + Clone>(problem: &Problem<P>, case: &str, planned: &Planned) -> Value {
     let plan = &planned.plan;
     let problem = problem_of(problem, plan);
     json!({
-        "case": case.name(),
+        "case": case,
         "desensitized": plan.desensitized,
         "converged": planned.converged,
         "failure": planned.failure,
@@ -528,7 +534,8 @@ fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
         solver,
         robust,
     } = &built;
-    let case = problem.case();
+    let case = spec.plant.label();
+    let complete = spec.completed()?;
     on_case!(problem, p => {
         let planned = plan(p, solver, robust, guess.as_ref())?;
         let u0 = control_at(
@@ -543,7 +550,7 @@ fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
         );
         if let Some(dir) = &args.out {
             let mut out = Output::new(dir);
-            out.stage("problem.json", spec.to_json().as_bytes())?;
+            out.stage("problem.json", complete.to_json().as_bytes())?;
             out.stage("solution.json", &solution_bytes(&planned.plan)?)?;
             if let Some(n) = &planned.nominal {
                 out.stage("nominal.json", &solution_bytes(n)?)?;
@@ -567,17 +574,14 @@ fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
 // Residual vibration
 // ---------------------------------------------------------------------------------------------
 
-/// The output whose residual vibration is measured: `q` for the spring–mass, the deflection
-/// `Γ/c` (with the perturbed `c`) for the flexible link.
-fn response_output(case: Case) -> ResponseOutput {
-    match case {
-        Case::MassSpring => ResponseOutput::State(1),
-        Case::FlexibleLink => ResponseOutput::Function(|x, p| x[2] / p[0]),
-    }
+/// The output whose residual vibration is measured ([`ProblemFile::response_output`]).
+fn response_output(spec: &ProblemFile) -> Result<ResponseOutput, Failure> {
+    spec.response_output()
+        .map_err(|e| Failure::from(ProblemError::from(e)))
 }
 
-fn window_length(case: Case, window: Option<f64>) -> Result<f64, Failure> {
-    let w = window.unwrap_or_else(|| case.residual_window());
+fn window_length(spec: &ProblemFile, window: Option<f64>) -> Result<f64, Failure> {
+    let w = window.unwrap_or_else(|| spec.residual_window());
     if w.is_finite() && w > 0.0 {
         Ok(w)
     } else {
@@ -621,7 +625,7 @@ fn sweep_plan<P: Plant + Clone + Send>(
 
 /// A nominal and a robust plan of one problem and their residual vibration over a sweep.
 struct Study {
-    case: Case,
+    case: &'static str,
     parameter: String,
     values: Vec<f64>,
     window: f64,
@@ -641,7 +645,7 @@ fn sweep_values(
     to: Option<f64>,
     points: usize,
 ) -> Result<Vec<f64>, Failure> {
-    let names = spec.plant.case.parameter_names();
+    let names = spec.parameter_names();
     let Some(index) = names.iter().position(|n| n == parameter) else {
         return Err(ProblemError::UnknownParameter {
             name: parameter.to_string(),
@@ -679,7 +683,7 @@ fn sweep_values(
 /// Solves `built` and, when it converged, sweeps the residual vibration of its plan.
 fn plan_and_sweep(
     built: &BuiltProblem,
-    case: Case,
+    case: &str,
     index: usize,
     values: &[f64],
     window: &ResidualWindow,
@@ -704,23 +708,28 @@ fn study(
     points: usize,
     window: Option<f64>,
 ) -> Result<Study, Failure> {
-    let case = spec.plant.case;
-    let parameter = parameter.unwrap_or(case.uncertain_parameter()).to_string();
+    let case = spec.plant.label();
+    let uncertain = spec.uncertain_parameter();
+    let Some(parameter) = parameter.map(str::to_string).or_else(|| uncertain.clone()) else {
+        return Err(Failure::Input(
+            "sweep: name the parameter (--parameter or the file's desensitize) for a plant given as equations".into(),
+        ));
+    };
     let values = sweep_values(spec, &parameter, from, to, points)?;
-    let window = window_length(case, window)?;
+    let window = window_length(spec, window)?;
     let mut nominal_spec = spec.clone();
     nominal_spec.desensitize.clear();
     let mut robust_spec = spec.clone();
     if robust_spec.desensitize.is_empty() {
-        robust_spec.desensitize = vec![case.uncertain_parameter().to_string()];
+        robust_spec.desensitize = vec![uncertain.unwrap_or_else(|| parameter.clone())];
     }
     let nominal_built = nominal_spec.build()?;
     let robust_built = robust_spec.build()?;
     let residual_window = ResidualWindow {
-        output: response_output(case),
+        output: response_output(spec)?,
         duration: window,
     };
-    let index = case
+    let index = spec
         .parameter_names()
         .iter()
         .position(|n| *n == parameter)
@@ -730,7 +739,7 @@ fn study(
     let (robust, robust_sweep, robust_report) = run(&robust_built)?;
     let peaks = |rows: &[ResidualVibration]| rows.iter().map(|r| r.peak).collect::<Vec<_>>();
     let summary = json!({
-        "case": case.name(),
+        "case": case,
         "nominal": nominal_report,
         "robust": robust_report,
         "sweep": {
@@ -958,7 +967,7 @@ fn simulate_command(args: &SimulateArgs) -> Result<(), Failure> {
     spec.t0 = plan.t0;
     spec.tf = plan.tf;
     spec.desensitize = plan.desensitized.clone();
-    let case = spec.plant.case;
+    let case = spec.plant.label();
     let problem = spec.problem()?;
     let mut perturbed = spec.clone();
     for (name, value) in &args.perturb {
@@ -966,8 +975,8 @@ fn simulate_command(args: &SimulateArgs) -> Result<(), Failure> {
     }
     let parameters = perturbed.parameter_values()?;
     let window = ResidualWindow {
-        output: response_output(case),
-        duration: window_length(case, args.window)?,
+        output: response_output(&spec)?,
+        duration: window_length(&spec, args.window)?,
     };
     let (residual, trajectory, names) = on_case!(&problem, p => {
         if plan.states != p.plant().states() || plan.controls != p.plant().controls() {
@@ -1019,10 +1028,10 @@ fn simulate_command(args: &SimulateArgs) -> Result<(), Failure> {
         }
         let tf = plan.tf;
         let summary = json!({
-            "case": case.name(),
+            "case": case,
             "plan": args.plan.display().to_string(),
             "desensitized": plan.desensitized,
-            "parameter_names": case.parameter_names(),
+            "parameter_names": spec.parameter_names(),
             "parameters": parameters,
             "window_s": window.duration,
             "peak": residual.peak,
