@@ -197,7 +197,7 @@ const MAX_BACKTRACKS_LIMIT: u32 = 60;
 pub const MAX_MESH_NODES: usize = 1_000_000;
 
 /// The initial mesh.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum InitialMesh {
     /// `K` intervals of equal length.
     Uniform(usize),
@@ -206,7 +206,7 @@ pub enum InitialMesh {
 }
 
 /// How many nodes are inserted into an interval whose RMS residual `r` exceeds the tolerance.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum NodeInsertion {
     /// As `solve_bvp` and `bvp4c`: one node (the midpoint) if `r < 100 tol`, two (the thirds)
     /// otherwise.
@@ -222,7 +222,7 @@ pub enum NodeInsertion {
 
 /// Options of the collocation method. Deserialisation fills missing fields with defaults;
 /// [`Collocation::new`] validates.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct CollocationOptions {
     /// Tolerance on the RMS relative residual of every interval (`solve_bvp`'s `tol`); finite,

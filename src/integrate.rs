@@ -62,7 +62,16 @@ type Lu = NalgebraLU<f64>;
 
 /// Which diffsol integrator.
 #[derive(
-    Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, Default,
+    Clone,
+    Copy,
+    Debug,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    Default,
+    schemars::JsonSchema,
 )]
 pub enum Method {
     /// Explicit Tsitouras 5(4) Runge–Kutta (diffsol `tsit45`). Best for non-stiff fields.

@@ -300,7 +300,9 @@ pub enum NonlinearError {
 }
 
 /// Which solver [`solve`] uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 pub enum NonlinearMethod {
     /// [`Newton`] with backtracking Armijo line search.
     #[default]
@@ -310,7 +312,9 @@ pub enum NonlinearMethod {
 }
 
 /// How [`Newton`] damps its steps.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 pub enum Globalization {
     /// Backtracking Armijo line search on `½‖r‖₂²`.
     Armijo,
@@ -324,7 +328,7 @@ pub enum Globalization {
 
 /// Options of the driver [`solve`]. Deserialisation fills missing fields with defaults and
 /// does not validate; [`solve`] calls [`NonlinearOptions::validate`].
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct NonlinearOptions {
     /// Solver to use.

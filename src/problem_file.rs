@@ -61,7 +61,7 @@ use std::fmt;
 use std::path::Path;
 
 /// The built-in plants a problem file can name.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Case {
     /// Test case I, [`crate::cases::mass_spring`]: the Duffing spring–mass.
@@ -134,7 +134,7 @@ impl fmt::Display for Case {
 }
 
 /// A smoothed friction characteristic for the flexible link (see [`Friction`]).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase", deny_unknown_fields)]
 pub enum FrictionSpec {
     /// `tanh(θm'/ε)`.
@@ -181,7 +181,7 @@ impl From<FrictionSpec> for Friction {
 /// nominal values), or a plant given as equations (`states`, `controls`, `parameters` declaring
 /// every parameter with its nominal value, `dynamics`, `running_cost`, `terminal_cost`; see
 /// [`crate::expr`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PlantSpec {
     /// Which built-in plant (absent for a plant given as equations).
@@ -197,6 +197,7 @@ pub struct PlantSpec {
     /// parameter with its nominal value (the parameter vector is in name order). A name given
     /// twice is an error.
     #[serde(default, deserialize_with = "unique_keys")]
+    #[schemars(with = "BTreeMap<String, f64>")]
     pub parameters: BTreeMap<String, f64>,
     /// Equations: `x_i' = f_i(t, x, u, p)`, one expression per state.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
@@ -365,6 +366,25 @@ impl<'de> Deserialize<'de> for BoundarySpec {
     }
 }
 
+impl schemars::JsonSchema for BoundarySpec {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Boundary".into()
+    }
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "description": "A number fixes the component; \"free\" leaves it free.",
+            "oneOf": [{ "type": "number" }, { "const": "free" }]
+        })
+    }
+}
+
+/// The JSON Schema (draft 2020-12) of a problem file, derived from the serde types
+/// ([`ProblemFile`] and everything in it), for editors to validate and complete files.
+/// `desens schema` prints it.
+pub fn json_schema() -> serde_json::Value {
+    schemars::schema_for!(ProblemFile).to_value()
+}
+
 impl std::str::FromStr for BoundarySpec {
     type Err = std::num::ParseFloatError;
     /// `"free"` or a number.
@@ -378,7 +398,9 @@ impl std::str::FromStr for BoundarySpec {
 }
 
 /// Which method solves the problem.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(
+    Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum SolverMethod {
     /// [`MultipleShooting`]; a desensitized problem is reached from the nominal one by the
@@ -390,7 +412,7 @@ pub enum SolverMethod {
 }
 
 /// Integrator settings of a problem file (the fields of [`IntegratorOptions`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct IntegratorSpec {
     /// `"Tsit45"`, `"Bdf"`, `"Esdirk34"` or `"TrBdf2"`.
@@ -440,7 +462,7 @@ impl From<&IntegratorSpec> for IntegratorOptions {
 }
 
 /// Multiple-shooting settings of a problem file (the fields of [`ShootingOptions`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ShootingSpec {
     /// `{"Uniform": K}` or `{"Times": [t0, …, tf]}`.
@@ -477,7 +499,7 @@ impl From<&ShootingSpec> for ShootingOptions {
 }
 
 /// σ-continuation settings of a problem file (the fields of [`ContinuationOptions`]).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ContinuationSpec {
     /// First step in σ.
@@ -530,7 +552,7 @@ impl From<&ContinuationSpec> for ContinuationOptions {
 }
 
 /// Solver settings of a problem file.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct SolverSpec {
     /// `"shooting"` (default) or `"collocation"`.
@@ -545,7 +567,7 @@ pub struct SolverSpec {
 
 /// A problem file: a built-in plant, its horizon and boundary conditions, the parameters to
 /// desensitize and the solver (see the module docs for the format).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ProblemFile {
     /// The plant.

@@ -42,6 +42,9 @@ pub enum Command {
     /// (swept on the stick–slip plant) and the robust plan with smoothed tanh friction (swept
     /// on the smoothed plant), each labelled in the output.
     Reproduce(ReproduceArgs),
+    /// Print the JSON Schema of problem files (derived from the serde types), for editors to
+    /// validate and complete them.
+    Schema,
 }
 
 /// Built-in cases.

@@ -162,6 +162,13 @@ fn main() -> ExitCode {
         Command::Sweep(a) => sweep_command(&a),
         Command::Simulate(a) => simulate_command(&a),
         Command::Reproduce(a) => reproduce_command(&a),
+        Command::Schema => {
+            println!(
+                "{}",
+                String::from_utf8_lossy(&json_bytes(&desens::problem_file::json_schema()))
+            );
+            Ok(())
+        }
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

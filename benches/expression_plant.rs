@@ -1,0 +1,112 @@
+//! Criterion benchmark: test case I written in Rust ([`desens::cases::mass_spring::MassSpring`])
+//! and as equations (`examples/problems/mass_spring_equations.json`, an
+//! [`desens::expr::ExprPlant`]), in the same run:
+//!
+//! * `dynamics_f64/{rust,expr}` and `dynamics_dual3/{rust,expr}`: one evaluation of `f` at
+//!   `f64` and at `Dual<Dual<Dual<f64>>>` (the deepest scalar the shooting Jacobian uses);
+//! * `nominal/{rust,expr}`: the nominal plan by multiple shooting from the default guess;
+//! * `robust/{rust,expr}`: the robust plan (nominal solve and σ-ramp).
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use desens::cases::mass_spring;
+use desens::plant::Plant;
+use desens::problem_file::{CaseProblem, ProblemFile};
+use desens::robust::{RobustOptions, solve_robust};
+use desens::shooting::{Guess, MultipleShooting};
+use num_dual::Dual;
+use std::hint::black_box;
+
+fn expression_file() -> ProblemFile {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/examples/problems/mass_spring_equations.json"
+    );
+    ProblemFile::load(std::path::Path::new(path)).expect("the example file parses")
+}
+
+fn bench(c: &mut Criterion) {
+    let solver = MultipleShooting::default();
+    let mut file = expression_file();
+    let CaseProblem::Equations(expr_nominal) = file.problem().expect("valid") else {
+        unreachable!("an equation plant")
+    };
+    file.desensitize = vec!["k".into()];
+    let CaseProblem::Equations(expr_robust) = file.problem().expect("valid") else {
+        unreachable!("an equation plant")
+    };
+    let rust_nominal = mass_spring::problem(false).expect("valid");
+    let rust_robust = mass_spring::problem(true).expect("valid");
+    let rust_plant = rust_nominal.plant().clone();
+    let expr_plant = expr_nominal.plant().clone();
+
+    let mut group = c.benchmark_group("expression_plant");
+    group.sample_size(20);
+    let (x, u, p) = ([0.3, -0.7], [0.2], [1.0, 1.0]);
+    group.bench_function("dynamics_f64/rust", |b| {
+        b.iter(|| {
+            let mut dx = [0.0; 2];
+            rust_plant.dynamics(0.0, black_box(&x), &u, &p, &mut dx);
+            black_box(dx)
+        })
+    });
+    group.bench_function("dynamics_f64/expr", |b| {
+        b.iter(|| {
+            let mut dx = [0.0; 2];
+            expr_plant.dynamics(0.0, black_box(&x), &u, &p, &mut dx);
+            black_box(dx)
+        })
+    });
+    type D3 = Dual<Dual<Dual<f64>>>;
+    let lift = |v: f64, d: f64| {
+        D3::new(
+            Dual::new(Dual::new(v, d), Dual::new(d, 0.5)),
+            Dual::new(Dual::new(0.1, d), Dual::new(0.2, 0.3)),
+        )
+    };
+    let xd = [lift(0.3, 1.0), lift(-0.7, 0.0)];
+    let ud = [lift(0.2, 0.0)];
+    let pd = [lift(1.0, 0.0), lift(1.0, 0.0)];
+    group.bench_function("dynamics_dual3/rust", |b| {
+        b.iter(|| {
+            let mut dx = [D3::from(0.0); 2];
+            rust_plant.dynamics(0.0, black_box(&xd), &ud, &pd, &mut dx);
+            black_box(dx)
+        })
+    });
+    group.bench_function("dynamics_dual3/expr", |b| {
+        b.iter(|| {
+            let mut dx = [D3::from(0.0); 2];
+            expr_plant.dynamics(0.0, black_box(&xd), &ud, &pd, &mut dx);
+            black_box(dx)
+        })
+    });
+    group.bench_function("nominal/rust", |b| {
+        b.iter(|| {
+            black_box(
+                solver
+                    .solve(&rust_nominal, &Guess::Default)
+                    .expect("solves"),
+            )
+        })
+    });
+    group.bench_function("nominal/expr", |b| {
+        b.iter(|| {
+            black_box(
+                solver
+                    .solve(&expr_nominal, &Guess::Default)
+                    .expect("solves"),
+            )
+        })
+    });
+    let options = RobustOptions::default();
+    group.bench_function("robust/rust", |b| {
+        b.iter(|| black_box(solve_robust(&rust_robust, &solver, &options).expect("solves")))
+    });
+    group.bench_function("robust/expr", |b| {
+        b.iter(|| black_box(solve_robust(&expr_robust, &solver, &options).expect("solves")))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);
