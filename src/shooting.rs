@@ -102,7 +102,7 @@ pub enum ShootingError {
 }
 
 /// Placement of the shooting nodes.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub enum Nodes {
     /// `K` intervals of equal length.
     Uniform(usize),

@@ -12,3 +12,4 @@ mod mathematics;
 mod no_panic;
 mod test_case_one;
 mod test_case_two;
+mod expression_plant;
