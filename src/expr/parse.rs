@@ -308,6 +308,7 @@ mod tests {
             "t" => Ok(Var::Time),
             _ => Err(ExprErrorKind::UnknownName {
                 name: name.to_string(),
+                available: vec![],
             }),
         }
     }
