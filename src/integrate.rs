@@ -60,6 +60,33 @@ use nalgebra::{DMatrix, DVector};
 type Mat = NalgebraMat<f64>;
 type Lu = NalgebraLU<f64>;
 
+/// The one dispatch of [`Method`] to diffsol's solvers for a problem without sensitivities,
+/// shared by [`integrate`] and the event-driven simulator of [`crate::hybrid`]: expands `$body`
+/// once per method with `$solver` bound to `problem.<method>()` (a `Result<solver, _>`).
+macro_rules! with_solver {
+    ($method:expr, $problem:expr, |$solver:ident| $body:expr) => {
+        match $method {
+            $crate::integrate::Method::Tsit45 => {
+                let $solver = $problem.tsit45();
+                $body
+            }
+            $crate::integrate::Method::Bdf => {
+                let $solver = $problem.bdf::<diffsol::NalgebraLU<f64>>();
+                $body
+            }
+            $crate::integrate::Method::Esdirk34 => {
+                let $solver = $problem.esdirk34::<diffsol::NalgebraLU<f64>>();
+                $body
+            }
+            $crate::integrate::Method::TrBdf2 => {
+                let $solver = $problem.tr_bdf2::<diffsol::NalgebraLU<f64>>();
+                $body
+            }
+        }
+    };
+}
+pub(crate) use with_solver;
+
 /// Which diffsol integrator.
 #[derive(
     Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize, Default,
@@ -486,12 +513,7 @@ fn run_plain<F: VectorField>(
         .map_err(|e| map_error(e, job.t_start, job))?;
     problem.ode_options.max_number_timesteps = job.max_steps;
     let problem = &problem;
-    match options.method {
-        Method::Tsit45 => drive(problem.tsit45(), job),
-        Method::Bdf => drive(problem.bdf::<Lu>(), job),
-        Method::Esdirk34 => drive(problem.esdirk34::<Lu>(), job),
-        Method::TrBdf2 => drive(problem.tr_bdf2::<Lu>(), job),
-    }
+    with_solver!(options.method, problem, |solver| drive(solver, job))
 }
 
 /// Builds the problem with the directions as parameters and integrates it with forward
@@ -688,24 +710,41 @@ where
 
 /// Maps a diffsol error raised at solver time `time`.
 fn map_error(e: DiffsolError, time: f64, job: &Job<'_>) -> IntegrationError {
-    let nonfinite = job.tally.first_nonfinite.get();
+    map_diffsol_error(
+        e,
+        time,
+        job.tally.first_nonfinite.get(),
+        job.max_steps,
+        (job.t_start, job.t_end),
+    )
+}
+
+/// The one mapping of diffsol's errors to [`IntegrationError`], shared by [`integrate`] and the
+/// event-driven simulator of [`crate::hybrid`]: `first_nonfinite` is the first time the field
+/// produced a non-finite value (the likely cause of any failure), `max_steps` the step budget
+/// and `interval` the integration interval (reported for a stop time at or before the current
+/// time).
+pub(crate) fn map_diffsol_error(
+    e: DiffsolError,
+    time: f64,
+    first_nonfinite: Option<f64>,
+    max_steps: usize,
+    interval: (f64, f64),
+) -> IntegrationError {
     match e {
         DiffsolError::OdeSolverError(OdeSolverError::TooManyTimesteps { time, .. }) => {
-            IntegrationError::TooManySteps {
-                time,
-                max_steps: job.max_steps,
-            }
+            IntegrationError::TooManySteps { time, max_steps }
         }
         DiffsolError::OdeSolverError(
             OdeSolverError::StopTimeAtCurrentTime
             | OdeSolverError::StopTimeBeforeCurrentTime { .. },
         ) => IntegrationError::InvalidInterval {
-            t_start: job.t_start,
-            t_end: job.t_end,
+            t_start: interval.0,
+            t_end: interval.1,
         },
         // A non-finite value from the field is the likely cause of any other failure.
-        _ if nonfinite.is_some() => IntegrationError::NonFinite {
-            time: nonfinite.unwrap_or(time),
+        _ if first_nonfinite.is_some() => IntegrationError::NonFinite {
+            time: first_nonfinite.unwrap_or(time),
         },
         DiffsolError::OdeSolverError(OdeSolverError::StepSizeTooSmall { time }) => {
             IntegrationError::StepSizeTooSmall { time }

@@ -1,15 +1,20 @@
 //! The real plant of test case II: the flexible link with exact Coulomb friction and stiction,
 //! simulated with events.
 //!
-//! This is the evaluation plant for residual vibration. It is not differentiable and is never
-//! planned on; plans come from the smoothed [`crate::cases::flexible_link`] plant.
+//! This is the evaluation plant for residual vibration, and the plant that
+//! [`crate::cases::direct_friction`] plans on directly; the indirect plans come from the
+//! smoothed and the exact-mode [`crate::cases::flexible_link`] plants. It is the generic
+//! event-driven friction plant of [`crate::friction`] ([`crate::friction::StickSlip`] on
+//! [`crate::hybrid::simulate()`]) for the link's [`FrictionPlant`]; what stays here is the
+//! link's configuration: its parameter checks, its work integrals and the thin API that the
+//! planners, examples and CLI use.
 //!
 //! # Model
 //!
 //! State `x = [θm, θm', Γ, Γ']`, parameters in the order of
 //! [`crate::cases::flexible_link::PARAMETER_NAMES`], and the *net drive* `d = u - Γ/(k n)`
-//! [V], the voltage left for the motor once the link's reaction is balanced. The plant is in one
-//! of three [`Mode`]s:
+//! [V], the voltage left for the motor once the link's reaction is balanced (the link's holding
+//! force, in volts). The plant is in one of three [`Mode`]s:
 //!
 //! | mode | dynamics | leaves it when |
 //! |---|---|---|
@@ -22,41 +27,20 @@
 //! opposite sign). A stuck motor breaks away when `d` crosses `±μr`, in the direction of `d`. At
 //! the start, and at every breakpoint of the control, the mode is classified from the state:
 //! sliding in the direction of `θm'` when `θm' ≠ 0`, and by the same stiction rule otherwise.
+//! (This is the stiction rule of [`crate::friction::hybrid`] with `Fs = Fc = μr`.)
 //!
-//! Alongside the state the simulator integrates three work integrals (as quadrature states, with
-//! error control): the input work `∫ k n u θm' dt`, the Coulomb work `∫ k n μr s θm' dt` (the
-//! Coulomb torque `k μr s` on the motor shaft times the shaft speed `n θm'`) and the viscous work
-//! `∫ v (n θm')² dt`. With `E` the energy of [`FlexibleLink::energy`], the model satisfies
+//! Alongside the state the simulator integrates three work integrals (as quadrature outputs,
+//! with error control): the input work `∫ k n u θm' dt`, the Coulomb work `∫ k n μr s θm' dt`
+//! (the Coulomb torque `k μr s` on the motor shaft times the shaft speed `n θm'`: `k n` times
+//! the generic friction work `∫ F w dt`) and the viscous work `∫ v (n θm')² dt`. With `E` the
+//! energy of [`FlexibleLink::energy`], the model satisfies
 //! `E(t) - E(t₀) = W_input - W_coulomb - W_viscous`; the tests check this balance.
 //!
-//! # Implementation on diffsol
+//! # Implementation
 //!
-//! One diffsol problem is built for the whole run, with the mode kept in a `Cell` that the
-//! right-hand side, the root function and the reset read. Its root function (two components) is
-//! `[θm', 1]` while sliding and `[d - μr, d + μr]` while stuck. The stepping loop calls `step()`:
-//!
-//! * on `RootFound(t, index)` it moves the solver back to the root with `state_mut_back(t)` (diffsol
-//!   reports the root but leaves the state at the end of the step), decides the new mode, sets it,
-//!   and calls `apply_reset()`, whose reset operator sets `θm' = 0` exactly and which recomputes
-//!   `y'` with the new mode. The state mutation makes diffsol re-initialise its root finder (with
-//!   the new mode's root function) and its stop time on the next step;
-//! * diffsol detects a root only from a sign change between two nonzero values (or an exact zero
-//!   at a step's end). A root function that *starts* at zero, as `d ∓ μr` does when a motor is
-//!   stuck exactly on the edge of the band, is therefore checked after every step as well: if
-//!   the mode is no longer consistent (`|d| > μr` while stuck, `s θm' < 0` while sliding) the
-//!   crossing is located by bisection on the solver's interpolant and handled like a root;
-//! * breakpoints of the control (e.g. `tf` of a plan followed by `u = 0`) are stop times. The
-//!   control is evaluated inside the current piece only (clamped to one ulp inside its ends), so
-//!   each piece sees its own one-sided limit of `u` at a jump, whatever convention the caller's
-//!   closure has at the jump itself.
-//!
-//! A stop time set with `set_stop_time` that coincides (to diffsol's round-off) with the current
-//! time is an error in diffsol (`StopTimeAtCurrentTime`); after an event close to a stop, the
-//! loop treats that error as "stop reached".
-//!
-//! # Chattering
-//!
-//! Stick–slip can chatter (many events in a short time). More than
+//! See [`crate::hybrid::simulate`](mod@crate::hybrid::simulate) for the event driver on
+//! diffsol (roots, resets, guards that start at zero, breakpoints with one-sided control
+//! limits, `StopTimeAtCurrentTime`). Stick–slip can chatter: more than
 //! [`StickSlipOptions::max_events_per_window`] events in any window of length
 //! [`StickSlipOptions::event_window`] is the typed error [`StickSlipError::Chattering`].
 //!
@@ -82,65 +66,24 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
-use std::cell::{Cell, RefCell};
-use std::collections::VecDeque;
-use std::panic::{AssertUnwindSafe, catch_unwind, resume_unwind};
+use std::cell::RefCell;
 
-use diffsol::error::OdeSolverError;
-use diffsol::{
-    DiffsolError, NalgebraLU, NalgebraMat, NalgebraVec, OdeBuilder, OdeEquations, OdeSolverMethod,
-    OdeSolverStopReason, VectorCommon,
-};
 use nalgebra::DVector;
-use num_dual::Dual;
 
 use crate::cases::flexible_link::{FlexibleLink, PARAMETER_NAMES, Parameters};
-use crate::integrate::{IntegrationError, IntegratorOptions, Method, WorkCounters};
+use crate::friction::{self, FrictionPlant};
+use crate::hybrid::{HybridError, HybridSimulation};
+use crate::integrate::{IntegrationError, WorkCounters};
 use crate::plant::Scalar;
 use crate::pmp::PmpError;
 use crate::problem::Problem;
 use crate::simulate::Trajectory;
 use crate::solution::Solution;
 
-type Mat = NalgebraMat<f64>;
-type Lu = NalgebraLU<f64>;
+pub use crate::friction::Mode;
 
-/// Number of integrated states: the plant's 4 and the 3 work integrals.
-const DIMENSION: usize = 7;
-
-/// The friction regime of the motor.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-pub enum Mode {
-    /// `θm' = 0`, held by stiction.
-    Stuck,
-    /// `θm' > 0`, Coulomb friction `-k μr` on the motor shaft.
-    SlidingForward,
-    /// `θm' < 0`, Coulomb friction `+k μr` on the motor shaft.
-    SlidingBackward,
-}
-
-impl Mode {
-    /// The friction sign `s` (0 when stuck).
-    pub fn sign(self) -> f64 {
-        match self {
-            Mode::Stuck => 0.0,
-            Mode::SlidingForward => 1.0,
-            Mode::SlidingBackward => -1.0,
-        }
-    }
-
-    /// The mode of a motor at rest with net drive `d`: stuck inside the band `|d| ≤ μr`, sliding
-    /// in the direction of `d` outside it.
-    pub fn at_rest(drive: f64, mu_r: f64) -> Mode {
-        if drive.abs() <= mu_r {
-            Mode::Stuck
-        } else if drive > 0.0 {
-            Mode::SlidingForward
-        } else {
-            Mode::SlidingBackward
-        }
-    }
-}
+/// Options of [`simulate`]: those of the generic event-driven simulation.
+pub type StickSlipOptions = crate::hybrid::HybridOptions;
 
 /// One change of mode.
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -151,62 +94,6 @@ pub struct ModeSwitch {
     pub from: Mode,
     /// The mode after.
     pub to: Mode,
-}
-
-/// Options of [`simulate`].
-#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(default)]
-pub struct StickSlipOptions {
-    /// Integrator and tolerances (default: tsit45, `rtol = atol = 1e-10`, at most 100 000
-    /// steps in total; `sensitivity_error_control` is not used).
-    pub integrator: IntegratorOptions,
-    /// Times where the control may jump; the integration stops there and each piece evaluates
-    /// the control only inside itself. Times outside `(t_start, t_end)` are ignored (default
-    /// none).
-    pub breakpoints: Vec<f64>,
-    /// Length of the chattering window, positive and finite (default `1e-3`).
-    pub event_window: f64,
-    /// Most events allowed in any window of length [`Self::event_window`], at least 1
-    /// (default 50).
-    pub max_events_per_window: usize,
-}
-
-impl Default for StickSlipOptions {
-    fn default() -> Self {
-        Self {
-            integrator: IntegratorOptions::default(),
-            breakpoints: Vec::new(),
-            event_window: 1e-3,
-            max_events_per_window: 50,
-        }
-    }
-}
-
-impl StickSlipOptions {
-    /// Checks the options; errors are [`StickSlipError::InvalidOption`] and
-    /// [`StickSlipError::Integration`] (for the integrator's options).
-    pub fn validate(&self) -> Result<(), StickSlipError> {
-        self.integrator.validate()?;
-        if !(self.event_window.is_finite() && self.event_window > 0.0) {
-            return Err(StickSlipError::InvalidOption {
-                name: "event_window",
-                value: self.event_window.to_string(),
-            });
-        }
-        if self.max_events_per_window == 0 {
-            return Err(StickSlipError::InvalidOption {
-                name: "max_events_per_window",
-                value: "0".to_string(),
-            });
-        }
-        if let Some(t) = self.breakpoints.iter().find(|t| !t.is_finite()) {
-            return Err(StickSlipError::InvalidOption {
-                name: "breakpoints",
-                value: t.to_string(),
-            });
-        }
-        Ok(())
-    }
 }
 
 /// Failures of [`simulate`] and [`feed_forward`].
@@ -276,6 +163,55 @@ pub enum StickSlipError {
     /// The integrator failed (step size, step budget, non-finite values, solver failures).
     #[error(transparent)]
     Integration(#[from] IntegrationError),
+    /// Any other failure of the generic hybrid layer (a mode rule that loops, a grazing event).
+    #[error(transparent)]
+    Hybrid(HybridError),
+}
+
+impl From<HybridError> for StickSlipError {
+    fn from(e: HybridError) -> Self {
+        match e {
+            HybridError::InvalidParameter { index, value, .. } => {
+                StickSlipError::InvalidParameter {
+                    name: PARAMETER_NAMES.get(index).copied().unwrap_or("?"),
+                    value,
+                }
+            }
+            HybridError::DimensionMismatch {
+                what,
+                expected,
+                found,
+            } => StickSlipError::DimensionMismatch {
+                what,
+                expected,
+                found,
+            },
+            HybridError::NonFiniteInitialState => StickSlipError::NonFiniteInitialState,
+            HybridError::InvalidInterval { t_start, t_end } => {
+                StickSlipError::InvalidInterval { t_start, t_end }
+            }
+            HybridError::InvalidOption { name, value } => {
+                StickSlipError::InvalidOption { name, value }
+            }
+            HybridError::NonFiniteControl { time } => StickSlipError::NonFiniteControl { time },
+            HybridError::Plan { source } => StickSlipError::Plan { source },
+            HybridError::Chattering {
+                time,
+                events,
+                window,
+            } => StickSlipError::Chattering {
+                time,
+                events,
+                window,
+            },
+            HybridError::Integration(e) => StickSlipError::Integration(e),
+            // A grazing switch: the flow has no derivative there.
+            HybridError::Saltation { time, .. } => {
+                StickSlipError::Integration(IntegrationError::NonFinite { time })
+            }
+            other => StickSlipError::Hybrid(other),
+        }
+    }
 }
 
 /// The result of an event-driven simulation.
@@ -315,209 +251,109 @@ impl StickSlipSimulation {
             .cloned()
             .unwrap_or_else(|| DVector::zeros(4))
     }
-}
 
-/// The plant with a given parameter vector, in closed form per mode.
-struct Model {
-    q: Parameters<f64>,
-    /// `k n`.
-    kn: f64,
-    /// `c / (m L²)`.
-    link_rate: f64,
-}
-
-impl Model {
-    fn new(parameters: &[f64]) -> Result<Self, StickSlipError> {
-        if parameters.len() != PARAMETER_NAMES.len() {
-            return Err(StickSlipError::DimensionMismatch {
-                what: "parameters",
-                expected: PARAMETER_NAMES.len(),
-                found: parameters.len(),
-            });
-        }
-        for (i, (&name, &value)) in PARAMETER_NAMES.iter().zip(parameters).enumerate() {
-            // mu_r (1) and v (7) may be zero; everything else must be positive.
-            let ok = value.is_finite()
-                && if i == 1 || i == 7 {
-                    value >= 0.0
-                } else {
-                    value > 0.0
-                };
-            if !ok {
-                return Err(StickSlipError::InvalidParameter { name, value });
-            }
-        }
+    /// The link's view of a generic simulation of [`Link`]: the works in the order
+    /// `[W_input, W_coulomb, W_viscous]` (the generic outputs are `[∫ F w, input, viscous]`
+    /// with `F` in volts, so `W_coulomb = k n ∫ F w`).
+    pub(crate) fn from_generic(sim: HybridSimulation<Mode>, parameters: &[f64]) -> Self {
         let q = Parameters::from_slice(parameters);
         let kn = q.k * q.n;
-        let link_rate = q.c / (q.m * q.length * q.length);
-        Ok(Self { q, kn, link_rate })
-    }
-
-    /// Net drive `d = u - Γ/(k n)`.
-    fn drive(&self, u: f64, gamma: f64) -> f64 {
-        u - gamma / self.kn
-    }
-
-    /// The right-hand side of the 7 integrated states in `mode`.
-    fn field<T: Scalar>(&self, mode: Mode, u: f64, y: &[T], dy: &mut [T]) {
-        let q = &self.q;
-        let zero = T::from(0.0);
-        match mode {
-            Mode::Stuck => {
-                dy[0] = zero;
-                dy[1] = zero;
-                dy[2] = y[3];
-                dy[3] = y[2] * (-self.link_rate);
-                dy[4] = zero;
-                dy[5] = zero;
-                dy[6] = zero;
-            }
-            Mode::SlidingForward | Mode::SlidingBackward => {
-                let s = mode.sign();
-                let w = y[1];
-                let acc = w * (-q.v / q.jm) - y[2] / (q.jm * q.n * q.n)
-                    + q.k / (q.jm * q.n) * (u - q.mu_r * s);
-                dy[0] = w;
-                dy[1] = acc;
-                dy[2] = y[3];
-                dy[3] = acc * q.c - y[2] * self.link_rate;
-                dy[4] = w * (self.kn * u);
-                dy[5] = w * (self.kn * q.mu_r * s);
-                dy[6] = w * w * (q.v * q.n * q.n);
-            }
+        let reorder = |w: &DVector<f64>| DVector::from_column_slice(&[w[1], kn * w[0], w[2]]);
+        let switches = sim
+            .switches()
+            .map(|s| ModeSwitch {
+                time: s.time,
+                from: s.from,
+                to: s.to,
+            })
+            .collect();
+        let mut work = sim.outputs;
+        work.states = work.states.iter().map(reorder).collect();
+        work.derivatives = work.derivatives.iter().map(reorder).collect();
+        Self {
+            trajectory: sim.trajectory,
+            work,
+            initial_mode: sim.initial_mode,
+            final_mode: sim.final_mode,
+            switches,
+            events: sim.events,
+            counters: sim.counters,
         }
     }
 }
 
-/// Everything the closures given to diffsol share with the stepping loop.
-struct Shared<U: Fn(f64) -> f64> {
-    model: Model,
-    control: U,
-    mode: Cell<Mode>,
-    /// The current piece `[a, b]` of the control.
-    piece: Cell<(f64, f64)>,
-    /// Whether the reset operator zeroes `θm'` (at events) or is the identity (at breakpoints).
-    zero_velocity: Cell<bool>,
-    rhs_evaluations: Cell<usize>,
-    jacobian_evaluations: Cell<usize>,
-    first_bad_control: Cell<Option<f64>>,
-    first_nonfinite: Cell<Option<f64>>,
-    /// True while the caller's control runs (to tell its panics from diffsol's).
-    in_control: Cell<bool>,
-    last_t: Cell<f64>,
-}
+/// The flexible link as the event-driven simulator sees it: its [`FrictionPlant`] with the
+/// input and viscous powers as work outputs.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Link;
 
-impl<U: Fn(f64) -> f64> Shared<U> {
-    /// `u(t)`, evaluated strictly inside the current piece.
-    fn u(&self, t: f64) -> f64 {
-        let (a, b) = self.piece.get();
-        let te = if t <= a {
-            a.next_up().min(b)
-        } else if t >= b {
-            b.next_down().max(a)
-        } else {
-            t
-        };
-        self.in_control.set(true);
-        let u = (self.control)(te);
-        self.in_control.set(false);
-        if !u.is_finite() && self.first_bad_control.get().is_none() {
-            self.first_bad_control.set(Some(t));
-        }
-        u
+impl FrictionPlant for Link {
+    fn state_names(&self) -> Vec<String> {
+        FrictionPlant::state_names(&FlexibleLink::default())
     }
-
-    fn note(&self, t: f64, out: &[f64]) {
-        if self.first_nonfinite.get().is_none() && !out.iter().all(|v| v.is_finite()) {
-            self.first_nonfinite.set(Some(t));
-        }
+    fn control_names(&self) -> Vec<String> {
+        FrictionPlant::control_names(&FlexibleLink::default())
     }
-
-    fn rhs(&self, t: f64, y: &[f64], dy: &mut [f64]) {
-        self.rhs_evaluations.set(self.rhs_evaluations.get() + 1);
-        self.last_t.set(t);
-        let u = self.u(t);
-        self.model.field(self.mode.get(), u, y, dy);
-        self.note(t, dy);
+    fn parameter_names(&self) -> Vec<String> {
+        PARAMETER_NAMES.map(String::from).to_vec()
     }
-
-    fn jacobian_vector(&self, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
-        self.jacobian_evaluations
-            .set(self.jacobian_evaluations.get() + 1);
-        self.last_t.set(t);
-        let u = self.u(t);
-        let mut yd = [Dual::from_re(0.0); DIMENSION];
-        for ((d, &a), &b) in yd.iter_mut().zip(y).zip(v) {
-            *d = Dual::new(a, b);
-        }
-        let mut out = [Dual::from_re(0.0); DIMENSION];
-        self.model.field(self.mode.get(), u, &yd, &mut out);
-        for (j, o) in jv.iter_mut().zip(&out) {
-            *j = o.eps;
-        }
-        self.note(t, jv);
+    fn nominal_parameters(&self) -> Vec<f64> {
+        FrictionPlant::nominal_parameters(&FlexibleLink::default())
     }
-
-    /// The switching functions of the current mode.
-    fn root(&self, t: f64, y: &[f64], g: &mut [f64]) {
-        match self.mode.get() {
-            Mode::Stuck => {
-                let d = self.model.drive(self.u(t), y[2]);
-                g[0] = d - self.model.q.mu_r;
-                g[1] = d + self.model.q.mu_r;
-            }
-            Mode::SlidingForward | Mode::SlidingBackward => {
-                g[0] = y[1];
-                g[1] = 1.0;
-            }
-        }
+    fn dynamics<T: Scalar>(&self, t: f64, x: &[T], u: &[T], p: &[T], friction: T, dx: &mut [T]) {
+        FrictionPlant::dynamics(&FlexibleLink::default(), t, x, u, p, friction, dx);
     }
-
-    fn reset(&self, y: &[f64], out: &mut [f64]) {
-        out.copy_from_slice(y);
-        if self.zero_velocity.get() {
-            out[1] = 0.0;
-        }
+    fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
+        FrictionPlant::running_cost(&FlexibleLink::default(), t, x, u)
     }
-
-    /// Whether the state `y` at `t` is consistent with the current mode.
-    fn consistent(&self, t: f64, y: &[f64]) -> bool {
-        match self.mode.get() {
-            Mode::Stuck => self.model.drive(self.u(t), y[2]).abs() <= self.model.q.mu_r,
-            m => m.sign() * y[1] >= 0.0,
-        }
+    fn slip_velocity(&self) -> usize {
+        1
     }
-
-    /// The mode at rest at `t` with the state `y`.
-    fn mode_at_rest(&self, t: f64, y: &[f64]) -> Mode {
-        Mode::at_rest(self.model.drive(self.u(t), y[2]), self.model.q.mu_r)
+    fn coulomb<T: Scalar>(&self, p: &[T]) -> T {
+        p[1]
+    }
+    fn power_terms(&self) -> usize {
+        2
+    }
+    fn power<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], _friction: T, out: &mut [T]) {
+        let q = Parameters::from_slice(p);
+        let w = x[1];
+        out[0] = w * (q.k * q.n) * u[0];
+        out[1] = w * w * (q.v * q.n * q.n);
+    }
+    fn states(&self) -> usize {
+        4
+    }
+    fn controls(&self) -> usize {
+        1
+    }
+    fn parameters(&self) -> usize {
+        PARAMETER_NAMES.len()
     }
 }
 
-/// Events within the chattering window.
-struct ChatterGuard {
-    window: f64,
-    max_events: usize,
-    recent: VecDeque<f64>,
-    total: usize,
-}
-
-impl ChatterGuard {
-    fn record(&mut self, t: f64) -> Result<(), StickSlipError> {
-        self.total += 1;
-        self.recent.push_back(t);
-        while self.recent.front().is_some_and(|&s| s <= t - self.window) {
-            self.recent.pop_front();
-        }
-        if self.recent.len() > self.max_events {
-            return Err(StickSlipError::Chattering {
-                time: t,
-                events: self.recent.len(),
-                window: self.window,
-            });
-        }
-        Ok(())
+/// Checks the link's parameters: `c, m, L, Jm, k, n > 0`, `μr, v ≥ 0`, all finite.
+pub(crate) fn check_parameters(parameters: &[f64]) -> Result<(), StickSlipError> {
+    if parameters.len() != PARAMETER_NAMES.len() {
+        return Err(StickSlipError::DimensionMismatch {
+            what: "parameters",
+            expected: PARAMETER_NAMES.len(),
+            found: parameters.len(),
+        });
     }
+    for (i, (&name, &value)) in PARAMETER_NAMES.iter().zip(parameters).enumerate() {
+        // mu_r (1) and v (7) may be zero; everything else must be positive.
+        let ok = value.is_finite()
+            && if i == 1 || i == 7 {
+                value >= 0.0
+            } else {
+                value > 0.0
+            };
+        if !ok {
+            return Err(StickSlipError::InvalidParameter { name, value });
+        }
+    }
+    Ok(())
 }
 
 /// Simulates the flexible link with exact Coulomb friction and stiction from `x0 = [θm, θm', Γ,
@@ -540,88 +376,17 @@ pub fn simulate<U: Fn(f64) -> f64>(
     control: U,
     options: &StickSlipOptions,
 ) -> Result<StickSlipSimulation, StickSlipError> {
-    let model = Model::new(parameters)?;
-    if x0.len() != 4 {
-        return Err(StickSlipError::DimensionMismatch {
-            what: "x0",
-            expected: 4,
-            found: x0.len(),
-        });
-    }
-    if !x0.iter().all(|v| v.is_finite()) {
-        return Err(StickSlipError::NonFiniteInitialState);
-    }
-    if !(t_start.is_finite() && t_end.is_finite() && t_end > t_start) {
-        return Err(StickSlipError::InvalidInterval { t_start, t_end });
-    }
-    options.validate()?;
-
-    let mut stops: Vec<f64> = options
-        .breakpoints
-        .iter()
-        .copied()
-        .filter(|&t| t > t_start && t < t_end)
-        .collect();
-    stops.sort_by(f64::total_cmp);
-    stops.dedup();
-    stops.push(t_end);
-
-    let shared = Shared {
-        model,
-        control,
-        mode: Cell::new(Mode::Stuck),
-        piece: Cell::new((t_start, stops[0])),
-        zero_velocity: Cell::new(false),
-        rhs_evaluations: Cell::new(0),
-        jacobian_evaluations: Cell::new(0),
-        first_bad_control: Cell::new(None),
-        first_nonfinite: Cell::new(None),
-        in_control: Cell::new(false),
-        last_t: Cell::new(t_start),
-    };
-    let mut y0 = [0.0; DIMENSION];
-    y0[..4].copy_from_slice(x0);
-    let initial_mode = if y0[1] > 0.0 {
-        Mode::SlidingForward
-    } else if y0[1] < 0.0 {
-        Mode::SlidingBackward
-    } else {
-        shared.mode_at_rest(t_start, &y0)
-    };
-    if let Some(time) = shared.first_bad_control.get() {
-        return Err(StickSlipError::NonFiniteControl { time });
-    }
-    shared.mode.set(initial_mode);
-
-    let outcome = catch_unwind(AssertUnwindSafe(|| {
-        run_method(&shared, &y0, t_start, &stops, options)
-    }));
-    let result = match outcome {
-        Ok(r) => r,
-        Err(payload) => {
-            if shared.in_control.get() {
-                resume_unwind(payload);
-            }
-            let message = payload
-                .downcast_ref::<&str>()
-                .map(|s| (*s).to_string())
-                .or_else(|| payload.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "unknown panic".to_string());
-            Err(StickSlipError::Integration(IntegrationError::Solver {
-                time: shared.last_t.get(),
-                message: format!("diffsol panicked: {message}"),
-            }))
-        }
-    };
-    // A non-finite control is the root cause of whatever followed.
-    if let Some(time) = shared.first_bad_control.get() {
-        return Err(StickSlipError::NonFiniteControl { time });
-    }
-    let mut sim = result?;
-    sim.initial_mode = initial_mode;
-    sim.counters.rhs_evaluations = shared.rhs_evaluations.get();
-    sim.counters.jacobian_evaluations = shared.jacobian_evaluations.get();
-    Ok(sim)
+    check_parameters(parameters)?;
+    let sim = friction::simulate(
+        &Link,
+        parameters,
+        x0,
+        t_start,
+        t_end,
+        |t, u| u[0] = control(t),
+        options,
+    )?;
+    Ok(StickSlipSimulation::from_generic(sim, parameters))
 }
 
 /// Applies an open-loop control `u(t)` (a plan's, `0` after its `tf`) to the link with
@@ -689,343 +454,11 @@ pub fn feed_forward(
     result
 }
 
-/// Builds the diffsol problem and runs the chosen method.
-fn run_method<U: Fn(f64) -> f64>(
-    shared: &Shared<U>,
-    y0: &[f64; DIMENSION],
-    t_start: f64,
-    stops: &[f64],
-    options: &StickSlipOptions,
-) -> Result<StickSlipSimulation, StickSlipError> {
-    let o = &options.integrator;
-    let mut problem = OdeBuilder::<Mat>::new()
-        .t0(t_start)
-        .rtol(o.rtol)
-        .atol([o.atol])
-        .rhs_implicit(
-            |y: &[f64], _p: &[f64], t: f64, dy: &mut [f64]| shared.rhs(t, y, dy),
-            |y: &[f64], _p: &[f64], t: f64, v: &[f64], jv: &mut [f64]| {
-                shared.jacobian_vector(t, y, v, jv)
-            },
-        )
-        .init(
-            |_p: &[f64], _t: f64, y: &mut [f64]| y.copy_from_slice(y0),
-            DIMENSION,
-        )
-        .root(
-            |y: &[f64], _p: &[f64], t: f64, g: &mut [f64]| shared.root(t, y, g),
-            2,
-        )
-        .reset(|y: &[f64], _p: &[f64], _t: f64, out: &mut [f64]| shared.reset(y, out))
-        .build()
-        .map_err(|e| map_error(e, t_start, shared))?;
-    problem.ode_options.max_number_timesteps = o.max_steps;
-    let problem = &problem;
-    let run = Run {
-        shared,
-        stops,
-        guard: ChatterGuard {
-            window: options.event_window,
-            max_events: options.max_events_per_window,
-            recent: VecDeque::new(),
-            total: 0,
-        },
-        max_steps: o.max_steps,
-        initial_step: o.initial_step,
-        trajectory: Trajectory::default(),
-        work: Trajectory::default(),
-        switches: Vec::new(),
-    };
-    match o.method {
-        Method::Tsit45 => run.drive(problem.tsit45()),
-        Method::Bdf => run.drive(problem.bdf::<Lu>()),
-        Method::Esdirk34 => run.drive(problem.esdirk34::<Lu>()),
-        Method::TrBdf2 => run.drive(problem.tr_bdf2::<Lu>()),
-    }
-}
-
-/// The stepping loop's state.
-struct Run<'s, U: Fn(f64) -> f64> {
-    shared: &'s Shared<U>,
-    stops: &'s [f64],
-    guard: ChatterGuard,
-    max_steps: usize,
-    initial_step: Option<f64>,
-    trajectory: Trajectory,
-    work: Trajectory,
-    switches: Vec<ModeSwitch>,
-}
-
-fn as_slice(v: &NalgebraVec<f64>) -> &[f64] {
-    v.inner().as_slice()
-}
-
-impl<U: Fn(f64) -> f64> Run<'_, U> {
-    /// Appends the point `(t, y)` with the current mode's derivative.
-    fn record(&mut self, t: f64, y: &[f64]) {
-        let mut dy = [0.0; DIMENSION];
-        self.shared.rhs(t, y, &mut dy);
-        self.trajectory.times.push(t);
-        self.trajectory
-            .states
-            .push(DVector::from_column_slice(&y[..4]));
-        self.trajectory
-            .derivatives
-            .push(DVector::from_column_slice(&dy[..4]));
-        self.work.times.push(t);
-        self.work.states.push(DVector::from_column_slice(&y[4..]));
-        self.work
-            .derivatives
-            .push(DVector::from_column_slice(&dy[4..]));
-    }
-
-    fn switch_to(&mut self, t: f64, to: Mode) {
-        let from = self.shared.mode.get();
-        if from != to {
-            self.switches.push(ModeSwitch { time: t, from, to });
-            self.shared.mode.set(to);
-        }
-    }
-
-    /// Arms the stop time; `Ok(true)` when the solver is already there.
-    fn arm<'a, Eqn, S>(&self, solver: &mut S, stop: f64) -> Result<bool, StickSlipError>
-    where
-        Eqn: OdeEquations<T = f64, V = NalgebraVec<f64>> + 'a,
-        S: OdeSolverMethod<'a, Eqn>,
-    {
-        match solver.set_stop_time(stop) {
-            Ok(()) => Ok(false),
-            Err(DiffsolError::OdeSolverError(OdeSolverError::StopTimeAtCurrentTime)) => Ok(true),
-            Err(e) => Err(map_error(e, solver.state().t, self.shared)),
-        }
-    }
-
-    /// Handles an event at the solver's current time (already moved back to it): records the
-    /// state before, decides and sets the new mode, applies the reset (`θm' = 0`) and records
-    /// the state after. `stuck_exit` is the breakaway direction when it is known from the root
-    /// index.
-    fn event<'a, Eqn, S>(
-        &mut self,
-        solver: &mut S,
-        stuck_exit: Option<Mode>,
-    ) -> Result<(), StickSlipError>
-    where
-        Eqn: OdeEquations<T = f64, V = NalgebraVec<f64>> + 'a,
-        S: OdeSolverMethod<'a, Eqn>,
-    {
-        let t = solver.state().t;
-        let y: Vec<f64> = as_slice(solver.state().y).to_vec();
-        self.record(t, &y);
-        self.guard.record(t)?;
-        let to = match self.shared.mode.get() {
-            Mode::Stuck => stuck_exit.unwrap_or_else(|| {
-                let d = self.shared.model.drive(self.shared.u(t), y[2]);
-                if d >= 0.0 {
-                    Mode::SlidingForward
-                } else {
-                    Mode::SlidingBackward
-                }
-            }),
-            _ => self.shared.mode_at_rest(t, &y),
-        };
-        self.switch_to(t, to);
-        self.shared.zero_velocity.set(true);
-        solver
-            .apply_reset()
-            .map_err(|e| map_error(e, t, self.shared))?;
-        self.shared.zero_velocity.set(false);
-        let y: Vec<f64> = as_slice(solver.state().y).to_vec();
-        self.record(t, &y);
-        Ok(())
-    }
-
-    /// The first time in `(lo, hi]` at which the state leaves the current mode, by bisection on
-    /// the solver's interpolant (`hi` is known to be outside).
-    fn locate<'a, Eqn, S>(
-        &self,
-        solver: &S,
-        mut lo: f64,
-        mut hi: f64,
-    ) -> Result<f64, StickSlipError>
-    where
-        Eqn: OdeEquations<T = f64, V = NalgebraVec<f64>> + 'a,
-        S: OdeSolverMethod<'a, Eqn>,
-    {
-        let tolerance = 4.0 * f64::EPSILON * (lo.abs().max(hi.abs()) + (hi - lo));
-        for _ in 0..200 {
-            let mid = 0.5 * (lo + hi);
-            if hi - lo <= tolerance || mid <= lo || mid >= hi {
-                break;
-            }
-            let y = solver
-                .interpolate(mid)
-                .map_err(|e| map_error(e, mid, self.shared))?;
-            if self.shared.consistent(mid, as_slice(&y)) {
-                lo = mid;
-            } else {
-                hi = mid;
-            }
-        }
-        Ok(hi)
-    }
-
-    fn drive<'a, Eqn, S>(
-        mut self,
-        solver: Result<S, DiffsolError>,
-    ) -> Result<StickSlipSimulation, StickSlipError>
-    where
-        Eqn: OdeEquations<T = f64, V = NalgebraVec<f64>> + 'a,
-        S: OdeSolverMethod<'a, Eqn>,
-    {
-        let shared = self.shared;
-        let t_start = shared.piece.get().0;
-        let mut solver = solver.map_err(|e| map_error(e, t_start, shared))?;
-        if !as_slice(solver.state().dy).iter().all(|v| v.is_finite()) {
-            return Err(IntegrationError::NonFinite { time: t_start }.into());
-        }
-        if let Some(h) = self.initial_step {
-            *solver.state_mut().h = h;
-        }
-        let y: Vec<f64> = as_slice(solver.state().y).to_vec();
-        self.record(t_start, &y);
-
-        let mut stop_index = 0;
-        if self.arm(&mut solver, self.stops[0])? {
-            return Err(StickSlipError::InvalidInterval {
-                t_start,
-                t_end: self.stops[self.stops.len() - 1],
-            });
-        }
-        let mut at_stop = false;
-        // diffsol enforces max_steps for its own steps; this bounds the calls of step() that
-        // return without progress, and the events.
-        let call_limit = self.max_steps.saturating_mul(4).saturating_add(16);
-        let mut calls = 0usize;
-        loop {
-            calls += 1;
-            if calls > call_limit {
-                return Err(IntegrationError::TooManySteps {
-                    time: solver.state().t,
-                    max_steps: self.max_steps,
-                }
-                .into());
-            }
-            let reason = if at_stop {
-                at_stop = false;
-                OdeSolverStopReason::TstopReached
-            } else {
-                let t_prev = solver.state().t;
-                let reason = solver
-                    .step()
-                    .map_err(|e| map_error(e, solver.state().t, shared))?;
-                if !as_slice(solver.state().y).iter().all(|v| v.is_finite()) {
-                    let time = shared.first_nonfinite.get().unwrap_or(solver.state().t);
-                    return Err(IntegrationError::NonFinite { time }.into());
-                }
-                if let OdeSolverStopReason::InternalTimestep | OdeSolverStopReason::TstopReached =
-                    reason
-                {
-                    let t = solver.state().t;
-                    if !shared.consistent(t, as_slice(solver.state().y)) {
-                        // A crossing diffsol could not see (its switching function started at
-                        // zero): locate it and handle it as an event.
-                        let t_event = self.locate(&solver, t_prev, t)?;
-                        solver
-                            .state_mut_back(t_event)
-                            .map_err(|e| map_error(e, t_event, shared))?;
-                        self.event(&mut solver, None)?;
-                        at_stop = self.arm(&mut solver, self.stops[stop_index])?;
-                        continue;
-                    }
-                }
-                reason
-            };
-            match reason {
-                OdeSolverStopReason::InternalTimestep => {
-                    let t = solver.state().t;
-                    let y: Vec<f64> = as_slice(solver.state().y).to_vec();
-                    self.record(t, &y);
-                }
-                OdeSolverStopReason::RootFound(t_root, index) => {
-                    solver
-                        .state_mut_back(t_root)
-                        .map_err(|e| map_error(e, t_root, shared))?;
-                    let exit = if index == 0 {
-                        Mode::SlidingForward
-                    } else {
-                        Mode::SlidingBackward
-                    };
-                    self.event(&mut solver, Some(exit))?;
-                    at_stop = self.arm(&mut solver, self.stops[stop_index])?;
-                }
-                OdeSolverStopReason::TstopReached => {
-                    let t = solver.state().t;
-                    let y: Vec<f64> = as_slice(solver.state().y).to_vec();
-                    self.record(t, &y);
-                    if stop_index + 1 == self.stops.len() {
-                        break;
-                    }
-                    // A breakpoint: the next piece of the control starts here.
-                    stop_index += 1;
-                    shared.piece.set((t, self.stops[stop_index]));
-                    if y[1] == 0.0 {
-                        let to = shared.mode_at_rest(t, &y);
-                        self.switch_to(t, to);
-                    }
-                    solver.apply_reset().map_err(|e| map_error(e, t, shared))?;
-                    self.record(t, &y);
-                    at_stop = self.arm(&mut solver, self.stops[stop_index])?;
-                }
-            }
-        }
-        let steps = solver.get_statistics().number_of_steps;
-        Ok(StickSlipSimulation {
-            trajectory: self.trajectory,
-            work: self.work,
-            initial_mode: Mode::Stuck,
-            final_mode: shared.mode.get(),
-            switches: self.switches,
-            events: self.guard.total,
-            counters: WorkCounters {
-                steps,
-                rhs_evaluations: 0,
-                jacobian_evaluations: 0,
-            },
-        })
-    }
-}
-
-/// Maps a diffsol error raised at solver time `time`.
-fn map_error<U: Fn(f64) -> f64>(e: DiffsolError, time: f64, shared: &Shared<U>) -> StickSlipError {
-    if let Some(time) = shared.first_bad_control.get() {
-        return StickSlipError::NonFiniteControl { time };
-    }
-    let nonfinite = shared.first_nonfinite.get();
-    let e = match e {
-        DiffsolError::OdeSolverError(OdeSolverError::TooManyTimesteps { time, num_steps }) => {
-            IntegrationError::TooManySteps {
-                time,
-                max_steps: num_steps,
-            }
-        }
-        _ if nonfinite.is_some() => IntegrationError::NonFinite {
-            time: nonfinite.unwrap_or(time),
-        },
-        DiffsolError::OdeSolverError(OdeSolverError::StepSizeTooSmall { time }) => {
-            IntegrationError::StepSizeTooSmall { time }
-        }
-        other => IntegrationError::Solver {
-            time,
-            message: other.to_string(),
-        },
-    };
-    e.into()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::cases::flexible_link::{Friction, peak_residual_vibration};
+    use crate::integrate::{IntegratorOptions, Method};
     use crate::plant::Plant;
     use std::f64::consts::PI;
 

@@ -23,8 +23,20 @@
 //! [`WithFriction`] turns a friction plant and one [`FrictionModel`] into an ordinary
 //! [`Plant`], so that every solver of the library (shooting, collocation, free-time and multi-arc
 //! problems, sensitivities, costates) works on each mode unchanged.
+//!
+//! The *exact* plant, with events, is [`StickSlip`], a [`crate::hybrid::HybridPlant`] (modes,
+//! guards, resets and the stiction rule in [`hybrid`]); [`simulate()`] runs it with dense
+//! output, the mode history and the friction work, [`sensitivities()`] gives `∂x/∂η` through
+//! the sticks, breakaways and reversals, and [`apply_plan`] / [`feed_forward`] evaluate an
+//! open-loop plan on it (`u = 0` after `tf`).
 
 use num_dual::Dual;
+
+mod events;
+pub mod hybrid;
+
+pub use events::{apply_plan, feed_forward, sensitivities, simulate};
+pub use hybrid::{Mode, StickSlip};
 
 use crate::error::ProblemError;
 use crate::plant::{Plant, Scalar};
@@ -68,6 +80,23 @@ pub trait FrictionPlant {
     /// The stiction level `Fs(p) ≥ Fc(p)` (the largest holding force); `Fc` by default.
     fn stiction<T: Scalar>(&self, p: &[T]) -> T {
         self.coulomb(p)
+    }
+    /// Number of extra power terms integrated by the event-driven simulation as work outputs
+    /// (after the friction work, see [`hybrid`]); none by default.
+    fn power_terms(&self) -> usize {
+        0
+    }
+    /// The power terms at `(t, x, u, p)` with the friction force `friction` (e.g. the input
+    /// power `u v`), into `out` (length [`FrictionPlant::power_terms`], arriving zeroed).
+    fn power<T: Scalar>(
+        &self,
+        _t: f64,
+        _x: &[T],
+        _u: &[T],
+        _p: &[T],
+        _friction: T,
+        _out: &mut [T],
+    ) {
     }
     /// Number of states.
     fn states(&self) -> usize {
