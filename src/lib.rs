@@ -16,8 +16,8 @@
 //! | [`problem`] | [`problem::ProblemBuilder`]: horizon, boundary conditions, parameters to desensitize |
 //! | [`problem_file`] | the built-in cases as JSON problem files (strict serde, errors name the field); checked loading of saved solutions |
 //! | [`free_time`] | free-duration arcs: a plant on scaled time with its duration as a state (`H ≡ 0`) |
-//! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD |
-//! | [`hybrid`] | hybrid plants: modes, guards, resets; saltation matrices |
+//! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD; stick–slip simulation, event sensitivities and plan evaluation on the event-driven plant ([`friction::simulate`], [`friction::sensitivities`], [`friction::apply_plan`]) |
+//! | [`hybrid`] | hybrid plants ([`hybrid::HybridPlant`]: modes, guards, resets, the mode rule); event-driven simulation with dense output, mode history and work outputs; sensitivities through the jumps (saltation matrices, `∂τ/∂η`) |
 //! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities |
 //! | [`nonlinear`] | Newton (line search) and Levenberg–Marquardt as argmin solvers on nalgebra 0.35 |
 //! | [`shooting`] | multiple shooting for the TPBVP, with the block-structured Jacobian |

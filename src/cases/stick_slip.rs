@@ -5,7 +5,7 @@
 //! [`crate::cases::direct_friction`] plans on directly; the indirect plans come from the
 //! smoothed and the exact-mode [`crate::cases::flexible_link`] plants. It is the generic
 //! event-driven friction plant of [`crate::friction`] ([`crate::friction::StickSlip`] on
-//! [`crate::hybrid::simulate()`]) for the link's [`FrictionPlant`]; what stays here is the
+//! [`crate::hybrid::simulate()`]) for the link's [`crate::friction::FrictionPlant`]; what stays here is the
 //! link's configuration: its parameter checks, its work integrals and the thin API that the
 //! planners, examples and CLI use.
 //!
@@ -71,7 +71,7 @@ use std::cell::RefCell;
 use nalgebra::DVector;
 
 use crate::cases::flexible_link::{FlexibleLink, PARAMETER_NAMES, Parameters};
-use crate::friction::{self, FrictionPlant};
+use crate::friction;
 use crate::hybrid::{HybridError, HybridSimulation};
 use crate::integrate::{IntegrationError, WorkCounters};
 use crate::plant::Scalar;
@@ -282,29 +282,29 @@ impl StickSlipSimulation {
     }
 }
 
-/// The flexible link as the event-driven simulator sees it: its [`FrictionPlant`] with the
+/// The flexible link as the event-driven simulator sees it: its [`crate::friction::FrictionPlant`] with the
 /// input and viscous powers as work outputs.
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct Link;
 
-impl FrictionPlant for Link {
+impl friction::FrictionPlant for Link {
     fn state_names(&self) -> Vec<String> {
-        FrictionPlant::state_names(&FlexibleLink::default())
+        friction::FrictionPlant::state_names(&FlexibleLink::default())
     }
     fn control_names(&self) -> Vec<String> {
-        FrictionPlant::control_names(&FlexibleLink::default())
+        friction::FrictionPlant::control_names(&FlexibleLink::default())
     }
     fn parameter_names(&self) -> Vec<String> {
         PARAMETER_NAMES.map(String::from).to_vec()
     }
     fn nominal_parameters(&self) -> Vec<f64> {
-        FrictionPlant::nominal_parameters(&FlexibleLink::default())
+        friction::FrictionPlant::nominal_parameters(&FlexibleLink::default())
     }
     fn dynamics<T: Scalar>(&self, t: f64, x: &[T], u: &[T], p: &[T], friction: T, dx: &mut [T]) {
-        FrictionPlant::dynamics(&FlexibleLink::default(), t, x, u, p, friction, dx);
+        friction::FrictionPlant::dynamics(&FlexibleLink::default(), t, x, u, p, friction, dx);
     }
     fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
-        FrictionPlant::running_cost(&FlexibleLink::default(), t, x, u)
+        friction::FrictionPlant::running_cost(&FlexibleLink::default(), t, x, u)
     }
     fn slip_velocity(&self) -> usize {
         1

@@ -32,6 +32,8 @@
 //! ([`FrictionPlant::power_terms`], e.g. the input work `∫ u v dt`). For a conservative plant
 //! with energy `E`, `E(t) − E(t₀) = W_input − W_f`.
 
+use num_dual::Dual;
+
 use super::{FrictionModel, FrictionPlant, friction_force, holding_force};
 use crate::hybrid::{HybridError, HybridPlant};
 use crate::plant::Scalar;
@@ -148,12 +150,27 @@ impl<P: FrictionPlant> HybridPlant for StickSlip<'_, P> {
     }
 
     fn field<T: Scalar>(&self, mode: Mode, t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]) {
-        let f = friction_force(self.plant, mode.model(), t, x, u, p);
-        self.plant.dynamics(t, x, u, p, f, dx);
-        if mode == Mode::Stuck {
-            // Exactly zero slip acceleration (the holding force makes it vanish up to round-off).
-            dx[self.plant.slip_velocity()] = T::from(0.0);
+        if mode != Mode::Stuck {
+            let f = friction_force(self.plant, mode.model(), t, x, u, p);
+            self.plant.dynamics(t, x, u, p, f, dx);
+            return;
         }
+        // Stuck: f = f0 + F d (affine in F), with f0 = f(F = 0) and d = ∂f/∂F from one dual
+        // evaluation, and F_h = −f0_w / d_w. Written row by row as f0_i − f0_w (d_i / d_w), so
+        // that the slip acceleration is exactly zero and a row that is an exact multiple of it
+        // (the link's Γ'' = c θm'' − …) has no round-off residue: a plant held at rest stays
+        // exactly at rest.
+        let lift = |v: &[T]| -> Vec<Dual<T>> { v.iter().map(|&a| Dual::from_re(a)).collect() };
+        let (xd, ud, pd) = (lift(x), lift(u), lift(p));
+        let mut out = vec![Dual::from_re(T::from(0.0)); x.len()];
+        let f = Dual::new(T::from(0.0), T::from(1.0));
+        self.plant.dynamics(t, &xd, &ud, &pd, f, &mut out);
+        let w = self.plant.slip_velocity();
+        let (slip, rate) = (out[w].re, out[w].eps);
+        for (d, o) in dx.iter_mut().zip(&out) {
+            *d = o.re - slip * (o.eps / rate);
+        }
+        dx[w] = T::from(0.0);
     }
 
     fn guard<T: Scalar>(&self, mode: Mode, t: f64, x: &[T], u: &[T], p: &[T], g: &mut [T]) {
