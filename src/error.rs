@@ -211,6 +211,9 @@ pub enum Error {
     /// Continuation.
     #[error(transparent)]
     Continuation(#[from] Box<ContinuationError>),
+    /// A stage of the robust chain failed ([`crate::robust::RobustError`] names it).
+    #[error(transparent)]
+    Robust(#[from] crate::robust::RobustError),
     /// Robustness analysis (simulation of a plan, sweeps).
     #[error(transparent)]
     Analysis(#[from] crate::analysis::AnalysisError),

@@ -338,6 +338,7 @@ impl From<&ShootingSpec> for ShootingOptions {
             integrator: (&s.integrator).into(),
             nonlinear: s.nonlinear.clone(),
             jacobian_error_control: s.jacobian_error_control,
+            ..Self::default()
         }
     }
 }

@@ -10,7 +10,9 @@
 //! 3. ramp the target `S(tf) = (1 - σ) S_nominal(tf)` from σ = 0 to σ = 1 with the adaptive
 //!    [`crate::continuation`] driver, warm starting each step from the last.
 //!
-//! A failed ramp returns [`crate::continuation::ContinuationError`] with the last good solution.
+//! A failure is a [`RobustError`] that names the stage ([`RobustStage`]: nominal solve,
+//! embedding or σ-ramp) and carries that stage's error; a failed ramp's
+//! [`crate::continuation::ContinuationError`] holds the last good solution.
 //!
 //! [`ramp_from_nominal_with`] runs steps 2 and 3 on solvers of your choice: the embedding on the
 //! nodes of one [`MultipleShooting`], the σ-steps with any [`BvpSolver`], for example a coarse
@@ -21,9 +23,12 @@ use crate::collocation::Collocation;
 use crate::continuation::{ContinuationOptions, ContinuationRecord, continuation};
 use crate::error::{Error, ShootingError};
 use crate::integrate::{IntegratorOptions, integrate};
+use crate::nonlinear::NonlinearOptions;
 use crate::plant::Plant;
 use crate::problem::Problem;
-use crate::shooting::{Guess, HamiltonianField, MultipleShooting, ShootingSystem};
+use crate::shooting::{
+    FastPath, Guess, HamiltonianField, MultipleShooting, ShootingOptions, ShootingSystem,
+};
 use crate::solution::{Solution, SolveCounters};
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
@@ -81,16 +86,21 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver>(
         .continuation
         .validate()
         .map_err(|e| Error::Continuation(Box::new(e)))?;
-    let nominal = require_converged(
-        "nominal solve",
-        solver.solve_bvp(&robust.nominal(), &Guess::Default)?,
-    )?;
+    let nominal = solver
+        .solve_bvp(&robust.nominal(), &Guess::Default)
+        .and_then(|s| require_converged("nominal solve", s))
+        .map_err(RobustError::at(RobustStage::NominalSolve))?;
+    let stages = StageCounters {
+        nominal: nominal.counters,
+        ..Default::default()
+    };
     ramp(
         robust,
         nominal,
         &MultipleShooting::default(),
         solver,
         options,
+        stages,
     )
 }
 
@@ -100,6 +110,80 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver>(
 pub struct RobustOptions {
     /// Step control of the σ-ramp.
     pub continuation: ContinuationOptions,
+}
+
+/// The stage of the robust chain in which a failure happened.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[non_exhaustive]
+pub enum RobustStage {
+    /// Solving the nominal problem (or checking a given nominal plan).
+    NominalSolve,
+    /// Embedding the nominal plan in the augmented problem (integrating `S` along it).
+    Embedding,
+    /// The σ-ramp of the sensitivity end target (the continuation).
+    SigmaRamp,
+}
+
+impl std::fmt::Display for RobustStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RobustStage::NominalSolve => "nominal solve",
+            RobustStage::Embedding => "embedding of the nominal plan",
+            RobustStage::SigmaRamp => "σ-ramp",
+        })
+    }
+}
+
+/// Errors of the robust chain ([`solve_robust`], [`solve_robust_with`],
+/// [`ramp_from_nominal`], [`ramp_from_nominal_with`]): the failure of one stage, with the
+/// stage named. Invalid continuation options are reported before any stage runs, as
+/// [`Error::Continuation`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RobustError {
+    /// A stage of the chain failed; `source` is that stage's own error (for the σ-ramp a
+    /// [`Error::Continuation`] carrying the last good solution, for a nominal solve that did
+    /// not converge an [`Error::NotConverged`] carrying its last iterate).
+    #[error("robust chain, {stage}: {source}")]
+    Stage {
+        /// Which stage failed.
+        stage: RobustStage,
+        /// Its error.
+        #[source]
+        source: Box<Error>,
+    },
+}
+
+impl RobustError {
+    fn at(stage: RobustStage) -> impl FnOnce(Error) -> Error {
+        move |e| {
+            Error::Robust(RobustError::Stage {
+                stage,
+                source: Box::new(e),
+            })
+        }
+    }
+
+    /// The stage that failed.
+    pub fn stage(&self) -> RobustStage {
+        match self {
+            RobustError::Stage { stage, .. } => *stage,
+        }
+    }
+
+    /// The failing stage's own error.
+    pub fn stage_error(&self) -> &Error {
+        match self {
+            RobustError::Stage { source, .. } => source,
+        }
+    }
+
+    /// The failing stage's own error, by value.
+    pub fn into_stage_error(self) -> Error {
+        match self {
+            RobustError::Stage { source, .. } => *source,
+        }
+    }
 }
 
 /// The nominal and the robust plan with the continuation path between them.
@@ -113,8 +197,37 @@ pub struct RobustPlan {
     pub nominal_sensitivity: Vec<f64>,
     /// Accepted continuation steps.
     pub path: Vec<ContinuationRecord>,
-    /// Work of the whole chain (nominal solve, embedding and continuation).
+    /// Work of the whole chain (nominal solve, embedding, continuation and polish): the sum of
+    /// [`Self::stages`]. [`Solution::counters`] of [`Self::nominal`] and [`Self::robust`] stay
+    /// those of their own solves.
     pub counters: SolveCounters,
+    /// Work of each stage of the chain.
+    pub stages: StageCounters,
+}
+
+/// Work of each stage of the robust chain.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StageCounters {
+    /// The nominal solve (zero when the nominal plan was given, as in [`ramp_from_nominal`]).
+    pub nominal: SolveCounters,
+    /// Embedding the nominal plan in the augmented problem.
+    pub embedding: SolveCounters,
+    /// Every σ-step of the continuation, accepted or not (on the coarse stage when the
+    /// solver's [`crate::shooting::FastPath`] has one, plus any fallback ramp).
+    pub ramp: SolveCounters,
+    /// The solve at the full tolerances from the coarse robust plan (zero without one).
+    pub polish: SolveCounters,
+}
+
+impl StageCounters {
+    /// The sum over the stages.
+    pub fn total(&self) -> SolveCounters {
+        let mut t = self.nominal;
+        t.add(&self.embedding);
+        t.add(&self.ramp);
+        t.add(&self.polish);
+        t
+    }
 }
 
 fn require_converged(stage: &'static str, s: Solution) -> Result<Solution, Error> {
@@ -146,6 +259,7 @@ pub fn embed_nominal<P: Plant>(
     let field = HamiltonianField::new(system);
     let mut x = DVector::zeros(d * kk);
     let mut s_carry = vec![0.0; nz - n];
+    let mut work = crate::integrate::WorkCounters::default();
     for k in 0..kk {
         let yn = nominal.evaluate(nodes[k]);
         if yn.len() != 2 * n {
@@ -179,6 +293,7 @@ pub fn embed_nominal<P: Plant>(
             interval: k,
             source,
         })?;
+        work.add(&flow.counters);
         s_carry.copy_from_slice(&flow.y_end.as_slice()[n..nz]);
     }
     let shooting = ShootingSystem::new(
@@ -187,8 +302,14 @@ pub fn embed_nominal<P: Plant>(
         solver.options.integrator.clone(),
         solver.options.jacobian_error_control,
     );
-    let embedded =
+    let mut embedded =
         shooting.build_solution(&x, "nominal plan embedded in the augmented problem".into())?;
+    // The work of the embedding: the integrations above and those of the dense output.
+    let mut counters = shooting.counters();
+    counters.rhs_evaluations += work.rhs_evaluations as u64;
+    counters.jacobian_vector_products += work.jacobian_evaluations as u64;
+    counters.integration_steps += work.steps as u64;
+    embedded.counters = counters;
     Ok((embedded, s_carry))
 }
 
@@ -203,11 +324,16 @@ pub fn solve_robust<P: Plant + Clone>(
         .validate()
         .map_err(|e| Error::Continuation(Box::new(e)))?;
     let nominal_problem = robust.nominal();
-    let nominal = require_converged(
-        "nominal solve",
-        solver.solve(&nominal_problem, &Guess::Default)?,
-    )?;
-    ramp_from_nominal(robust, nominal, solver, options)
+    let nominal = solver
+        .solve(&nominal_problem, &Guess::Default)
+        .map_err(Error::from)
+        .and_then(|s| require_converged("nominal solve", s))
+        .map_err(RobustError::at(RobustStage::NominalSolve))?;
+    let stages = StageCounters {
+        nominal: nominal.counters,
+        ..Default::default()
+    };
+    fast_ramp(robust, nominal, solver, options, stages)
 }
 
 /// Steps 2 and 3 of [`solve_robust`] from a given converged nominal plan (for problems whose
@@ -218,7 +344,108 @@ pub fn ramp_from_nominal<P: Plant + Clone>(
     solver: &MultipleShooting,
     options: &RobustOptions,
 ) -> Result<RobustPlan, Error> {
-    ramp_from_nominal_with(robust, nominal, solver, solver, options)
+    options
+        .continuation
+        .validate()
+        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    let nominal = require_converged("nominal plan", nominal)
+        .map_err(RobustError::at(RobustStage::NominalSolve))?;
+    fast_ramp(robust, nominal, solver, options, StageCounters::default())
+}
+
+/// Steps 2 and 3 on `solver`, coarse to fine when its [`FastPath`] has a coarse stage: the
+/// embedding and the σ-ramp run on the coarse solver (integration, Newton and Jacobian
+/// tolerances of [`crate::shooting::CoarseStage`]), then one solve at the solver's full
+/// tolerances (without a coarse stage of its own) polishes the coarse robust plan. Should the
+/// coarse ramp or the polish fail, the ramp runs again from the nominal plan at the full
+/// tolerances (σ-steps without a coarse stage). The answer is that of a fine solve either way.
+fn fast_ramp<P: Plant + Clone>(
+    robust: &Problem<P>,
+    nominal: Solution,
+    solver: &MultipleShooting,
+    options: &RobustOptions,
+    mut stages: StageCounters,
+) -> Result<RobustPlan, Error> {
+    let fine = without_coarse_stage(solver);
+    let Some(coarse) = coarse_solver(solver) else {
+        return ramp(robust, nominal, solver, &fine, options, stages);
+    };
+    let mut spent = SolveCounters::default();
+    match ramp(robust, nominal.clone(), &coarse, &coarse, options, stages) {
+        Ok(plan) => {
+            spent = plan.stages.embedding;
+            spent.add(&plan.stages.ramp);
+            let polished = fine.solve(robust, &Guess::Solution(&plan.robust));
+            match polished {
+                Ok(robust_solution) if robust_solution.converged() => {
+                    stages.embedding = plan.stages.embedding;
+                    stages.ramp = plan.stages.ramp;
+                    stages.polish = robust_solution.counters;
+                    return Ok(RobustPlan {
+                        nominal: plan.nominal,
+                        robust: robust_solution,
+                        nominal_sensitivity: plan.nominal_sensitivity,
+                        path: plan.path,
+                        counters: stages.total(),
+                        stages,
+                    });
+                }
+                Ok(s) => spent.add(&s.counters),
+                Err(_) => {}
+            }
+        }
+        Err(_) => {}
+    }
+    // The coarse chain failed (its work is counted in the ramp): the ramp at full tolerances.
+    let mut plan = ramp(robust, nominal, solver, &fine, options, stages)?;
+    plan.stages.ramp.add(&spent);
+    plan.counters = plan.stages.total();
+    Ok(plan)
+}
+
+/// The coarse stage of `solver`'s fast path as a solver of its own (same nodes and method,
+/// loose tolerances, no coarse stage); `None` when there is none or it would not be coarser.
+fn coarse_solver(solver: &MultipleShooting) -> Option<MultipleShooting> {
+    let options = &solver.options;
+    let fast = options.fast_path.as_ref()?;
+    let coarse = fast.coarse.as_ref()?;
+    let tol = coarse.integrator_tolerance;
+    if !(options.integrator.rtol < tol || options.integrator.atol < tol) {
+        return None;
+    }
+    let nonlinear = &options.nonlinear;
+    Some(MultipleShooting {
+        options: ShootingOptions {
+            integrator: IntegratorOptions {
+                rtol: options.integrator.rtol.max(tol),
+                atol: options.integrator.atol.max(tol),
+                ..options.integrator.clone()
+            },
+            nonlinear: NonlinearOptions {
+                tolerance: nonlinear.tolerance.max(coarse.newton_tolerance),
+                correction_tolerance: if nonlinear.correction_tolerance > 0.0 {
+                    nonlinear.correction_tolerance.max(100.0 * tol)
+                } else {
+                    0.0
+                },
+                ..nonlinear.clone()
+            },
+            fast_path: Some(FastPath {
+                jacobian_tolerance: coarse.jacobian_tolerance,
+                coarse: None,
+            }),
+            ..options.clone()
+        },
+    })
+}
+
+/// `solver` without the coarse stage of its fast path (for warm starts).
+fn without_coarse_stage(solver: &MultipleShooting) -> MultipleShooting {
+    let mut fine = solver.clone();
+    if let Some(fast) = fine.options.fast_path.as_mut() {
+        fast.coarse = None;
+    }
+    fine
 }
 
 /// [`ramp_from_nominal`] with the nominal plan embedded on the nodes of `embedding` and every
@@ -235,21 +462,31 @@ pub fn ramp_from_nominal_with<P: Plant + Clone, S: BvpSolver>(
         .continuation
         .validate()
         .map_err(|e| Error::Continuation(Box::new(e)))?;
-    let nominal = require_converged("nominal plan", nominal)?;
-    ramp(robust, nominal, embedding, solver, options)
+    let nominal = require_converged("nominal plan", nominal)
+        .map_err(RobustError::at(RobustStage::NominalSolve))?;
+    ramp(
+        robust,
+        nominal,
+        embedding,
+        solver,
+        options,
+        StageCounters::default(),
+    )
 }
 
 /// Steps 2 and 3 of the chain: embed `nominal` on `embedding`'s nodes, then ramp the
-/// sensitivity target in with `solver`.
+/// sensitivity target in with `solver`; `stages` holds the work done before.
 fn ramp<P: Plant + Clone, S: BvpSolver>(
     robust: &Problem<P>,
     nominal: Solution,
     embedding: &MultipleShooting,
     solver: &S,
     options: &RobustOptions,
+    mut stages: StageCounters,
 ) -> Result<RobustPlan, Error> {
-    let mut counters = nominal.counters;
-    let (embedded, s_nominal) = embed_nominal(robust, &nominal, embedding)?;
+    let (embedded, s_nominal) = embed_nominal(robust, &nominal, embedding)
+        .map_err(|e| RobustError::at(RobustStage::Embedding)(e.into()))?;
+    stages.embedding = embedded.counters;
     let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
         let mut p = robust.clone();
         let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
@@ -258,15 +495,129 @@ fn ramp<P: Plant + Clone, S: BvpSolver>(
         solver.solve_bvp(&p, guess).map_err(|e| e.to_string())
     };
     let outcome = continuation(&options.continuation, embedded, solve_at)
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
-    counters.add(&outcome.counters);
-    let mut robust_solution = outcome.solution;
-    robust_solution.counters = counters;
+        .map_err(|e| RobustError::at(RobustStage::SigmaRamp)(Error::Continuation(Box::new(e))))?;
+    stages.ramp = outcome.counters;
     Ok(RobustPlan {
         nominal,
-        robust: robust_solution,
+        robust: outcome.solution,
         nominal_sensitivity: s_nominal,
         path: outcome.path,
-        counters,
+        counters: stages.total(),
+        stages,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cases::mass_spring;
+    use crate::continuation::ContinuationOptions;
+
+    #[test]
+    fn stage_counters_are_kept_apart_and_sum_to_the_total() {
+        let robust = mass_spring::problem(true).expect("valid");
+        let fast = solve_robust(
+            &robust,
+            &MultipleShooting::default(),
+            &RobustOptions::default(),
+        )
+        .expect("solves");
+        let plain = MultipleShooting::new(ShootingOptions {
+            fast_path: None,
+            ..Default::default()
+        })
+        .expect("valid");
+        let slow = solve_robust(&robust, &plain, &RobustOptions::default()).expect("solves");
+        for plan in [&fast, &slow] {
+            let st = &plan.stages;
+            println!("{st:?}");
+            assert_eq!(plan.counters, st.total());
+            assert_eq!(plan.nominal.counters, st.nominal);
+            assert!(st.nominal.newton_iterations > 0);
+            assert!(st.embedding.integration_steps > 0 && st.embedding.newton_iterations == 0);
+            assert!(st.ramp.newton_iterations > 0);
+            // The robust solution keeps the counters of its own solve, not the chain's.
+            assert!(plan.robust.counters.newton_iterations < plan.counters.newton_iterations);
+            assert!(plan.robust.converged());
+            assert!(
+                (plan.robust.cost - 69.982408).abs() < 1e-6,
+                "{}",
+                plan.robust.cost
+            );
+        }
+        // Coarse to fine: the polish is the robust solution's own solve.
+        assert_eq!(fast.robust.counters, fast.stages.polish);
+        assert!(fast.stages.polish.newton_iterations >= 1);
+        // Without the fast path there is no polish; the σ = 1 step is the robust solve.
+        assert_eq!(slow.stages.polish, SolveCounters::default());
+        assert!(slow.robust.counters.newton_iterations <= slow.stages.ramp.newton_iterations);
+        // Same answer either way.
+        let rel = (fast.robust.cost - slow.robust.cost).abs() / slow.robust.cost;
+        assert!(rel < 1e-9, "J differs by {rel:e}");
+        let rel = (fast.nominal.cost - slow.nominal.cost).abs() / slow.nominal.cost;
+        assert!(rel < 1e-9, "nominal J differs by {rel:e}");
+    }
+
+    #[test]
+    fn failures_name_their_stage() {
+        let robust = mass_spring::problem(true).expect("valid");
+        let solver = MultipleShooting::default();
+        // σ-ramp: steps of 1e-3 and at most 2 of them cannot reach σ = 1.
+        let options = RobustOptions {
+            continuation: ContinuationOptions {
+                initial_step: 1e-3,
+                min_step: 1e-3,
+                max_step: 1e-3,
+                max_steps: 2,
+                ..Default::default()
+            },
+        };
+        match solve_robust(&robust, &solver, &options) {
+            Err(Error::Robust(e)) => {
+                assert_eq!(e.stage(), RobustStage::SigmaRamp, "{e}");
+                assert!(e.to_string().contains("σ-ramp"), "{e}");
+                match e.into_stage_error() {
+                    Error::Continuation(c) => assert!(c.last_good().is_some()),
+                    other => panic!("expected a continuation error, got {other}"),
+                }
+            }
+            other => panic!("expected a σ-ramp failure, got {other:?}"),
+        }
+        // Nominal solve: no Newton iteration allowed.
+        let mut stalled = MultipleShooting::default();
+        stalled.options.nonlinear.max_iterations = 0;
+        match solve_robust(&robust, &stalled, &RobustOptions::default()) {
+            Err(Error::Robust(e)) => {
+                assert_eq!(e.stage(), RobustStage::NominalSolve, "{e}");
+                assert!(matches!(e.stage_error(), Error::NotConverged { .. }), "{e}");
+            }
+            other => panic!("expected a nominal-solve failure, got {other:?}"),
+        }
+        // Embedding: a "nominal" plan of the wrong dimension (the robust plan itself).
+        let plan = solve_robust(&robust, &solver, &RobustOptions::default()).expect("solves");
+        match ramp_from_nominal(&robust, plan.robust, &solver, &RobustOptions::default()) {
+            Err(Error::Robust(e)) => {
+                assert_eq!(e.stage(), RobustStage::Embedding, "{e}");
+                assert!(
+                    matches!(
+                        e.stage_error(),
+                        Error::Shooting(ShootingError::GuessDimension { .. })
+                    ),
+                    "{e}"
+                );
+            }
+            other => panic!("expected an embedding failure, got {other:?}"),
+        }
+        // Invalid options are input errors reported before any stage runs.
+        let bad = RobustOptions {
+            continuation: ContinuationOptions {
+                shrink: 2.0,
+                ..Default::default()
+            },
+        };
+        assert!(matches!(
+            solve_robust(&robust, &solver, &bad),
+            Err(Error::Continuation(_))
+        ));
+    }
 }

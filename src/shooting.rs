@@ -83,6 +83,10 @@ pub struct ShootingOptions {
     /// Control the integration error of the variational equations too (default `false`: the
     /// Jacobian only steers Newton, the residual is always integrated to full accuracy).
     pub jacobian_error_control: bool,
+    /// The coarse-to-fine recipe of [`MultipleShooting::solve`] (default on, see
+    /// [`FastPath`]); `None` runs Newton at the full tolerances with Jacobians integrated as
+    /// accurately as the residuals (the behaviour before the fast path).
+    pub fast_path: Option<FastPath>,
 }
 
 impl Default for ShootingOptions {
@@ -92,7 +96,108 @@ impl Default for ShootingOptions {
             integrator: IntegratorOptions::default(),
             nonlinear: NonlinearOptions::default(),
             jacobian_error_control: false,
+            fast_path: Some(FastPath::default()),
         }
+    }
+}
+
+/// The default fast path of [`MultipleShooting::solve`]: a coarse Newton solve at loose
+/// tolerances, then Newton at the requested tolerances from its result, every Newton matrix
+/// from variational equations integrated at a loose tolerance of their own.
+///
+/// # Why it gives the same answer
+///
+/// Newton only uses the Jacobian to steer. With a Jacobian of relative error `δ` the iteration
+/// still converges to the root of the *exact* residual (integrated at
+/// [`ShootingOptions::integrator`]), linearly with contraction factor ≈ `δ`; the convergence
+/// test and the returned solution are those of the fine stage, so the requested tolerances are
+/// met exactly as without the fast path. The coarse stage (integration at
+/// [`CoarseStage::integrator_tolerance`]) lands within about that tolerance of the fine root,
+/// from where one or two fine steps with a Jacobian at `1e-6` converge to `1e-10`.
+///
+/// The coarse stage runs on a cold start ([`Guess::Default`]) only; from a solution or a
+/// function of the caller's, Newton starts at the fine stage.
+///
+/// Should the coarse stage fail or not converge, the fine stage starts from the caller's guess;
+/// should the fine stage then fail, Newton runs again from the guess at the full tolerances
+/// with accurate Jacobians (the behaviour with `fast_path: None`). The work of every attempt is
+/// counted in [`Solution::counters`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FastPath {
+    /// `rtol = atol` of the variational equations in the fine stage, positive and finite
+    /// (default `1e-6`); never tighter than the residuals' tolerances.
+    pub jacobian_tolerance: f64,
+    /// The coarse stage; `None` starts Newton at the full tolerances.
+    pub coarse: Option<CoarseStage>,
+}
+
+impl Default for FastPath {
+    fn default() -> Self {
+        Self {
+            jacobian_tolerance: 1e-6,
+            coarse: Some(CoarseStage::default()),
+        }
+    }
+}
+
+/// Settings of the coarse stage of the [`FastPath`] (same nodes and integration method as the
+/// fine stage).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CoarseStage {
+    /// `rtol = atol` of the coarse residuals (default `1e-6`). The coarse stage is skipped when
+    /// the requested integration is not tighter than this.
+    pub integrator_tolerance: f64,
+    /// `rtol = atol` of the coarse Newton matrices (default `1e-4`).
+    pub jacobian_tolerance: f64,
+    /// Convergence threshold of the coarse Newton on `‖r‖∞` (default `1e-5`); the coarse
+    /// Newton also stops when its relative correction falls below `100 ×`
+    /// [`Self::integrator_tolerance`] (integration noise).
+    pub newton_tolerance: f64,
+}
+
+impl Default for CoarseStage {
+    fn default() -> Self {
+        Self {
+            integrator_tolerance: 1e-6,
+            jacobian_tolerance: 1e-4,
+            newton_tolerance: 1e-5,
+        }
+    }
+}
+
+impl FastPath {
+    fn validate(&self) -> Result<(), ShootingError> {
+        let check = |name: &'static str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err(ShootingError::InvalidOption {
+                    name,
+                    reason: format!("{v} must be positive and finite"),
+                })
+            }
+        };
+        check("fast_path.jacobian_tolerance", self.jacobian_tolerance)?;
+        if let Some(c) = &self.coarse {
+            check(
+                "fast_path.coarse.integrator_tolerance",
+                c.integrator_tolerance,
+            )?;
+            check("fast_path.coarse.jacobian_tolerance", c.jacobian_tolerance)?;
+            check("fast_path.coarse.newton_tolerance", c.newton_tolerance)?;
+        }
+        Ok(())
+    }
+}
+
+/// `options` with `rtol = atol = max(tolerance, options' own)`.
+fn loosened(options: &IntegratorOptions, tolerance: f64) -> IntegratorOptions {
+    IntegratorOptions {
+        rtol: options.rtol.max(tolerance),
+        atol: options.atol.max(tolerance),
+        ..options.clone()
     }
 }
 
@@ -339,6 +444,8 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     /// [`Self::build_solution`] reuses when it is asked for the same unknowns (the converged
     /// iterate is normally the last point whose residual Newton evaluated).
     last_flows: RefCell<Option<(DVector<f64>, Vec<crate::integrate::Flow>)>>,
+    /// Whether residual-only evaluations record their flows (see `last_flows`).
+    record_flows: bool,
 }
 
 impl<'a, P: Plant> ShootingSystem<'a, P> {
@@ -360,7 +467,14 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             jacobian_evaluations: Cell::new(0),
             failure: RefCell::new(None),
             last_flows: RefCell::new(None),
+            record_flows: true,
         }
+    }
+
+    /// Residual evaluations do not record their steps (a stage whose solution is never built).
+    pub(crate) fn without_recorded_flows(mut self) -> Self {
+        self.record_flows = false;
+        self
     }
 
     /// Integrates the variational equations of Jacobian evaluations with `options` instead of
@@ -449,7 +563,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         let mut bc = vec![0.0; d];
         let s0 = x.rows(0, d);
         // A residual-only evaluation records its steps for `build_solution`.
-        let record = !with_jacobian;
+        let record = !with_jacobian && self.record_flows;
         let mut flows = Vec::with_capacity(if record { kk } else { 0 });
         for k in 0..kk {
             let s = x.rows(k * d, d);
@@ -791,37 +905,145 @@ impl MultipleShooting {
         jacobian: Option<IntegratorOptions>,
     ) -> Result<Solution, ShootingError> {
         let nodes = self.options.node_times(problem.t0(), problem.tf())?;
-        let d = problem.dimension();
-        let kk = nodes.len() - 1;
         let x0 = self.unknowns(problem, guess)?;
-        let system = ShootingSystem::new(
+        match (&jacobian, &self.options.fast_path) {
+            (None, Some(fast)) => {
+                // Only a cold start runs the coarse stage: a warm start (a solution or a
+                // function of the caller's) goes straight to the fine stage.
+                let cold = matches!(guess, Guess::Default);
+                self.solve_fast(problem, nodes, x0, fast, cold)
+            }
+            _ => {
+                let system = self.system(problem, nodes, self.options.integrator.clone(), jacobian);
+                let outcome = run_newton(&system, x0, &self.options.nonlinear)?;
+                self.finish(&system, outcome, SolveCounters::default())
+            }
+        }
+    }
+
+    /// A shooting system on `nodes` with the residuals integrated by `integrator` and the
+    /// Newton matrices by `jacobian` (by `integrator` if `None`).
+    fn system<'a, P: Plant>(
+        &self,
+        problem: &'a Problem<P>,
+        nodes: Vec<f64>,
+        integrator: IntegratorOptions,
+        jacobian: Option<IntegratorOptions>,
+    ) -> ShootingSystem<'a, P> {
+        ShootingSystem::new(
             problem,
             nodes,
-            self.options.integrator.clone(),
+            integrator,
             self.options.jacobian_error_control,
         )
-        .with_jacobian_integrator(jacobian);
-        let linear = BandedSolve::for_shooting(d);
-        let result =
-            nonlinear::solve_with_linear_solver(&system, x0, &self.options.nonlinear, linear);
-        let outcome = match result {
-            Ok(o) => o,
-            Err(e) => {
-                return Err(system.take_failure().unwrap_or(ShootingError::Nonlinear(e)));
+        .with_jacobian_integrator(jacobian)
+    }
+
+    /// The coarse-to-fine recipe of [`FastPath`].
+    fn solve_fast<P: Plant>(
+        &self,
+        problem: &Problem<P>,
+        nodes: Vec<f64>,
+        x0: DVector<f64>,
+        fast: &FastPath,
+        cold: bool,
+    ) -> Result<Solution, ShootingError> {
+        fast.validate()?;
+        let integrator = &self.options.integrator;
+        let nonlinear = &self.options.nonlinear;
+        let mut spent = SolveCounters::default();
+        let mut start = None;
+        if let Some(coarse) = fast.coarse.as_ref().filter(|_| cold) {
+            let tol = coarse.integrator_tolerance;
+            if integrator.rtol < tol || integrator.atol < tol {
+                let system = self
+                    .system(
+                        problem,
+                        nodes.clone(),
+                        loosened(integrator, tol),
+                        Some(loosened(integrator, coarse.jacobian_tolerance)),
+                    )
+                    .without_recorded_flows();
+                let options = NonlinearOptions {
+                    tolerance: nonlinear.tolerance.max(coarse.newton_tolerance),
+                    correction_tolerance: if nonlinear.correction_tolerance > 0.0 {
+                        nonlinear.correction_tolerance.max(100.0 * tol)
+                    } else {
+                        0.0
+                    },
+                    ..nonlinear.clone()
+                };
+                let outcome = run_newton(&system, x0.clone(), &options);
+                let mut counters = system.counters();
+                if let Ok(o) = outcome {
+                    counters.newton_iterations = o.iterations;
+                    if o.termination == nonlinear::Termination::Converged {
+                        start = Some(o.x);
+                    }
+                }
+                spent.add(&counters);
             }
-        };
+        }
+        let jacobian = loosened(integrator, fast.jacobian_tolerance);
+        let loose = jacobian != *integrator;
+        let from_coarse = start.is_some();
+        let system = self.system(
+            problem,
+            nodes.clone(),
+            integrator.clone(),
+            loose.then_some(jacobian),
+        );
+        let outcome = run_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear);
+        let converged =
+            matches!(&outcome, Ok(o) if o.termination == nonlinear::Termination::Converged);
+        if converged || !(loose || from_coarse) {
+            return self.finish(&system, outcome?, spent);
+        }
+        // The fast path did not converge: Newton from the guess at the full tolerances.
+        let mut fine = system.counters();
+        if let Ok(o) = &outcome {
+            fine.newton_iterations = o.iterations;
+        }
+        spent.add(&fine);
+        let system = self.system(problem, nodes, integrator.clone(), None);
+        let outcome = run_newton(&system, x0, nonlinear)?;
+        self.finish(&system, outcome, spent)
+    }
+
+    /// The solution at the outcome of a Newton run on `system`, with `earlier` work added to
+    /// its counters.
+    fn finish<P: Plant>(
+        &self,
+        system: &ShootingSystem<'_, P>,
+        outcome: nonlinear::NonlinearOutcome,
+        earlier: SolveCounters,
+    ) -> Result<Solution, ShootingError> {
         let method = format!(
             "multiple shooting ({}, {} intervals)",
-            self.options.integrator.method, kk
+            self.options.integrator.method,
+            system.intervals()
         );
         let mut solution = system.build_solution(&outcome.x, method)?;
         let mut counters = system.counters();
         counters.newton_iterations = outcome.iterations;
+        counters.add(&earlier);
         solution.counters = counters;
         solution.termination = outcome.termination;
         solution.log = outcome.log;
         Ok(solution)
     }
+}
+
+/// Newton (or LM, per `options`) on `system` from `x0`, with the banded linear solver; a
+/// failure is the typed failure the system recorded, if any.
+fn run_newton<P: Plant>(
+    system: &ShootingSystem<'_, P>,
+    x0: DVector<f64>,
+    options: &NonlinearOptions,
+) -> Result<nonlinear::NonlinearOutcome, ShootingError> {
+    let linear = BandedSolve::for_shooting(system.problem.dimension());
+    nonlinear::solve_with_linear_solver(system, x0, options, linear)
+        .map_err(|e| system.take_failure().unwrap_or(ShootingError::Nonlinear(e)))
 }
 
 #[cfg(test)]

@@ -46,6 +46,7 @@ fn quick_shooting(intervals: usize) -> MultipleShooting {
                 ..Default::default()
             },
             jacobian_error_control: false,
+            fast_path: None,
         },
     }
 }
@@ -121,6 +122,7 @@ proptest! {
                 ..Default::default()
             },
             jacobian_error_control: false,
+            fast_path: None,
         };
         let _ = MultipleShooting::new(options.clone());
         let _ = MultipleShooting { options }.solve(&problem, &Guess::Default);

@@ -94,6 +94,7 @@ fn is_input_error(e: &Error) -> bool {
         ),
         Error::Continuation(e) => matches!(**e, ContinuationError::InvalidOption { .. }),
         Error::Analysis(e) => is_input_analysis_error(e),
+        Error::Robust(e) => is_input_error(e.stage_error()),
         _ => false,
     }
 }
@@ -371,7 +372,12 @@ fn plan<P: Plant + Clone>(
         }
     };
     let route = "nominal solve, then σ-continuation of S(tf) to 0";
-    match solve_robust(problem, shooting, robust) {
+    // The failing stage's own error decides what is reported.
+    let chain = solve_robust(problem, shooting, robust).map_err(|e| match e {
+        Error::Robust(r) => r.into_stage_error(),
+        e => e,
+    });
+    match chain {
         Ok(chain) => {
             let converged = chain.robust.converged();
             Ok(Planned {

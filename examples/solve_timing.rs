@@ -1,0 +1,111 @@
+//! Medians of repeated solves from the default guess by multiple shooting, with the default
+//! fast path and without it (`fast_path: None`) in the same run: test case I, the README
+//! oscillator and a 4-state two-mass plant, nominal and robust chain (`solve_robust`).
+//!
+//! `cargo run --release --example solve_timing -- [repeats] [--scipy]`: with `--scipy` it also
+//! runs `benches/scipy_reference.py` (scipy `solve_bvp` at tol 1e-8 on robust test case I) and
+//! prints the ratio of its median to desens's robust chain, measured in the same run.
+use desens::cases::mass_spring;
+use desens::plant::Plant;
+use desens::problem::Problem;
+use desens::robust::{RobustOptions, solve_robust};
+use desens::shooting::{Guess, MultipleShooting, ShootingOptions};
+use std::time::Instant;
+
+#[path = "../benches/common/smooth_plants.rs"]
+mod smooth_plants;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+/// Prints and returns the medians (ms) of the nominal solve and of the robust chain.
+fn time<P: Plant + Clone>(
+    name: &str,
+    robust: &Problem<P>,
+    repeats: usize,
+    solver: &MultipleShooting,
+) -> (f64, f64) {
+    let nominal = robust.nominal();
+    let (mut tn, mut tr) = (Vec::new(), Vec::new());
+    let (mut last_n, mut last_r) = (None, None);
+    for _ in 0..repeats {
+        let s = Instant::now();
+        let sol = solver.solve(&nominal, &Guess::Default).expect("nominal");
+        tn.push(s.elapsed().as_secs_f64() * 1e3);
+        assert!(sol.converged());
+        last_n = Some(sol);
+        let s = Instant::now();
+        let plan = solve_robust(robust, solver, &RobustOptions::default()).expect("robust");
+        tr.push(s.elapsed().as_secs_f64() * 1e3);
+        assert!(plan.robust.converged());
+        last_r = Some(plan);
+    }
+    let (n, r) = (last_n.expect("ran"), last_r.expect("ran"));
+    let (mn, mr) = (median(tn), median(tr));
+    println!(
+        "{name:<24} nominal {mn:8.3} ms  J = {:.10}  residual {:.1e}  {} Newton, {} steps, {} rhs, {} jvp",
+        n.cost,
+        n.residual_norm,
+        n.counters.newton_iterations,
+        n.counters.integration_steps,
+        n.counters.rhs_evaluations,
+        n.counters.jacobian_vector_products
+    );
+    println!(
+        "{name:<24} robust  {mr:8.3} ms  J = {:.10}  residual {:.1e}  {} Newton, {} steps, {} rhs, {} jvp",
+        r.robust.cost,
+        r.robust.residual_norm,
+        r.counters.newton_iterations,
+        r.counters.integration_steps,
+        r.counters.rhs_evaluations,
+        r.counters.jacobian_vector_products
+    );
+    (mn, mr)
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let repeats: usize = args
+        .iter()
+        .find_map(|a| a.parse().ok())
+        .unwrap_or(11)
+        .max(1);
+    let scipy = args.iter().any(|a| a == "--scipy");
+    let fast = MultipleShooting::default();
+    let exact = MultipleShooting::new(ShootingOptions {
+        fast_path: None,
+        ..Default::default()
+    })
+    .expect("valid");
+    let case_one = mass_spring::problem(true).expect("valid");
+    let (n_fast, r_fast) = time("test case I", &case_one, repeats, &fast);
+    let (n_exact, r_exact) = time("test case I (no fast)", &case_one, repeats, &exact);
+    println!(
+        "same-run ratios, no fast path / fast path: nominal {:.2}x, robust chain {:.2}x",
+        n_exact / n_fast,
+        r_exact / r_fast
+    );
+    let osc = smooth_plants::oscillator();
+    time("oscillator", &osc, repeats, &fast);
+    time("oscillator (no fast)", &osc, repeats, &exact);
+    let two = smooth_plants::two_mass();
+    time("two-mass", &two, repeats, &fast);
+    time("two-mass (no fast)", &two, repeats, &exact);
+    if scipy {
+        let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/scipy_reference.py");
+        match std::process::Command::new("python3")
+            .arg(script)
+            .arg(repeats.to_string())
+            .arg(r_fast.to_string())
+            .status()
+        {
+            Ok(s) if s.success() => {}
+            other => eprintln!("scipy reference did not run ({other:?}); needs scipy, numpy"),
+        }
+        // desens again after scipy, so load drift shows.
+        let (_, again) = time("test case I (again)", &case_one, repeats, &fast);
+        println!("desens robust chain before / after scipy: {r_fast:.3} / {again:.3} ms");
+    }
+}
