@@ -65,6 +65,34 @@ fn time<P: Plant + Clone>(
     (mn, mr)
 }
 
+/// `--only CASE`: `repeats` solves of one case of test case I and nothing else (for
+/// instruction counts under callgrind). CASE is `nominal`, `robust`, `nominal-exact` or
+/// `robust-exact` (the last two with `fast_path: None`).
+fn only(case: &str, repeats: usize, fast: &MultipleShooting, exact: &MultipleShooting) {
+    let robust = mass_spring::problem(true).expect("valid");
+    let nominal = robust.nominal();
+    for _ in 0..repeats {
+        let cost = match case {
+            "nominal" => fast.solve(&nominal, &Guess::Default).expect("solves").cost,
+            "nominal-exact" => exact.solve(&nominal, &Guess::Default).expect("solves").cost,
+            "robust" => {
+                solve_robust(&robust, fast, &RobustOptions::default())
+                    .expect("solves")
+                    .robust
+                    .cost
+            }
+            "robust-exact" => {
+                solve_robust(&robust, exact, &RobustOptions::default())
+                    .expect("solves")
+                    .robust
+                    .cost
+            }
+            other => panic!("unknown case {other}"),
+        };
+        std::hint::black_box(cost);
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let repeats: usize = args
@@ -79,6 +107,11 @@ fn main() {
         ..Default::default()
     })
     .expect("valid");
+    if let Some(i) = args.iter().position(|a| a == "--only") {
+        let case = args.get(i + 1).map(String::as_str).unwrap_or("robust");
+        only(case, repeats, &fast, &exact);
+        return;
+    }
     let case_one = mass_spring::problem(true).expect("valid");
     let (n_fast, r_fast) = time("test case I", &case_one, repeats, &fast);
     let (n_exact, r_exact) = time("test case I (no fast)", &case_one, repeats, &exact);
