@@ -494,6 +494,7 @@ impl From<&ShootingSpec> for ShootingOptions {
             integrator: (&s.integrator).into(),
             nonlinear: s.nonlinear.clone(),
             jacobian_error_control: s.jacobian_error_control,
+            ..Self::default()
         }
     }
 }
