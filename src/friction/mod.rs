@@ -29,6 +29,8 @@ use num_dual::Dual;
 use crate::error::ProblemError;
 use crate::plant::{Plant, Scalar};
 
+pub mod plan;
+
 /// A plant whose dynamics contain one Coulomb friction force with stiction.
 ///
 /// Requirements: the dynamics are affine in the friction force `F` and its slip acceleration
