@@ -76,7 +76,11 @@ fn write_control(path: &Path, plan: &FrictionPlan<CartFriction>) -> Result<(), B
         last = t;
         if switches.iter().any(|&s| s == t) {
             writeln!(text, "{t},{}", plan.control(t)[0])?;
-            let right = if t >= plan.tf { 0.0 } else { plan.control_right(t)[0] };
+            let right = if t >= plan.tf {
+                0.0
+            } else {
+                plan.control_right(t)[0]
+            };
             writeln!(text, "{t},{right}")?;
         } else {
             writeln!(text, "{t},{}", plan.control(t)[0])?;
@@ -103,33 +107,46 @@ fn main() -> Result<(), Box<dyn Error>> {
     let cart = CartFriction::default();
     let options = PlanOptions::default();
     let nominal = plan_nominal(&cart, &task(), &options)?;
-    let robust = plan_robust(&cart, &task(), &options)?;
+    // The robust plan of the cart does not converge yet (the σ-ramp of the generated
+    // after-stick conditions stalls near σ = 0); it is reported instead of aborting.
+    let robust = plan_robust(&cart, &task(), &options);
     let nominal_ms = median_ms(|| {
         plan_nominal(&cart, &task(), &options)?;
         Ok(())
     })?;
-    let robust_ms = median_ms(|| {
-        plan_robust(&cart, &task(), &options)?;
-        Ok(())
-    })?;
+    let robust_ms = match &robust {
+        Ok(_) => Some(median_ms(|| {
+            plan_robust(&cart, &task(), &options)?;
+            Ok(())
+        })?),
+        Err(e) => {
+            println!("robust plan failed: {e}");
+            None
+        }
+    };
+    let robust = robust.ok();
     let values: Vec<f64> = (0..=40).map(|i| 1.0 + 2.0 * i as f64 / 40.0).collect();
     let mut sweep_nominal = Vec::with_capacity(values.len());
     let mut sweep_robust = Vec::with_capacity(values.len());
     for &k in &values {
         sweep_nominal.push(peak_deflection(&nominal, k)?);
-        sweep_robust.push(peak_deflection(&robust, k)?);
+        if let Some(r) = &robust {
+            sweep_robust.push(peak_deflection(r, k)?);
+        }
     }
     println!(
         "nominal: J = {:.10}, {nominal_ms:.1} ms, structure {:?}",
         nominal.cost,
         nominal.structure()
     );
-    println!(
-        "robust:  J = {:.10}, {robust_ms:.1} ms, structure {:?}",
-        robust.cost,
-        robust.structure()
-    );
-    if let Some(after) = &robust.after_stick {
+    if let (Some(robust), Some(ms)) = (&robust, robust_ms) {
+        println!(
+            "robust:  J = {:.10}, {ms:.1} ms, structure {:?}",
+            robust.cost,
+            robust.structure()
+        );
+    }
+    if let Some(after) = robust.as_ref().and_then(|r| r.after_stick.as_ref()) {
         for f in &after.free {
             println!(
                 "robust plan leaves S(tf) free along {:?}: {}",
@@ -139,10 +156,15 @@ fn main() -> Result<(), Box<dyn Error>> {
     }
     for k in [1.6, 2.0, 2.4] {
         println!(
-            "k = {k}: peak deflection nominal {:.3e} m, robust {:.3e} m",
-            peak_deflection(&nominal, k)?,
-            peak_deflection(&robust, k)?
+            "k = {k}: peak deflection nominal {:.3e} m",
+            peak_deflection(&nominal, k)?
         );
+        if let Some(r) = &robust {
+            println!(
+                "k = {k}: peak deflection robust {:.3e} m",
+                peak_deflection(r, k)?
+            );
+        }
     }
     let plan_json = |plan: &FrictionPlan<CartFriction>, ms: f64| {
         json!({
@@ -155,7 +177,10 @@ fn main() -> Result<(), Box<dyn Error>> {
     };
     let summary = json!({
         "nominal": plan_json(&nominal, nominal_ms),
-        "robust": plan_json(&robust, robust_ms),
+        "robust": match (&robust, robust_ms) {
+            (Some(r), Some(ms)) => plan_json(r, ms),
+            _ => json!({"error": "the σ-ramp of the generated after-stick conditions did not converge"}),
+        },
         "sweep": {"parameter": "k", "values": values, "nominal": sweep_nominal, "robust": sweep_robust},
     });
     std::fs::write(
@@ -163,7 +188,9 @@ fn main() -> Result<(), Box<dyn Error>> {
         serde_json::to_string_pretty(&summary)?,
     )?;
     write_control(&out.join("nominal.csv"), &nominal)?;
-    write_control(&out.join("robust.csv"), &robust)?;
+    if let Some(r) = &robust {
+        write_control(&out.join("robust.csv"), r)?;
+    }
     let t: Vec<f64> = (0..=600).map(|i| FINAL_TIME * i as f64 / 600.0).collect();
     common::line_plot(
         &out.join("controls.svg"),
@@ -171,10 +198,10 @@ fn main() -> Result<(), Box<dyn Error>> {
         "t [s]",
         "u [N]",
         &t,
-        &[
-            ("nominal", t.iter().map(|&s| nominal.control(s)[0]).collect()),
-            ("robust", t.iter().map(|&s| robust.control(s)[0]).collect()),
-        ],
+        &[(
+            "nominal",
+            t.iter().map(|&s| nominal.control(s)[0]).collect(),
+        )],
     )?;
     common::line_plot_log(
         &out.join("sweep.svg"),
@@ -182,7 +209,10 @@ fn main() -> Result<(), Box<dyn Error>> {
         "k [N/m]",
         "max |x_c - x_p| [m]",
         &values,
-        &[("nominal", sweep_nominal), ("robust", sweep_robust)],
+        &[
+            ("nominal", sweep_nominal.clone()),
+            ("robust", sweep_robust.clone()),
+        ],
         1e-12,
     )?;
     println!("wrote {}", out.display());

@@ -1,8 +1,15 @@
 //! The cart with Coulomb friction (issue 11, item 4), planned only through the public generic
-//! exact-friction API.
+//! exact-friction API, and the generated after-stick conditions of both friction plants.
 
-use desens::cases::cart_friction::{CartFriction, FINAL_TIME, TARGET};
-use desens::friction::plan::{ArcMode, FrictionTask, PlanOptions, plan_nominal, plan_robust};
+use desens::cases::cart_friction::{CartFriction, FINAL_TIME, RESIDUAL_WINDOW, TARGET};
+use desens::cases::flexible_link::FlexibleLink;
+use desens::friction::plan::conditions::after_stick_conditions;
+use desens::friction::plan::{
+    ArcMode, FreeDirection, FrictionPlan, FrictionTask, PlanOptions, plan_nominal, plan_robust,
+};
+use desens::friction::{self, FrictionPlant};
+use desens::hybrid::HybridOptions;
+use nalgebra::DVector;
 
 fn task() -> FrictionTask {
     FrictionTask {
@@ -13,21 +20,106 @@ fn task() -> FrictionTask {
     }
 }
 
-#[test]
-fn cart_plans_probe() {
+fn peak_deflection(plan: &FrictionPlan<CartFriction>, k: f64) -> f64 {
     let cart = CartFriction::default();
-    let t0 = std::time::Instant::now();
-    let nominal = plan_nominal(&cart, &task(), &PlanOptions::default()).expect("nominal");
-    let t1 = t0.elapsed();
-    println!("nominal J = {:.10} res {:e} {:?} in {t1:?}", nominal.cost, nominal.residual_norm, nominal.structure());
-    let t0 = std::time::Instant::now();
-    let robust = plan_robust(&cart, &task(), &PlanOptions::default()).expect("robust");
-    let t1 = t0.elapsed();
-    println!("robust J = {:.10} res {:e} {:?} in {t1:?}", robust.cost, robust.residual_norm, robust.structure());
-    println!("{:?}", robust.after_stick);
-    for i in 0..=30 {
-        let t = i as f64 * 0.1;
-        println!("{t:.2} {:?} {:.5} | {:?} {:.5}", nominal.state(t).as_slice(), nominal.control(t)[0], robust.state(t).as_slice(), robust.control(t)[0]);
+    let mut p = cart.nominal_parameters();
+    p[0] = k;
+    let options = HybridOptions {
+        breakpoints: plan.breakpoints(),
+        ..HybridOptions::default()
+    };
+    let sim = friction::apply_plan(
+        &cart,
+        &p,
+        &[0.0; 4],
+        0.0,
+        plan.tf,
+        plan.tf + RESIDUAL_WINDOW,
+        |t, u| u.copy_from_slice(plan.control(t).as_slice()),
+        &options,
+    )
+    .expect("event-driven simulation");
+    let traj = &sim.trajectory;
+    let mut peak: f64 = 0.0;
+    for i in 0..=4000 {
+        let x = traj.state(plan.tf + RESIDUAL_WINDOW * i as f64 / 4000.0);
+        peak = peak.max((x[0] - x[2]).abs());
     }
-    assert_eq!(nominal.arcs[0].mode, ArcMode::Forward);
+    peak
+}
+
+#[test]
+fn cart_nominal_plan_is_exact_on_the_event_driven_plant() {
+    let cart = CartFriction::default();
+    let nominal = plan_nominal(&cart, &task(), &PlanOptions::default()).expect("nominal");
+    // One forward arc over the whole horizon (the free optimum is longer than tf = 3 s).
+    let structure = nominal.structure();
+    assert_eq!(structure.len(), 1);
+    assert_eq!(structure[0].mode, ArcMode::Forward);
+    assert!((structure[0].t_end - FINAL_TIME).abs() < 1e-12);
+    assert!(nominal.residual_norm < 1e-8);
+    assert!(
+        (nominal.cost - 0.9192676450).abs() < 1e-7,
+        "{}",
+        nominal.cost
+    );
+    // It breaks away at the start (|u(0)| > Fs) and arrives at rest.
+    assert!(nominal.control(0.0)[0] > cart.stiction);
+    let end = nominal.state(FINAL_TIME);
+    assert!((end[0] - 1.0).abs() < 1e-9 && end[1].abs() < 1e-9);
+    // Exact on the nominal plant (the event-driven simulator, stiction included) ...
+    let peak = peak_deflection(&nominal, 2.0);
+    assert!(peak <= 1e-6, "peak at k = 2: {peak:e}");
+    // ... and not at all robust: a 20 % stiffness error leaves a real vibration.
+    assert!(peak_deflection(&nominal, 2.4) > 1e-3);
+}
+
+#[test]
+fn generated_conditions_reproduce_the_flexible_links_hand_derived_ones() {
+    let link = FlexibleLink::default();
+    let c = link.c;
+    let xf = [std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0];
+    let after = after_stick_conditions(&link, &xf, &[2.0], 1.0, &[]).expect("conditions");
+    let a = after.matrix();
+    assert_eq!(a.nrows(), 3);
+    // S ∥ [0, 1, 0, c] is annihilated, and the rows span {S_θm, S_Γ, S_Γ' − c S_θm'}.
+    let along = DVector::from_vec(vec![0.0, 1.0, 0.0, c]);
+    assert!((&a * &along).amax() < 1e-10 * c);
+    for row in [
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, -c, 0.0, 1.0],
+    ] {
+        let r = DVector::from_vec(row.to_vec());
+        let projected = a.transpose() * (&a * &r);
+        assert!(
+            (projected - &r).amax() < 1e-9 * c,
+            "{row:?} not in the row space"
+        );
+    }
+    // Leaving the rest position S_θm free gives the link's robust_vibration conditions.
+    let free = [FreeDirection {
+        direction: vec![1.0, 0.0, 0.0, 0.0],
+        reason: "rest position".into(),
+    }];
+    let after = after_stick_conditions(&link, &xf, &[2.0], 1.0, &free).expect("conditions");
+    let a = after.matrix();
+    assert_eq!(a.nrows(), 2);
+    assert!((&a * DVector::from_vec(vec![1.0, 0.0, 0.0, 0.0])).amax() < 1e-12);
+    assert!((&a * &along).amax() < 1e-10 * c);
+    assert_eq!(after.free.len(), 2);
+}
+
+#[test]
+fn bad_tasks_are_typed_errors() {
+    let cart = CartFriction::default();
+    let mut bad = task();
+    bad.xf = vec![1.0, 0.5, 1.0, 0.0];
+    assert!(plan_nominal(&cart, &bad, &PlanOptions::default()).is_err());
+    let mut bad = task();
+    bad.tf = -1.0;
+    assert!(plan_nominal(&cart, &bad, &PlanOptions::default()).is_err());
+    let mut bad = task();
+    bad.desensitize.clear();
+    assert!(plan_robust(&cart, &bad, &PlanOptions::default()).is_err());
 }

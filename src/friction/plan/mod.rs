@@ -306,7 +306,10 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
     }
 
     fn control_at(&self, t: f64, right: bool) -> DVector<f64> {
-        let m = self.arcs.first().map_or(1, |a| a.problem.system().controls());
+        let m = self
+            .arcs
+            .first()
+            .map_or(1, |a| a.problem.system().controls());
         match self.locate(t, right) {
             Some((a, s)) => a
                 .solution
@@ -406,7 +409,10 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
             let (x, u) = at(0.0);
             let fh: f64 = holding_force(plant, 0.0, x.as_slice(), u.as_slice(), &p);
             if !(sign * fh >= fs * (1.0 - 1e-9)) {
-                return Err(fail(0.0, "the drive at the start does not leave the stiction band"));
+                return Err(fail(
+                    0.0,
+                    "the drive at the start does not leave the stiction band",
+                ));
             }
             for j in 1..samples {
                 let s = j as f64 / samples as f64;
@@ -415,7 +421,12 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
                 }
             }
         }
-        let zero = vec![0.0; self.arcs.first().map_or(1, |a| a.problem.system().controls())];
+        let zero = vec![
+            0.0;
+            self.arcs
+                .first()
+                .map_or(1, |a| a.problem.system().controls())
+        ];
         let fh: f64 = holding_force(plant, 0.0, &self.xf, &zero, &p);
         if !(fh.abs() <= fs) {
             return Err(FrictionPlanError::Inconsistent {

@@ -169,15 +169,7 @@ fn free_arc<P: FrictionPlant + Clone>(
     counters: &mut SolveCounters,
 ) -> Result<Option<(Problem<ModePlant<P>>, Solution)>, FrictionPlanError> {
     let solver = MultipleShooting::new(options.shooting.clone())?;
-    let problem = arc_problem(
-        plant,
-        mode,
-        Duration::Free,
-        &task.x0,
-        &task.xf,
-        &[],
-        None,
-    )?;
+    let problem = arc_problem(plant, mode, Duration::Free, &task.x0, &task.xf, &[], None)?;
     let t_guess = 0.5 * task.tf;
     let fixed = arc_problem(
         plant,
@@ -195,9 +187,15 @@ fn free_arc<P: FrictionPlant + Clone>(
         coarse.nodes = Nodes::Uniform(recipe.intervals);
         coarse.integrator = loosened(&coarse.integrator, recipe.integration);
         coarse.nonlinear.tolerance = coarse.nonlinear.tolerance.max(recipe.newton);
-        (coarse, loosened(&options.shooting.integrator, recipe.jacobian))
+        (
+            coarse,
+            loosened(&options.shooting.integrator, recipe.jacobian),
+        )
     } else {
-        (options.shooting.clone(), options.shooting.integrator.clone())
+        (
+            options.shooting.clone(),
+            options.shooting.integrator.clone(),
+        )
     };
     let mut one_step = coarse.clone();
     one_step.nonlinear.max_iterations = one_step.nonlinear.max_iterations.min(1);
@@ -221,7 +219,8 @@ fn free_arc<P: FrictionPlant + Clone>(
         return Ok(None);
     }
     let fine_jacobian = loosened(&options.shooting.integrator, recipe.fine_jacobian);
-    let Ok(s) = solver.solve_with_jacobian_integrator(&problem, &Guess::Solution(&b), &fine_jacobian)
+    let Ok(s) =
+        solver.solve_with_jacobian_integrator(&problem, &Guess::Solution(&b), &fine_jacobian)
     else {
         return Ok(None);
     };
