@@ -10,7 +10,9 @@
 mod common;
 
 use desens::cases::cart_friction::{CartFriction, FINAL_TIME, RESIDUAL_WINDOW, TARGET};
-use desens::friction::plan::{FrictionPlan, FrictionTask, PlanOptions, plan_nominal, plan_robust};
+use desens::friction::plan::{
+    FreeDirection, FrictionPlan, FrictionTask, PlanOptions, plan_nominal, plan_robust,
+};
 use desens::friction::{self, FrictionPlant};
 use desens::hybrid::HybridOptions;
 use serde_json::json;
@@ -107,16 +109,27 @@ fn main() -> Result<(), Box<dyn Error>> {
     let cart = CartFriction::default();
     let options = PlanOptions::default();
     let nominal = plan_nominal(&cart, &task(), &options)?;
-    // The robust plan of the cart does not converge yet (the σ-ramp of the generated
-    // after-stick conditions stalls near σ = 0); it is reported instead of aborting.
-    let robust = plan_robust(&cart, &task(), &options);
+    // The centre of mass does not depend on k (M S_xc + m S_xp ≡ 0), so one of the three
+    // generated after-stick conditions S_xc = S_xp = S_vp = 0 is redundant: the robust plan
+    // leaves the common translation free, which keeps S_xc - S_xp = 0 and S_vp = 0.
+    let robust_options = PlanOptions {
+        free_directions: vec![FreeDirection {
+            direction: vec![1.0, 0.0, 1.0, 0.0],
+            reason: "the centre of mass (M x_c + m x_p)/(M + m) does not depend on k, so \
+                     M S_xc + m S_xp = 0 identically and S_xc = S_xp = 0 would be one \
+                     condition twice"
+                .into(),
+        }],
+        ..PlanOptions::default()
+    };
+    let robust = plan_robust(&cart, &task(), &robust_options);
     let nominal_ms = median_ms(|| {
         plan_nominal(&cart, &task(), &options)?;
         Ok(())
     })?;
     let robust_ms = match &robust {
         Ok(_) => Some(median_ms(|| {
-            plan_robust(&cart, &task(), &options)?;
+            plan_robust(&cart, &task(), &robust_options)?;
             Ok(())
         })?),
         Err(e) => {
