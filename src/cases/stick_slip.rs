@@ -463,7 +463,7 @@ mod tests {
     use std::f64::consts::PI;
 
     fn nominal() -> Vec<f64> {
-        FlexibleLink::default().nominal_parameters()
+        <FlexibleLink as Plant>::nominal_parameters(&FlexibleLink::default())
     }
 
     fn tight() -> StickSlipOptions {
