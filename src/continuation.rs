@@ -35,7 +35,22 @@ pub struct ContinuationOptions {
     pub max_steps: usize,
     /// Predict each step by the secant through the last two solutions (default `true`).
     pub secant_predictor: bool,
+    /// Wall-clock deadline: no step starts after it, and the driver returns
+    /// [`ContinuationError::TimeLimit`] with the last converged solution (default `None`, no
+    /// limit). A step already running is not interrupted, so the overrun is at most one step.
+    /// A point in time of this process: never serialized.
+    #[serde(skip)]
+    pub deadline: Option<std::time::Instant>,
 }
+
+/// Smallest continuation step [`ContinuationOptions::validate`] accepts. σ runs over [0, 1],
+/// where an `f64` resolves about 1.1e-16; steps near that leave σ unchanged (`σ + h = σ`) and
+/// the homotopy would never advance. 1e-12 keeps four digits of the step itself at σ ≈ 1.
+pub const MIN_CONTINUATION_STEP: f64 = 1e-12;
+
+/// Largest `max_steps` [`ContinuationOptions::validate`] accepts: a bound on the work of one
+/// homotopy whatever the step rules.
+pub const MAX_CONTINUATION_STEPS: usize = 100_000;
 
 impl Default for ContinuationOptions {
     fn default() -> Self {
@@ -48,6 +63,7 @@ impl Default for ContinuationOptions {
             easy_iterations: 5,
             max_steps: 200,
             secant_predictor: true,
+            deadline: None,
         }
     }
 }
@@ -56,7 +72,7 @@ impl ContinuationOptions {
     /// Checks that the options are consistent.
     pub fn validate(&self) -> Result<(), ContinuationError> {
         let bad = |name: &'static str, value: f64| ContinuationError::InvalidOption { name, value };
-        if !(self.min_step > 0.0 && self.min_step.is_finite()) {
+        if !(self.min_step >= MIN_CONTINUATION_STEP && self.min_step.is_finite()) {
             return Err(bad("min_step", self.min_step));
         }
         if !(self.max_step >= self.min_step && self.max_step.is_finite()) {
@@ -71,8 +87,8 @@ impl ContinuationOptions {
         if !(self.shrink > 0.0 && self.shrink < 1.0) {
             return Err(bad("shrink", self.shrink));
         }
-        if self.max_steps == 0 {
-            return Err(bad("max_steps", 0.0));
+        if self.max_steps == 0 || self.max_steps > MAX_CONTINUATION_STEPS {
+            return Err(bad("max_steps", self.max_steps as f64));
         }
         Ok(())
     }
@@ -82,8 +98,9 @@ impl ContinuationOptions {
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum ContinuationError {
-    /// An option is out of range.
-    #[error("invalid continuation option {name} = {value}")]
+    /// An option is out of range (steps below [`MIN_CONTINUATION_STEP`], more than
+    /// [`MAX_CONTINUATION_STEPS`] steps, …).
+    #[error("invalid continuation option {name} = {value:e}")]
     InvalidOption {
         /// Option name.
         name: &'static str,
@@ -104,6 +121,17 @@ pub enum ContinuationError {
         /// The last converged solution, at `sigma`.
         last_good: Box<Solution>,
     },
+    /// [`ContinuationOptions::deadline`] passed before σ = 1; the last converged solution is
+    /// attached.
+    #[error("continuation stopped at σ = {sigma} by the time limit after {steps} steps")]
+    TimeLimit {
+        /// σ of the last good solution.
+        sigma: f64,
+        /// Steps attempted.
+        steps: usize,
+        /// The last converged solution, at `sigma`.
+        last_good: Box<Solution>,
+    },
     /// `max_steps` attempts did not reach σ = 1; the last converged solution is attached.
     #[error("continuation used its {max_steps} steps and stopped at σ = {sigma}")]
     TooManySteps {
@@ -121,6 +149,7 @@ impl ContinuationError {
     pub fn last_good(&self) -> Option<&Solution> {
         match self {
             ContinuationError::StepTooSmall { last_good, .. }
+            | ContinuationError::TimeLimit { last_good, .. }
             | ContinuationError::TooManySteps { last_good, .. } => Some(last_good),
             ContinuationError::InvalidOption { .. } => None,
         }
@@ -180,6 +209,16 @@ where
             return Err(ContinuationError::TooManySteps {
                 sigma,
                 max_steps: options.max_steps,
+                last_good: Box::new(current),
+            });
+        }
+        if options
+            .deadline
+            .is_some_and(|d| std::time::Instant::now() >= d)
+        {
+            return Err(ContinuationError::TimeLimit {
+                sigma,
+                steps: attempts,
                 last_good: Box::new(current),
             });
         }
@@ -306,6 +345,59 @@ mod tests {
             other => panic!("unexpected {other:?}"),
         }
         assert!(err.last_good().is_some());
+    }
+
+    #[test]
+    fn steps_below_the_resolution_of_sigma_and_endless_step_counts_are_rejected() {
+        // σ + 1e-300 = σ: such a ramp would never advance.
+        let o = ContinuationOptions {
+            initial_step: 1e-300,
+            min_step: 1e-300,
+            growth: 1.0,
+            ..Default::default()
+        };
+        assert!(matches!(
+            o.validate(),
+            Err(ContinuationError::InvalidOption {
+                name: "min_step",
+                ..
+            })
+        ));
+        let o = ContinuationOptions {
+            max_steps: MAX_CONTINUATION_STEPS + 1,
+            ..Default::default()
+        };
+        let err = o.validate().expect_err("capped");
+        assert!(err.to_string().contains("max_steps = 1.00001e5"), "{err}");
+    }
+
+    #[test]
+    fn a_passed_deadline_stops_the_ramp_with_the_last_good_solution() {
+        let start = converged_solution();
+        let options = ContinuationOptions {
+            initial_step: 0.25,
+            max_step: 0.25,
+            deadline: Some(std::time::Instant::now()),
+            ..Default::default()
+        };
+        let mut calls = 0;
+        let err = continuation(&options, start.clone(), |_, _| {
+            calls += 1;
+            Ok(start.clone())
+        })
+        .expect_err("deadline passed");
+        assert_eq!(calls, 0);
+        match err {
+            ContinuationError::TimeLimit {
+                sigma,
+                steps,
+                last_good,
+            } => {
+                assert_eq!((sigma, steps), (0.0, 0));
+                assert_eq!(last_good.cost, start.cost);
+            }
+            other => panic!("unexpected {other:?}"),
+        }
     }
 
     #[test]

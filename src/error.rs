@@ -21,7 +21,7 @@ pub enum ProblemError {
     #[error("the plant has no controls")]
     NoControls,
     /// `tf <= t0`.
-    #[error("tf must be greater than t0 (t0 = {t0}, tf = {tf})")]
+    #[error("tf must be greater than t0 (t0 = {}, tf = {})", num(*t0), num(*tf))]
     EmptyHorizon {
         /// Initial time.
         t0: f64,
@@ -39,7 +39,7 @@ pub enum ProblemError {
         found: usize,
     },
     /// A value is NaN or infinite.
-    #[error("{what}: entry {index} is not finite")]
+    #[error("{}", non_finite(what, *index))]
     NonFinite {
         /// Which input.
         what: &'static str,
@@ -47,7 +47,7 @@ pub enum ProblemError {
         index: usize,
     },
     /// A parameter value is outside its valid range.
-    #[error("parameter {name} = {value} is invalid: {reason}")]
+    #[error("parameter {name} = {} is invalid: {reason}", num(*value))]
     InvalidParameter {
         /// The parameter.
         name: String,
@@ -95,6 +95,14 @@ pub enum FileError {
         #[source]
         source: std::io::Error,
     },
+    /// The file is larger than the reader's cap (or endless, like `/dev/zero`).
+    #[error("{path} is larger than the input limit of {max_bytes} bytes")]
+    TooLarge {
+        /// The file.
+        path: String,
+        /// The cap.
+        max_bytes: u64,
+    },
     /// The file could not be written (or renamed into place).
     #[error("cannot write {path}: {source}")]
     Write {
@@ -127,6 +135,25 @@ pub enum FileError {
         /// What is wrong.
         defect: &'static str,
     },
+}
+
+/// A number for a message: plain when moderate, `{:e}` when huge or tiny (no 300-digit
+/// expansions of `1e-300`).
+pub fn num(x: f64) -> String {
+    let a = x.abs();
+    if x == 0.0 || !x.is_finite() || (1e-4..1e6).contains(&a) {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+fn non_finite(what: &str, index: usize) -> String {
+    match (what, index) {
+        ("horizon", 0) => "horizon: t0 is not finite".to_string(),
+        ("horizon", _) => "horizon: tf is not finite".to_string(),
+        _ => format!("{what}: entry {index} is not finite"),
+    }
 }
 
 fn field_prefix(field: &str) -> String {
@@ -250,4 +277,45 @@ pub enum Error {
         #[source]
         source: serde_json::Error,
     },
+}
+
+impl Error {
+    /// True when the error is the caller's (invalid input: a bad problem, option, file or
+    /// guess) rather than the numerics' (non-convergence, integration breakdown, a stalled
+    /// continuation). The `desens` tool exits with status 2 for the first kind and 1 for the
+    /// second.
+    pub fn is_input(&self) -> bool {
+        use crate::analysis::AnalysisError;
+        match self {
+            Error::Problem(_)
+            | Error::File(_)
+            | Error::Solution(_)
+            | Error::Io { .. }
+            | Error::Json { .. } => true,
+            Error::Integration(e) => matches!(e, IntegrationError::InvalidOption { .. }),
+            Error::Nonlinear(e) => matches!(e, NonlinearError::InvalidOption { .. }),
+            Error::Shooting(e) => matches!(
+                e,
+                ShootingError::InvalidOption { .. }
+                    | ShootingError::GuessDimension { .. }
+                    | ShootingError::GuessNonFinite { .. }
+                    | ShootingError::Nonlinear(NonlinearError::InvalidOption { .. })
+            ),
+            Error::Collocation(e) => matches!(
+                e,
+                CollocationError::InvalidOption { .. }
+                    | CollocationError::GuessDimension { .. }
+                    | CollocationError::GuessNonFinite { .. }
+            ),
+            Error::Continuation(e) => matches!(**e, ContinuationError::InvalidOption { .. }),
+            Error::Analysis(e) => matches!(
+                e,
+                AnalysisError::InvalidOption { .. }
+                    | AnalysisError::DimensionMismatch { .. }
+                    | AnalysisError::ParameterIndex { .. }
+                    | AnalysisError::StateIndex { .. }
+            ),
+            _ => false,
+        }
+    }
 }

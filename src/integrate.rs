@@ -108,6 +108,11 @@ impl fmt::Display for Method {
     }
 }
 
+/// Smallest relative tolerance [`IntegratorOptions::validate`] accepts: a few units of the
+/// `f64` roundoff (2.2e-16). Tighter requests cannot be met; diffsol then fails with step
+/// sizes that underflow, reported as a non-finite value at an undefined time.
+pub const MIN_RTOL: f64 = 1e-15;
+
 /// Options of [`integrate`]. Check them with [`IntegratorOptions::validate`] (which
 /// [`integrate`] also calls). Deserialisation rejects unknown fields and fills missing ones
 /// with their defaults.
@@ -144,7 +149,7 @@ impl Default for IntegratorOptions {
 }
 
 impl IntegratorOptions {
-    /// Checks: `rtol`, `atol` positive and finite, `max_steps >= 1`, `initial_step` (if any)
+    /// Checks: `rtol` finite and at least [`MIN_RTOL`], `atol` positive and finite, `max_steps >= 1`, `initial_step` (if any)
     /// positive and finite. Errors are [`IntegrationError::InvalidOption`].
     pub fn validate(&self) -> Result<(), IntegrationError> {
         fn positive_finite(name: &'static str, v: f64) -> Result<(), IntegrationError> {
@@ -153,11 +158,20 @@ impl IntegratorOptions {
             } else {
                 Err(IntegrationError::InvalidOption {
                     name,
-                    value: v.to_string(),
+                    value: crate::error::num(v),
                 })
             }
         }
         positive_finite("rtol", self.rtol)?;
+        if self.rtol < MIN_RTOL {
+            return Err(IntegrationError::InvalidOption {
+                name: "rtol",
+                value: format!(
+                    "{} (below {MIN_RTOL:e}: f64 cannot resolve it)",
+                    crate::error::num(self.rtol)
+                ),
+            });
+        }
         positive_finite("atol", self.atol)?;
         if self.max_steps == 0 {
             return Err(IntegrationError::InvalidOption {

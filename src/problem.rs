@@ -108,9 +108,10 @@ impl<P: Plant> ProblemBuilder<P> {
             return Err(ProblemError::NoControls);
         }
         if !self.t0.is_finite() || !self.tf.is_finite() {
+            // Entry 0 is t0, entry 1 is tf (the message names them).
             return Err(ProblemError::NonFinite {
                 what: "horizon",
-                index: 0,
+                index: usize::from(self.t0.is_finite()),
             });
         }
         if self.tf <= self.t0 {

@@ -391,6 +391,7 @@ impl From<&ContinuationSpec> for ContinuationOptions {
             easy_iterations: s.easy_iterations,
             max_steps: s.max_steps,
             secant_predictor: s.secant_predictor,
+            deadline: None,
         }
     }
 }
@@ -407,6 +408,11 @@ pub struct SolverSpec {
     pub collocation: CollocationOptions,
     /// The σ-ramp to the robust plan (shooting with a desensitized problem).
     pub continuation: ContinuationSpec,
+    /// Wall-clock limit of a solve, sweep or continuation [s] (default: none). The `desens`
+    /// tool checks it between stages, continuation steps ([`ContinuationOptions::deadline`])
+    /// and sweep points, and ends the run with status 1 and the last iterate written.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub time_limit: Option<f64>,
 }
 
 /// A problem file: a built-in plant, its horizon and boundary conditions, the parameters to
@@ -490,6 +496,8 @@ pub struct BuiltProblem {
 
 /// Deserializes `text` as JSON, naming the field of any error.
 fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &str) -> Result<T, FileError> {
+    // A UTF-8 byte-order mark (as some editors write) is not JSON: skip it.
+    let text = text.strip_prefix('\u{feff}').unwrap_or(text);
     let mut deserializer = serde_json::Deserializer::from_str(text);
     let value = serde_path_to_error::deserialize(&mut deserializer).map_err(|e| {
         let field = e.path().to_string();
@@ -507,11 +515,39 @@ fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &str) -> Result<
     Ok(value)
 }
 
-fn read(path: &Path) -> Result<String, FileError> {
-    std::fs::read_to_string(path).map_err(|source| FileError::Read {
+/// Largest input file [`ProblemFile::load`] and [`load_solution`] read by default: 256 MiB.
+pub const DEFAULT_MAX_INPUT_BYTES: u64 = 256 * 1024 * 1024;
+
+/// Reads a UTF-8 text file of at most `max_bytes` bytes. Reading stops one byte past the cap,
+/// so an endless device (`/dev/zero`) or a huge file is refused after `max_bytes` bytes
+/// instead of filling the memory. (The JSON readers skip a leading UTF-8 byte-order mark.)
+pub fn read_capped(path: &Path, max_bytes: u64) -> Result<String, FileError> {
+    use std::io::Read as _;
+    let error = |source| FileError::Read {
         path: path.display().to_string(),
         source,
-    })
+    };
+    let file = std::fs::File::open(path).map_err(error)?;
+    let mut bytes = Vec::new();
+    file.take(max_bytes.saturating_add(1))
+        .read_to_end(&mut bytes)
+        .map_err(error)?;
+    if bytes.len() as u64 > max_bytes {
+        return Err(FileError::TooLarge {
+            path: path.display().to_string(),
+            max_bytes,
+        });
+    }
+    let text = String::from_utf8(bytes).map_err(|e| {
+        error(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "not UTF-8 text (invalid byte at offset {})",
+                e.utf8_error().valid_up_to()
+            ),
+        ))
+    })?;
+    Ok(text)
 }
 
 impl ProblemFile {
@@ -554,7 +590,12 @@ impl ProblemFile {
 
     /// Reads and parses a problem file (no validation of the values: see [`Self::build`]).
     pub fn load(path: &Path) -> Result<Self, FileError> {
-        Self::from_json(&read(path)?, &path.display().to_string())
+        Self::load_capped(path, DEFAULT_MAX_INPUT_BYTES)
+    }
+
+    /// Like [`Self::load`], refusing files larger than `max_bytes` ([`read_capped`]).
+    pub fn load_capped(path: &Path, max_bytes: u64) -> Result<Self, FileError> {
+        Self::from_json(&read_capped(path, max_bytes)?, &path.display().to_string())
     }
 
     /// Pretty-printed JSON, which [`Self::from_json`] reads back.
@@ -689,10 +730,16 @@ impl ProblemFile {
 
 /// Reads a solution saved with [`Solution::to_json`] and checks its knots: at least two, every
 /// `y`, `y'`, `y''` of the same length `2N = 2n(1+q)`, every `u` of length `m`, finite values,
-/// non-decreasing times inside `[t0, tf]`.
+/// non-decreasing times from `t0` to `tf` ([`check_solution`]). Files over
+/// [`DEFAULT_MAX_INPUT_BYTES`] are refused.
 pub fn load_solution(path: &Path) -> Result<Solution, FileError> {
+    load_solution_capped(path, DEFAULT_MAX_INPUT_BYTES)
+}
+
+/// Like [`load_solution`], refusing files larger than `max_bytes` ([`read_capped`]).
+pub fn load_solution_capped(path: &Path, max_bytes: u64) -> Result<Solution, FileError> {
     let origin = path.display().to_string();
-    solution_from_json(&read(path)?, &origin)
+    solution_from_json(&read_capped(path, max_bytes)?, &origin)
 }
 
 /// Like [`load_solution`], from JSON text; `origin` names it in errors.
@@ -708,8 +755,23 @@ pub fn solution_from_json(text: &str, origin: &str) -> Result<Solution, FileErro
 
 /// The structural checks of [`load_solution`] ([`Solution::validate`]): `Err((knot, defect))`
 /// for the first defect.
+///
+/// A saved plan must also *cover* the horizon it claims: its first knot at `t0` and its last
+/// at `tf` (to 1e-9 of the horizon). A plan whose knots end at 2 but that claims `tf = 5`
+/// would otherwise be evaluated by extrapolation.
 pub fn check_solution(s: &Solution) -> Result<(), (usize, &'static str)> {
-    s.validate().map_err(|d| (d.knot, d.defect))
+    s.validate().map_err(|d| (d.knot, d.defect))?;
+    let slack = 1e-9 * (s.tf - s.t0);
+    let (Some(first), Some(last)) = (s.knots.first(), s.knots.last()) else {
+        return Err((0, "fewer than two knots"));
+    };
+    if (first.t - s.t0).abs() > slack {
+        return Err((0, "the knots do not start at t0"));
+    }
+    if (last.t - s.tf).abs() > slack {
+        return Err((s.knots.len() - 1, "the knots do not end at tf"));
+    }
+    Ok(())
 }
 
 #[cfg(test)]

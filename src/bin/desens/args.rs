@@ -10,8 +10,10 @@ use std::path::PathBuf;
 /// (sensitivities of the uncertain parameters driven to zero at both ends), and measures the
 /// residual vibration of a plan on perturbed plants.
 ///
-/// Exit status: 0 on success, 1 when a solve does not converge or breaks down numerically
-/// (the last iterate and a report are still written), 2 for bad arguments or bad files.
+/// Exit status: 0 on success (the results replace --out DIR as a whole); 1 when a solve does
+/// not converge, breaks down numerically or reaches --time-limit (its last iterate and a report
+/// go to DIR/failed/, the rest of DIR is kept); 2 for bad arguments or bad files (nothing is
+/// written); 128 + N when ended by signal N (DIR is kept). See docs/cli.md.
 #[derive(Debug, Parser)]
 #[command(name = "desens", version)]
 pub struct Cli {
@@ -24,8 +26,9 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Solve the optimal-control problem of a built-in case or a problem file: the nominal plan,
-    /// or with --robust the desensitized one. Writes problem.json, solution.json (the plan, or
-    /// the last iterate), report.json and trajectory.csv to --out. With --friction exact
+    /// or with --robust the desensitized one. Writes problem.json, solution.json,
+    /// report.json, trajectory.csv and manifest.json to --out (a failed solve: its last
+    /// iterate as last_iterate.json with the report to --out/failed/). With --friction exact
     /// (flexible link): report.json (cost, arcs, residual, mode check) and trajectory.csv.
     Solve(SolveArgs),
     /// Residual vibration of the nominal and the robust plan against one plant parameter
@@ -171,9 +174,22 @@ pub struct ProblemArgs {
     /// residual for collocation (default 1e-8).
     #[arg(long, value_name = "TOL", allow_negative_numbers = true)]
     pub tolerance: Option<f64>,
-    /// Newton iterations per solve (shooting default 50, collocation default 20 per mesh).
+    /// Newton iterations per solve (shooting default 50, collocation default 20 per mesh;
+    /// at most 1000000).
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<u64>,
+    /// Wall-clock limit of the run [s] (overrides the problem file's `solver.time_limit`).
+    /// Checked between solver stages, continuation steps and sweep points; when it passes, the
+    /// run ends with status 1 and the last iterate is written to DIR/failed/.
+    #[arg(long, value_name = "SECONDS")]
+    pub time_limit: Option<f64>,
+    /// Largest input file (--problem, --guess, --plan) read [MiB] (default 256).
+    #[arg(long, value_name = "MIB", default_value_t = 256)]
+    pub max_input_mib: u64,
+    /// Progress lines on stderr (stage, σ, iteration, residual). On by default when stderr is
+    /// a terminal.
+    #[arg(long)]
+    pub progress: bool,
 }
 
 /// Options of `solve`.
@@ -208,7 +224,7 @@ pub struct SweepArgs {
     /// Last value (default 1.7 × nominal).
     #[arg(long, value_name = "VALUE", allow_negative_numbers = true)]
     pub to: Option<f64>,
-    /// Number of equally spaced values, at least 1 (default 141).
+    /// Number of equally spaced values, from 1 to 100000 (default 141).
     #[arg(long, value_name = "N", default_value_t = 141)]
     pub points: usize,
     /// Length of the window after tf in which the residual vibration is measured [s]
@@ -239,6 +255,10 @@ pub struct SimulateArgs {
     /// (default: 15 s for mass-spring, 5 s for flexible-link).
     #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub window: Option<f64>,
+    /// Simulate a plan that did not converge (a last iterate, or a plan whose folder's
+    /// manifest says failed). The result then says `"converged": false`.
+    #[arg(long)]
+    pub allow_unconverged: bool,
     /// Directory for the results (created if needed).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -250,7 +270,7 @@ pub struct ReproduceArgs {
     /// Directory for the results: mass_spring/, flexible_link/ and summary.json.
     #[arg(long, value_name = "DIR", default_value = "results/cli")]
     pub out: PathBuf,
-    /// Points of each residual-vibration sweep, at least 1.
+    /// Points of each residual-vibration sweep, from 1 to 100000.
     #[arg(long, value_name = "N", default_value_t = 141)]
     pub points: usize,
 }

@@ -8,8 +8,10 @@
 //! vibration (`S_θm'`, `S_Γ`, `S_Γ'` zero after the final stick; the final position's
 //! sensitivity `S_θm` is reported, not constrained).
 
+use crate::Failure;
 use crate::args::{FrictionArg, ProblemArgs};
-use crate::{Failure, json_bytes};
+use crate::commands::prepare_out;
+use crate::commands::solve::{json_bytes, write_failed};
 use desens::cases::exact_friction::{self, ExactFrictionError, ExactOptions, ExactPlan};
 use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW};
 use desens::cases::stick_slip::Mode;
@@ -259,28 +261,44 @@ pub fn solve(args: &crate::args::SolveArgs) -> Result<(), Failure> {
     }
     let options = options(&args.problem)?;
     let robust = args.problem.robust || !args.problem.desensitize.is_empty();
-    let outcome = plan(&options, robust)?;
-    println!("{}", summary_line(&outcome));
-    if let Some(dir) = &args.out {
-        let mut out = crate::output::Output::new(dir);
-        out.stage("report.json", &json_bytes(&report(&outcome)))?;
-        out.stage("trajectory.csv", trajectory_csv(&outcome.plan).as_bytes())?;
-        out.commit()?;
-        println!("results in {}", dir.display());
-    }
-    let where_ = |f: String| match &args.out {
-        Some(dir) => format!("{f}; last good plan and report in {}", dir.display()),
-        None => f,
+    let target = prepare_out(args.out.as_deref())?;
+    let outcome = match plan(&options, robust) {
+        Ok(o) => o,
+        Err(Failure::Solve(m)) => {
+            let report = json!({"case": "flexible-link", "friction": "exact", "robust": robust, "converged": false, "failure": m});
+            return Err(match &target {
+                Some(t) => write_failed(t, "solve", &[("report.json", json_bytes(&report))], m),
+                None => Failure::Solve(m),
+            });
+        }
+        Err(f) => return Err(f),
     };
-    if let Some(f) = outcome.failure.filter(|_| !outcome.converged) {
-        return Err(Failure::Solve(where_(f)));
-    }
-    if let Err(v) = outcome.plan.check_modes() {
-        return Err(Failure::Solve(where_(format!(
+    println!("{}", summary_line(&outcome));
+    let failure = match outcome.plan.check_modes() {
+        _ if !outcome.converged => outcome.failure.clone(),
+        Err(v) => Some(format!(
             "the plan is not consistent with the exact plant: {v}"
-        ))));
+        )),
+        Ok(()) => None,
+    };
+    let files = [
+        ("report.json", json_bytes(&report(&outcome))),
+        ("trajectory.csv", trajectory_csv(&outcome.plan).into_bytes()),
+    ];
+    match (failure, &target) {
+        (None, Some(t)) => {
+            let mut out = t.staging()?;
+            for (name, bytes) in &files {
+                out.stage(name, bytes)?;
+            }
+            let dir = out.commit("solve", "converged")?;
+            println!("results in {}", dir.display());
+            Ok(())
+        }
+        (None, None) => Ok(()),
+        (Some(f), Some(t)) => Err(write_failed(t, "solve", &files, f)),
+        (Some(f), None) => Err(Failure::Solve(f)),
     }
-    Ok(())
 }
 
 /// Peak residual vibration `max |Γ|/c` over `[tf, tf + 5 s]` on the stick–slip plant for every

@@ -1,18 +1,60 @@
-//! All-or-nothing output: files are staged as hidden temporary files in the output directory
-//! and renamed into place by [`Output::commit`]; dropped uncommitted, the temporaries are
-//! removed (and so is the directory, if this run created it and it is empty).
+//! All-or-nothing output folders.
+//!
+//! A run never writes into its `--out DIR` directly. It
+//!
+//! 1. **locks** `DIR` before any work ([`Target::prepare`]): an advisory lock (`flock`) on the
+//!    hidden file `.NAME.desens-lock` beside `DIR`, so a second run into the same folder is
+//!    refused at once (status 2) instead of racing; the kernel drops the lock when a process
+//!    dies, whatever killed it. The same step checks that the parent is writable, that `DIR`
+//!    (when it exists) holds nothing but files `desens` writes, and removes the temporaries of
+//!    runs that were killed;
+//! 2. **stages** every file in a fresh hidden folder `.NAME.desens-tmp-PID` beside `DIR`
+//!    ([`Staged::stage`]), ending with `manifest.json` (the command, the status, every file
+//!    with its size and FNV-1a hash), which `simulate` and `--guess` check;
+//! 3. **swaps** the staged folder in ([`Staged::commit`]): with one `renameat2(RENAME_EXCHANGE)`
+//!    when `DIR` exists (the old folder lands in the temporary's name and is then removed), with
+//!    one `rename` when it does not. A SIGKILL at any moment therefore leaves `DIR` either as it
+//!    was or completely new, never a mix, plus at most one temporary that the next run removes.
+//!
+//! A failed run ([`Staged::commit_failed`]) swaps its folder in as `DIR/failed/` instead, so a
+//! converged plan in `DIR` is never replaced by a failure. SIGINT, SIGTERM and SIGHUP are
+//! handled ([`install_signal_handlers`]): the staging folder is removed and the process exits
+//! with `128 + signal` without touching `DIR`; a signal during the swap waits for it to finish.
 
 use desens::error::FileError;
+use serde_json::{Value, json};
+use std::fs::File;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
-/// A set of files to be written into one directory.
-pub struct Output {
-    dir: PathBuf,
-    /// Directories this run created, outermost first.
-    created: Vec<PathBuf>,
-    staged: Vec<(PathBuf, PathBuf)>,
-    committed: bool,
-}
+/// The staging folder of the running process, for the signal handler to remove.
+static STAGING: Mutex<Option<PathBuf>> = Mutex::new(None);
+
+/// Names `desens` writes into an output folder; a folder holding anything else is not
+/// replaced.
+const KNOWN: &[&str] = &[
+    "manifest.json",
+    "problem.json",
+    "solution.json",
+    "last_iterate.json",
+    "nominal.json",
+    "robust.json",
+    "report.json",
+    "trajectory.csv",
+    "nominal_trajectory.csv",
+    "robust_trajectory.csv",
+    "sweep.csv",
+    "sweep.json",
+    "simulation.csv",
+    "residual.json",
+    "summary.json",
+    "failed",
+    "mass_spring",
+    "flexible_link",
+];
+
+/// The manifest's file name.
+pub const MANIFEST: &str = "manifest.json";
 
 fn write_error(path: &Path, source: std::io::Error) -> FileError {
     FileError::Write {
@@ -21,78 +63,341 @@ fn write_error(path: &Path, source: std::io::Error) -> FileError {
     }
 }
 
-impl Output {
-    /// Output into `dir`; nothing is created before the first [`Self::stage`].
-    pub fn new(dir: &Path) -> Self {
-        Self {
-            dir: dir.to_path_buf(),
-            created: Vec::new(),
-            staged: Vec::new(),
-            committed: false,
-        }
-    }
+fn other(path: &Path, message: String) -> FileError {
+    write_error(path, std::io::Error::other(message))
+}
 
-    /// Creates `dir` and its missing ancestors, remembering which.
-    fn ensure_dir(&mut self, dir: &Path) -> Result<(), FileError> {
-        let mut missing = Vec::new();
-        let mut d = dir;
-        while !d.as_os_str().is_empty() && !d.exists() {
-            missing.push(d.to_path_buf());
-            match d.parent() {
-                Some(p) => d = p,
-                None => break,
-            }
-        }
-        std::fs::create_dir_all(dir).map_err(|e| write_error(dir, e))?;
-        self.created.extend(missing.into_iter().rev());
-        Ok(())
+/// 64-bit FNV-1a of `bytes`, as 16 hex digits (detects edits and mixed files, not attacks).
+pub fn fnv1a(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
     }
+    format!("{h:016x}")
+}
 
-    /// Writes `contents` to a temporary file that [`Self::commit`] renames to `name` (a path
-    /// relative to the output directory).
-    pub fn stage(&mut self, name: &str, contents: &[u8]) -> Result<(), FileError> {
-        let target = self.dir.join(name);
-        let parent = target.parent().unwrap_or(&self.dir).to_path_buf();
-        self.ensure_dir(&parent)?;
-        let file_name = target
+/// The output folder of a run, locked for the run's lifetime.
+pub struct Target {
+    dir: PathBuf,
+    parent: PathBuf,
+    name: String,
+    lock_path: PathBuf,
+    _lock: File,
+}
+
+impl Target {
+    /// Locks `dir` for this run and checks that it can be written: its parent is created if
+    /// missing and must be writable; an existing `dir` must be a folder holding only files
+    /// `desens` writes. Temporaries of killed runs beside it are removed.
+    pub fn prepare(dir: &Path) -> Result<Self, FileError> {
+        if dir.exists() && !dir.is_dir() {
+            return Err(other(dir, "exists and is not a directory".to_string()));
+        }
+        let name = dir
             .file_name()
-            .map_or_else(|| name.to_string(), |f| f.to_string_lossy().into_owned());
-        let temp = parent.join(format!(".{file_name}.tmp-{}", std::process::id()));
-        std::fs::write(&temp, contents).map_err(|e| {
-            let _ = std::fs::remove_file(&temp);
-            write_error(&target, e)
-        })?;
-        self.staged.push((temp, target));
+            .map(|n| n.to_string_lossy().into_owned())
+            .filter(|n| n != "." && n != "..")
+            .ok_or_else(|| other(dir, "--out must name a folder (not . or ..)".into()))?;
+        let parent = match dir.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        std::fs::create_dir_all(&parent).map_err(|e| write_error(&parent, e))?;
+        let lock_path = parent.join(format!(".{name}.desens-lock"));
+        let lock = File::options()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&lock_path)
+            .map_err(|e| write_error(&lock_path, e))?;
+        match lock.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                return Err(other(
+                    dir,
+                    "another desens run is writing this folder (locked)".into(),
+                ));
+            }
+            Err(std::fs::TryLockError::Error(e)) => return Err(write_error(&lock_path, e)),
+        }
+        let target = Self {
+            dir: dir.to_path_buf(),
+            parent,
+            name,
+            lock_path,
+            _lock: lock,
+        };
+        target.recover()?;
+        if target.dir.is_dir() {
+            let entries = std::fs::read_dir(&target.dir).map_err(|e| write_error(dir, e))?;
+            for entry in entries.flatten() {
+                let n = entry.file_name().to_string_lossy().into_owned();
+                if !KNOWN.contains(&n.as_str()) {
+                    return Err(other(
+                        dir,
+                        format!(
+                            "holds {n:?}, which desens did not write; refusing to replace the folder"
+                        ),
+                    ));
+                }
+            }
+        }
+        Ok(target)
+    }
+
+    /// Removes the temporaries of killed runs (safe: we hold the lock), and puts back an old
+    /// folder that a killed two-rename swap left aside.
+    fn recover(&self) -> Result<(), FileError> {
+        let tmp = format!(".{}.desens-tmp-", self.name);
+        let old = format!(".{}.desens-old-", self.name);
+        let Ok(entries) = std::fs::read_dir(&self.parent) else {
+            return Ok(());
+        };
+        for entry in entries.flatten() {
+            let n = entry.file_name().to_string_lossy().into_owned();
+            let path = entry.path();
+            if n.starts_with(&tmp) {
+                let _ = std::fs::remove_dir_all(&path);
+            } else if n.starts_with(&old) {
+                if self.dir.exists() {
+                    let _ = std::fs::remove_dir_all(&path);
+                } else {
+                    std::fs::rename(&path, &self.dir).map_err(|e| write_error(&self.dir, e))?;
+                }
+            }
+        }
         Ok(())
     }
 
-    /// Renames every staged file into place.
-    pub fn commit(mut self) -> Result<Vec<PathBuf>, FileError> {
-        let mut written = Vec::new();
-        while !self.staged.is_empty() {
-            let (temp, target) = self.staged.remove(0);
-            if let Err(e) = std::fs::rename(&temp, &target) {
-                let _ = std::fs::remove_file(&temp);
-                return Err(write_error(&target, e));
-            }
-            written.push(target);
-        }
-        self.committed = true;
-        Ok(written)
+    /// A fresh staging folder for this run's files.
+    pub fn staging(&self) -> Result<Staged<'_>, FileError> {
+        let path = self
+            .parent
+            .join(format!(".{}.desens-tmp-{}", self.name, std::process::id()));
+        let _ = std::fs::remove_dir_all(&path);
+        let mut guard = STAGING.lock().unwrap_or_else(|p| p.into_inner());
+        std::fs::create_dir(&path).map_err(|e| write_error(&path, e))?;
+        *guard = Some(path.clone());
+        Ok(Staged {
+            target: self,
+            path,
+            files: Vec::new(),
+            done: false,
+        })
     }
 }
 
-impl Drop for Output {
+impl Drop for Target {
     fn drop(&mut self) {
-        if self.committed {
-            return;
+        // The lock is released when the file closes; the file itself is only a name.
+        let _ = std::fs::remove_file(&self.lock_path);
+    }
+}
+
+/// Files staged for one swap into a [`Target`].
+pub struct Staged<'a> {
+    target: &'a Target,
+    path: PathBuf,
+    files: Vec<(String, usize, String)>,
+    done: bool,
+}
+
+impl Staged<'_> {
+    /// Writes `contents` as `name` (a path relative to the output folder).
+    pub fn stage(&mut self, name: &str, contents: &[u8]) -> Result<(), FileError> {
+        let path = self.path.join(name);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| write_error(parent, e))?;
         }
-        for (temp, _) in &self.staged {
-            let _ = std::fs::remove_file(temp);
+        std::fs::write(&path, contents).map_err(|e| write_error(&self.target.dir.join(name), e))?;
+        self.files
+            .push((name.to_string(), contents.len(), fnv1a(contents)));
+        Ok(())
+    }
+
+    fn write_manifest(&mut self, command: &str, status: &str) -> Result<(), FileError> {
+        let files: serde_json::Map<String, Value> = self
+            .files
+            .iter()
+            .map(|(n, len, hash)| (n.clone(), json!({"bytes": len, "fnv1a64": hash})))
+            .collect();
+        let manifest = json!({
+            "tool": format!("desens {}", env!("CARGO_PKG_VERSION")),
+            "command": command,
+            "status": status,
+            "pid": std::process::id(),
+            "files": files,
+        });
+        let bytes = serde_json::to_vec_pretty(&manifest).unwrap_or_default();
+        let path = self.path.join(MANIFEST);
+        std::fs::write(&path, bytes).map_err(|e| write_error(&path, e))?;
+        // The files reach the disk before the folder is swapped in.
+        if let Ok(f) = File::open(&path) {
+            let _ = f.sync_all();
         }
-        for dir in self.created.iter().rev() {
-            // Only succeeds when empty.
-            let _ = std::fs::remove_dir(dir);
+        Ok(())
+    }
+
+    /// Swaps the staged folder in as the output folder (status `"converged"` or `"ok"` in the
+    /// manifest).
+    pub fn commit(mut self, command: &str, status: &str) -> Result<PathBuf, FileError> {
+        self.write_manifest(command, status)?;
+        let dir = self.target.dir.clone();
+        self.swap_into(&dir)?;
+        Ok(dir)
+    }
+
+    /// Swaps the staged folder in as `DIR/failed/`, leaving the rest of `DIR` as it was.
+    pub fn commit_failed(mut self, command: &str) -> Result<PathBuf, FileError> {
+        self.write_manifest(command, "failed")?;
+        let dir = self.target.dir.clone();
+        if !dir.exists() {
+            std::fs::create_dir(&dir).map_err(|e| write_error(&dir, e))?;
+        }
+        let failed = dir.join("failed");
+        self.swap_into(&failed)?;
+        Ok(failed)
+    }
+
+    fn swap_into(&mut self, dest: &Path) -> Result<(), FileError> {
+        let mut guard = STAGING.lock().unwrap_or_else(|p| p.into_inner());
+        let result = if dest.exists() {
+            exchange(&self.path, dest).or_else(|_| {
+                // Filesystems without RENAME_EXCHANGE: two renames; `recover` puts the old
+                // folder back if a kill falls between them.
+                let aside = self.target.parent.join(format!(
+                    ".{}.desens-old-{}",
+                    self.target.name,
+                    std::process::id()
+                ));
+                std::fs::rename(dest, &aside)?;
+                std::fs::rename(&self.path, dest)?;
+                std::fs::rename(&aside, &self.path)
+            })
+        } else {
+            std::fs::rename(&self.path, dest)
+        };
+        result.map_err(|e| write_error(dest, e))?;
+        // What is at the staging path now is the old folder (or nothing).
+        let _ = std::fs::remove_dir_all(&self.path);
+        *guard = None;
+        self.done = true;
+        Ok(())
+    }
+}
+
+impl Drop for Staged<'_> {
+    fn drop(&mut self) {
+        if !self.done {
+            let mut guard = STAGING.lock().unwrap_or_else(|p| p.into_inner());
+            let _ = std::fs::remove_dir_all(&self.path);
+            *guard = None;
         }
     }
+}
+
+/// Atomically exchanges two paths (Linux `renameat2(RENAME_EXCHANGE)`).
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> std::io::Result<()> {
+    use std::ffi::CString;
+    use std::os::unix::ffi::OsStrExt;
+    let ca = CString::new(a.as_os_str().as_bytes()).map_err(std::io::Error::other)?;
+    let cb = CString::new(b.as_os_str().as_bytes()).map_err(std::io::Error::other)?;
+    // SAFETY: both arguments are valid NUL-terminated paths that outlive the call.
+    let rc = unsafe {
+        libc::renameat2(
+            libc::AT_FDCWD,
+            ca.as_ptr(),
+            libc::AT_FDCWD,
+            cb.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_a: &Path, _b: &Path) -> std::io::Result<()> {
+    Err(std::io::Error::from(std::io::ErrorKind::Unsupported))
+}
+
+/// Handles SIGINT, SIGTERM and SIGHUP on a thread of their own: the staging folder (if any) is
+/// removed, a line goes to stderr and the process exits with `128 + signal`. A swap in
+/// progress finishes first (it holds the staging lock).
+pub fn install_signal_handlers() {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else {
+        return;
+    };
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            let mut guard = STAGING.lock().unwrap_or_else(|p| p.into_inner());
+            if let Some(path) = guard.take() {
+                let _ = std::fs::remove_dir_all(path);
+            }
+            let name = match signal {
+                SIGINT => "SIGINT",
+                SIGTERM => "SIGTERM",
+                _ => "SIGHUP",
+            };
+            eprintln!("desens: interrupted by {name}; the output folder was left as it was");
+            // The lock file is only a name; the lock dies with the process.
+            std::process::exit(128 + signal);
+        }
+    });
+}
+
+/// Checks a saved file against the manifest of its folder, when there is one: the file must be
+/// listed with the same size and hash. Returns the manifest's status (`None` without a
+/// manifest).
+pub fn check_manifest(file: &Path) -> Result<Option<String>, FileError> {
+    let Some(dir) = file.parent() else {
+        return Ok(None);
+    };
+    let dir = if dir.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        dir
+    };
+    let manifest_path = dir.join(MANIFEST);
+    if !manifest_path.is_file() {
+        return Ok(None);
+    }
+    let text = desens::problem_file::read_capped(
+        &manifest_path,
+        desens::problem_file::DEFAULT_MAX_INPUT_BYTES,
+    )?;
+    let bad = |defect: &'static str| FileError::InvalidSolution {
+        path: file.display().to_string(),
+        knot: 0,
+        defect,
+    };
+    let manifest: Value = serde_json::from_str(&text)
+        .map_err(|_| bad("its folder's manifest.json is not valid JSON"))?;
+    let name = file
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let Some(entry) = manifest["files"].get(&name) else {
+        return Err(bad(
+            "it is not listed in its folder's manifest.json (a file of another run?)",
+        ));
+    };
+    let bytes = std::fs::read(file).map_err(|source| FileError::Read {
+        path: file.display().to_string(),
+        source,
+    })?;
+    if entry["bytes"].as_u64() != Some(bytes.len() as u64)
+        || entry["fnv1a64"].as_str() != Some(fnv1a(&bytes).as_str())
+    {
+        return Err(bad(
+            "it differs from what its folder's manifest.json records (edited, or mixed with another run)",
+        ));
+    }
+    Ok(manifest["status"].as_str().map(str::to_string))
 }

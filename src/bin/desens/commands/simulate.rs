@@ -1,0 +1,121 @@
+//! `desens simulate`: a saved plan fed forward to a perturbed plant.
+
+use crate::Failure;
+use crate::args::SimulateArgs;
+use crate::commands::solve::json_bytes;
+use crate::commands::sweep::{residual_of, response_output, window_length};
+use crate::commands::{check_out, load_plan, on_case, prepare_out, problem_file};
+use desens::analysis::ResidualWindow;
+use desens::plant::Plant;
+use serde_json::json;
+use std::fmt::Write as _;
+use std::path::PathBuf;
+
+pub(crate) fn simulate_command(args: &SimulateArgs) -> Result<(), Failure> {
+    check_out(args.out.as_deref())?;
+    let (plan, status) = load_plan(&args.plan, &args.problem)?;
+    let converged = plan.converged() && status.as_deref() != Some("failed");
+    if !converged && !args.allow_unconverged {
+        return Err(Failure::Input(format!(
+            "{}: the plan did not converge ({}, residual {:.3e}); pass --allow-unconverged to simulate it anyway",
+            args.plan.display(),
+            plan.termination,
+            plan.residual_norm
+        )));
+    }
+    let beside = args
+        .plan
+        .parent()
+        .map_or_else(|| PathBuf::from("problem.json"), |d| d.join("problem.json"));
+    let mut spec = problem_file(&args.problem, Some(&beside))?;
+    // The plan fixes the horizon and the augmentation.
+    spec.t0 = plan.t0;
+    spec.tf = plan.tf;
+    spec.desensitize = plan.desensitized.clone();
+    let case = spec.plant.case;
+    let problem = spec.problem()?;
+    let mut perturbed = spec.clone();
+    for (name, value) in &args.perturb {
+        perturbed.plant.parameters.insert(name.clone(), *value);
+    }
+    let parameters = perturbed.parameter_values()?;
+    let window = ResidualWindow {
+        output: response_output(case),
+        duration: window_length(case, args.window)?,
+    };
+    let target = prepare_out(args.out.as_deref())?;
+    let (residual, trajectory, names) = on_case!(&problem, p => {
+        if plan.states != p.plant().states() || plan.controls != p.plant().controls() {
+            return Err(Failure::Input(format!(
+                "{}: the plan has {} states and {} controls, the {case} plant {} and {}",
+                args.plan.display(),
+                plan.states,
+                plan.controls,
+                p.plant().states(),
+                p.plant().controls()
+            )));
+        }
+        let (r, t) = residual_of(p, &plan, &parameters, &window)?;
+        (r, t, p.plant().state_names())
+    });
+    let perturbations: Vec<String> = args
+        .perturb
+        .iter()
+        .map(|(n, v)| format!("{n} = {v}"))
+        .collect();
+    if !converged {
+        eprintln!("desens: warning: simulating a plan that did not converge (--allow-unconverged)");
+    }
+    println!(
+        "{case} plan ({}) on the plant with {}: residual vibration over {} s after tf: peak {:.6e}, RMS {:.6e}",
+        if plan.desensitized.is_empty() {
+            "nominal".to_string()
+        } else {
+            format!("desensitized w.r.t. {}", plan.desensitized.join(", "))
+        },
+        if perturbations.is_empty() {
+            "nominal parameters".to_string()
+        } else {
+            perturbations.join(", ")
+        },
+        window.duration,
+        residual.peak,
+        residual.rms
+    );
+    if let Some(target) = &target {
+        let mut csv = String::from("t");
+        for name in &names {
+            let _ = write!(csv, ",{name}");
+        }
+        csv.push('\n');
+        for (t, x) in trajectory.times.iter().zip(&trajectory.states) {
+            let _ = write!(csv, "{t}");
+            for v in x.iter() {
+                let _ = write!(csv, ",{v}");
+            }
+            csv.push('\n');
+        }
+        let tf = plan.tf;
+        let summary = json!({
+            "case": case.name(),
+            "plan": args.plan.display().to_string(),
+            "desensitized": plan.desensitized,
+            "converged": converged,
+            "parameter_names": case.parameter_names(),
+            "parameters": parameters,
+            "window_s": window.duration,
+            "peak": residual.peak,
+            "rms": residual.rms,
+            "state_at_tf": trajectory.state(tf).as_slice(),
+        });
+        let mut out = target.staging()?;
+        out.stage("simulation.csv", csv.as_bytes())?;
+        out.stage("residual.json", &json_bytes(&summary))?;
+        let dir = out.commit(
+            "simulate",
+            if converged { "ok" } else { "unconverged plan" },
+        )?;
+        println!("results in {}", dir.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,407 @@
+//! `desens solve`: the nominal or robust plan of one problem.
+
+use crate::Failure;
+use crate::args::SolveArgs;
+use crate::commands::{
+    Progress, check_out, deadline, load_plan, on_case, prepare_out, problem_file,
+};
+use crate::exact;
+use crate::output::Target;
+use desens::continuation::ContinuationRecord;
+use desens::error::Error;
+use desens::plant::Plant;
+use desens::problem::Problem;
+use desens::problem_file::{BuiltProblem, Case, ProblemFile, Solver};
+use desens::robust::{RobustOptions, solve_robust};
+use desens::shooting::Guess;
+use desens::solution::Solution;
+use serde_json::{Value, json};
+use std::borrow::Cow;
+use std::fmt::Write as _;
+use std::time::Instant;
+
+/// A solve's result: the plan (or the last iterate) and how it was reached.
+pub(crate) struct Planned {
+    /// The plan, or the last iterate when not converged.
+    pub(crate) plan: Solution,
+    /// The nominal plan the robust chain started from.
+    pub(crate) nominal: Option<Solution>,
+    /// The σ-continuation path of the robust chain.
+    pub(crate) path: Vec<ContinuationRecord>,
+    /// Whether the whole chain converged.
+    pub(crate) converged: bool,
+    /// What did not converge, when something did not.
+    pub(crate) failure: Option<String>,
+    /// How the plan was reached.
+    pub(crate) route: &'static str,
+    /// Wall time.
+    pub(crate) seconds: f64,
+}
+
+pub(crate) fn direct_solve<P: Plant>(
+    problem: &Problem<P>,
+    solver: &Solver,
+    guess: &Guess,
+) -> Result<Solution, Error> {
+    Ok(match solver {
+        Solver::Shooting(s) => s.solve(problem, guess)?,
+        Solver::Collocation(c) => c.solve(problem, guess)?,
+    })
+}
+
+/// Solves `problem`: from `guess` directly; else nominal problems and collocation directly from
+/// the default guess; else the shooting chain nominal → σ-continuation → robust.
+///
+/// `deadline` ends the σ-continuation between steps (the last good plan comes back as a
+/// non-converged [`Planned`]); a direct Newton solve is bounded by its iteration limit.
+pub(crate) fn plan<P: Plant + Clone>(
+    problem: &Problem<P>,
+    solver: &Solver,
+    robust: &RobustOptions,
+    guess: Option<&Solution>,
+    deadline: Option<Instant>,
+    progress: Progress,
+) -> Result<Planned, Error> {
+    let start = Instant::now();
+    let mut robust = robust.clone();
+    robust.continuation.deadline = deadline;
+    let robust = &robust;
+    let label = if problem.desensitized_names().is_empty() {
+        "nominal"
+    } else {
+        "robust"
+    };
+    let single = |plan: Solution, route| {
+        let converged = plan.converged();
+        Planned {
+            failure: (!converged).then(|| {
+                format!(
+                    "the solve did not converge: {} (residual {:.3e})",
+                    plan.termination, plan.residual_norm
+                )
+            }),
+            plan,
+            nominal: None,
+            path: Vec::new(),
+            converged,
+            route,
+            seconds: start.elapsed().as_secs_f64(),
+        }
+    };
+    if let Some(g) = guess {
+        progress.line(format_args!("{label} solve from the given guess"));
+        return Ok(single(
+            direct_solve(problem, solver, &Guess::Solution(g))?,
+            "direct solve from the given guess",
+        ));
+    }
+    let shooting = match solver {
+        Solver::Shooting(s) if !problem.desensitized_names().is_empty() => s,
+        _ => {
+            progress.line(format_args!("{label} solve from the default guess"));
+            return Ok(single(
+                direct_solve(problem, solver, &Guess::Default)?,
+                "direct solve from the default guess",
+            ));
+        }
+    };
+    let route = "nominal solve, then σ-continuation of S(tf) to 0";
+    progress.line(format_args!(
+        "robust chain: nominal solve, then σ-continuation (w.r.t. {})",
+        problem.desensitized_names().join(", ")
+    ));
+    match solve_robust(problem, shooting, robust) {
+        Ok(chain) => {
+            for r in &chain.path {
+                progress.line(format_args!(
+                    "σ-continuation: σ = {:.6}, {} Newton iterations, residual {:.3e}",
+                    r.sigma, r.iterations, r.residual_norm
+                ));
+            }
+            let converged = chain.robust.converged();
+            Ok(Planned {
+                failure: (!converged).then(|| "the robust solve did not converge".to_string()),
+                plan: chain.robust,
+                nominal: Some(chain.nominal),
+                path: chain.path,
+                converged,
+                route,
+                seconds: start.elapsed().as_secs_f64(),
+            })
+        }
+        Err(Error::NotConverged {
+            stage,
+            termination,
+            residual_norm,
+            last,
+        }) => Ok(Planned {
+            plan: *last,
+            nominal: None,
+            path: Vec::new(),
+            converged: false,
+            failure: Some(format!(
+                "the {stage} did not converge: {termination} (residual {residual_norm:.3e})"
+            )),
+            route,
+            seconds: start.elapsed().as_secs_f64(),
+        }),
+        Err(Error::Continuation(e)) => match e.last_good() {
+            Some(last) => Ok(Planned {
+                plan: last.clone(),
+                nominal: None,
+                path: Vec::new(),
+                converged: false,
+                failure: Some(format!("the robust solve did not converge: {e}")),
+                route,
+                seconds: start.elapsed().as_secs_f64(),
+            }),
+            None => Err(Error::Continuation(e)),
+        },
+        Err(e) => Err(e),
+    }
+}
+
+/// The problem whose Hamiltonian state `plan` carries: `problem` itself, or its nominal
+/// problem for the last iterate of a failed nominal stage; `None` when neither fits.
+pub(crate) fn problem_of<'a, P: Plant + Clone>(
+    problem: &'a Problem<P>,
+    plan: &Solution,
+) -> Option<Cow<'a, Problem<P>>> {
+    let d = plan.knots.first().map_or(0, |k| k.y.len());
+    if d == problem.dimension() {
+        Some(Cow::Borrowed(problem))
+    } else {
+        let nominal = problem.nominal();
+        (d == nominal.dimension()).then_some(Cow::Owned(nominal))
+    }
+}
+
+/// `u*(t)` of a plan, NaN where it cannot be evaluated (a diverged last iterate).
+pub(crate) fn control_at<P: Plant>(
+    problem: Option<&Problem<P>>,
+    plan: &Solution,
+    t: f64,
+) -> Vec<f64> {
+    problem
+        .and_then(|p| plan.control(p, t).ok())
+        .map_or_else(|| vec![f64::NAN; plan.controls], |u| u.as_slice().to_vec())
+}
+
+/// The report of a solve, as JSON.
+pub(crate) fn report<P: Plant + Clone>(
+    problem: &Problem<P>,
+    case: Case,
+    planned: &Planned,
+) -> Value {
+    let plan = &planned.plan;
+    let problem = problem_of(problem, plan);
+    json!({
+        "case": case.name(),
+        "desensitized": plan.desensitized,
+        "converged": planned.converged,
+        "failure": planned.failure,
+        "route": planned.route,
+        "method": plan.method,
+        "termination": plan.termination.to_string(),
+        "cost": plan.cost,
+        "u0": control_at(problem.as_deref(), plan, plan.t0),
+        "residual_norm": plan.residual_norm,
+        "boundary_residual": plan.boundary_residual,
+        "lambda0": plan.initial_costate().as_slice(),
+        "newton_iterations": plan.counters.newton_iterations,
+        "counters": plan.counters,
+        "continuation": planned.path,
+        "nominal_cost": planned.nominal.as_ref().map(|n| n.cost),
+        "solve_seconds": planned.seconds,
+    })
+}
+
+/// The plan sampled at 401 times: `t`, the states, the controls.
+pub(crate) fn trajectory_csv<P: Plant + Clone>(problem: &Problem<P>, plan: &Solution) -> String {
+    let plant = problem.plant();
+    let problem = problem_of(problem, plan);
+    let mut text = String::from("t");
+    for name in plant.state_names().iter().chain(&plant.control_names()) {
+        let _ = write!(text, ",{name}");
+    }
+    text.push('\n');
+    let samples = 400;
+    for i in 0..=samples {
+        let t = plan.t0 + (plan.tf - plan.t0) * i as f64 / samples as f64;
+        let _ = write!(text, "{t}");
+        for v in plan
+            .state(t)
+            .iter()
+            .chain(&control_at(problem.as_deref(), plan, t))
+        {
+            let _ = write!(text, ",{v}");
+        }
+        text.push('\n');
+    }
+    text
+}
+
+pub(crate) fn json_bytes(value: &impl serde::Serialize) -> Vec<u8> {
+    serde_json::to_vec_pretty(value).unwrap_or_default()
+}
+
+pub(crate) fn solution_bytes(s: &Solution) -> Result<Vec<u8>, Failure> {
+    s.to_json()
+        .map(String::into_bytes)
+        .map_err(|e| Failure::Solve(format!("cannot serialize the solution: {e}")))
+}
+
+pub(crate) fn print_summary(label: &str, planned: &Planned, u0: &[f64]) {
+    let plan = &planned.plan;
+    println!(
+        "{label}: {} — J = {:.10}, u*(t0) = {:?}, residual {:.2e}, {} Newton iterations, {:.3} s",
+        if planned.converged {
+            "converged"
+        } else {
+            "NOT converged"
+        },
+        plan.cost,
+        u0,
+        plan.residual_norm,
+        plan.counters.newton_iterations,
+        planned.seconds
+    );
+}
+
+/// The report of a solve that ended with an error and no iterate (an integration failure,
+/// a breakdown of the linear algebra, …).
+pub(crate) fn error_report(case: Case, desensitized: &[String], error: &Failure) -> Value {
+    json!({
+        "case": case.name(),
+        "desensitized": desensitized,
+        "converged": false,
+        "failure": error.message(),
+        "last_iterate": Value::Null,
+    })
+}
+
+/// Writes a failed run's files to `DIR/failed/` and returns the failure naming that place.
+pub(crate) fn write_failed(
+    target: &Target,
+    command: &str,
+    files: &[(&str, Vec<u8>)],
+    failure: String,
+) -> Failure {
+    let written = target.staging().and_then(|mut staged| {
+        for (name, bytes) in files {
+            staged.stage(name, bytes)?;
+        }
+        staged.commit_failed(command)
+    });
+    match written {
+        Ok(dir) => Failure::Solve(format!(
+            "{failure}; last iterate and report in {}",
+            dir.display()
+        )),
+        Err(e) => Failure::Solve(format!(
+            "{failure}; and the report could not be written: {e}"
+        )),
+    }
+}
+
+pub(crate) fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
+    check_out(args.out.as_deref())?;
+    if exact::requested(&args.problem) {
+        return exact::solve(args);
+    }
+    let spec = problem_file(&args.problem, None)?;
+    let built = spec.build()?;
+    let guess = args
+        .guess
+        .as_deref()
+        .map(|g| load_plan(g, &args.problem).map(|(plan, _)| plan))
+        .transpose()?;
+    let deadline = deadline(&args.problem, Some(&spec))?;
+    let progress = Progress::new(&args.problem);
+    let target = prepare_out(args.out.as_deref())?;
+    let BuiltProblem {
+        problem,
+        solver,
+        robust,
+    } = &built;
+    let case = problem.case();
+    on_case!(problem, p => {
+        let planned = match plan(p, solver, robust, guess.as_ref(), deadline, progress) {
+            Ok(planned) => planned,
+            Err(e) => {
+                let failure = Failure::from(e);
+                return Err(match (&failure, &target) {
+                    (Failure::Solve(m), Some(t)) => {
+                        let report = error_report(case, &spec.desensitize, &failure);
+                        write_failed(
+                            t,
+                            "solve",
+                            &[
+                                ("problem.json", spec.to_json().into_bytes()),
+                                ("report.json", json_bytes(&report)),
+                            ],
+                            m.clone(),
+                        )
+                    }
+                    _ => failure,
+                });
+            }
+        };
+        let u0 = control_at(
+            problem_of(p, &planned.plan).as_deref(),
+            &planned.plan,
+            planned.plan.t0,
+        );
+        print_summary(
+            if p.desensitized_names().is_empty() { "nominal plan" } else { "robust plan" },
+            &planned,
+            &u0,
+        );
+        stage_solve(target.as_ref(), &spec, p, case, &planned)
+    })
+}
+
+/// Writes a solve's results: into `DIR` when converged, into `DIR/failed/` (with the plan as
+/// `last_iterate.json`) when not.
+fn stage_solve<P: Plant + Clone>(
+    target: Option<&Target>,
+    spec: &ProblemFile,
+    p: &Problem<P>,
+    case: Case,
+    planned: &Planned,
+) -> Result<(), Failure> {
+    let mut files = vec![("problem.json", spec.to_json().into_bytes())];
+    let plan_name = if planned.converged {
+        "solution.json"
+    } else {
+        "last_iterate.json"
+    };
+    files.push((plan_name, solution_bytes(&planned.plan)?));
+    if let Some(n) = &planned.nominal {
+        files.push(("nominal.json", solution_bytes(n)?));
+    }
+    files.push(("report.json", json_bytes(&report(p, case, planned))));
+    files.push((
+        "trajectory.csv",
+        trajectory_csv(p, &planned.plan).into_bytes(),
+    ));
+    if !planned.converged {
+        let f = planned
+            .failure
+            .clone()
+            .unwrap_or_else(|| "the solve did not converge".into());
+        return Err(match target {
+            Some(t) => write_failed(t, "solve", &files, f),
+            None => Failure::Solve(f),
+        });
+    }
+    if let Some(t) = target {
+        let mut staged = t.staging()?;
+        for (name, bytes) in &files {
+            staged.stage(name, bytes)?;
+        }
+        let dir = staged.commit("solve", "converged")?;
+        println!("results in {}", dir.display());
+    }
+    Ok(())
+}
