@@ -258,7 +258,7 @@ pub enum IntegrationError {
     /// The interval is empty, reversed, or not finite, or too short for diffsol to resolve
     /// (shorter than about `100 ε (|t_end| + h)`, e.g. a length-1 interval at `t ≈ 1e15`).
     #[error(
-        "invalid integration interval: t_start = {t_start}, t_end = {t_end} (need finite t_start < t_end)"
+        "invalid integration interval: t_start = {t_start:e}, t_end = {t_end:e} (need finite t_start < t_end)"
     )]
     InvalidInterval { t_start: f64, t_end: f64 },
     /// The field has dimension 0.

@@ -92,6 +92,7 @@ fn solve_writes_the_plan_the_report_and_the_problem() {
     assert_eq!(
         names,
         [
+            "manifest.json",
             "problem.json",
             "report.json",
             "solution.json",
@@ -157,13 +158,15 @@ fn a_solve_that_does_not_converge_exits_1_after_writing_the_last_iterate() {
     ]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
     assert!(stderr(&o).contains("did not converge"), "{}", stderr(&o));
-    let report = json(&out.join("report.json"));
+    // A failure goes to DIR/failed/, never over DIR's plan (issue #13).
+    let report = json(&out.join("failed/report.json"));
     assert_eq!(report["converged"], false);
     assert_eq!(
         report["termination"],
         "maximum number of iterations reached"
     );
-    let last = json(&out.join("solution.json"));
+    assert!(!out.join("solution.json").exists());
+    let last = json(&out.join("failed/last_iterate.json"));
     assert_eq!(last["termination"], "MaxIterations");
 }
 
@@ -404,4 +407,523 @@ fn reproduce_solves_both_test_cases_and_writes_a_summary() {
         .as_f64()
         .expect("cost");
     assert!((cost - 69.982_408).abs() < 1e-4, "{cost}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Nothing lost, nothing runaway (issue #13): atomic outputs, bounded work, honest failures
+// ---------------------------------------------------------------------------------------------
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf-8")
+}
+
+/// 64-bit FNV-1a, as the manifest records it.
+fn fnv1a(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+/// Asserts that `dir` is exactly one run: every file listed in its manifest with matching size
+/// and hash, nothing else, and problem.json, solution.json and report.json of the same horizon.
+/// Returns that run's `tf`.
+fn assert_one_complete_run(dir: &Path) -> f64 {
+    let manifest = json(&dir.join("manifest.json"));
+    let files = manifest["files"].as_object().expect("files");
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .expect("dir")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .filter(|n| n != "manifest.json")
+        .collect();
+    names.sort();
+    let mut listed: Vec<String> = files.keys().cloned().collect();
+    listed.sort();
+    assert_eq!(names, listed, "files of another run in {}", dir.display());
+    for (name, entry) in files {
+        let bytes = std::fs::read(dir.join(name)).expect("listed file");
+        assert_eq!(entry["bytes"].as_u64(), Some(bytes.len() as u64), "{name}");
+        assert_eq!(
+            entry["fnv1a64"].as_str(),
+            Some(fnv1a(&bytes).as_str()),
+            "{name}"
+        );
+    }
+    let tf = json(&dir.join("problem.json"))["tf"].as_f64().expect("tf");
+    assert_eq!(json(&dir.join("solution.json"))["tf"].as_f64(), Some(tf));
+    tf
+}
+
+/// Hidden temporaries `.NAME.desens-tmp-*` beside `dir`.
+fn temporaries(dir: &Path) -> Vec<String> {
+    let name = dir
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .into_owned();
+    std::fs::read_dir(dir.parent().expect("parent"))
+        .expect("parent")
+        .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with(&format!(".{name}.desens-tmp")))
+        .collect()
+}
+
+#[test]
+fn a_failed_solve_over_a_good_folder_keeps_the_plan_and_writes_failed() {
+    let out = scratch("keep");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--robust",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let good = std::fs::read(out.join("solution.json")).expect("plan");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--robust",
+        "--max-iterations",
+        "1",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("failed"), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read(out.join("solution.json")).expect("kept"),
+        good
+    );
+    assert!(
+        out.join("nominal.json").is_file(),
+        "the good run's nominal plan is kept"
+    );
+    let report = json(&out.join("failed/report.json"));
+    assert_eq!(report["converged"], false);
+    assert_eq!(json(&out.join("failed/manifest.json"))["status"], "failed");
+    assert!(out.join("failed/last_iterate.json").is_file());
+    // The good plan still simulates; the last iterate is refused unless asked for.
+    let o = desens(&["simulate", "--plan", s(&out.join("solution.json"))]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let last = out.join("failed/last_iterate.json");
+    let o = desens(&["simulate", "--plan", s(&last)]);
+    assert_input_error(&o, "did not converge");
+    let sim = scratch("unconverged-sim");
+    let o = desens(&[
+        "simulate",
+        "--plan",
+        s(&last),
+        "--case",
+        "mass-spring",
+        "--robust",
+        "--allow-unconverged",
+        "--out",
+        s(&sim),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(json(&sim.join("residual.json"))["converged"], false);
+    // A new successful nominal run replaces the whole folder: no stale nominal.json or failed/.
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!out.join("nominal.json").exists() && !out.join("failed").exists());
+    assert_one_complete_run(&out);
+    assert!(temporaries(&out).is_empty());
+}
+
+#[test]
+fn a_directory_in_place_of_an_output_file_does_not_give_a_half_written_folder() {
+    let out = scratch("partial");
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    std::fs::remove_file(out.join("trajectory.csv")).expect("rm");
+    std::fs::create_dir(out.join("trajectory.csv")).expect("dir in the way");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--tf",
+        "2.5",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(assert_one_complete_run(&out), 2.5);
+    assert!(out.join("trajectory.csv").is_file());
+}
+
+#[test]
+fn sigkill_at_random_moments_leaves_the_old_folder_or_the_new_one_never_a_mix() {
+    let out = scratch("kill");
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let mut seed: u64 = 0x2545_f491_4f6c_dd1d;
+    let mut outcomes = [0usize; 2];
+    for i in 0..60 {
+        seed ^= seed << 13;
+        seed ^= seed >> 7;
+        seed ^= seed << 17;
+        let delay = std::time::Duration::from_micros(seed % 25_000);
+        let tf = if i % 2 == 0 { "2.5" } else { "2" };
+        let mut child = Command::new(env!("CARGO_BIN_EXE_desens"))
+            .args([
+                "solve",
+                "--case",
+                "mass-spring",
+                "--tf",
+                tf,
+                "--out",
+                s(&out),
+            ])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("spawn");
+        std::thread::sleep(delay);
+        let _ = child.kill(); // SIGKILL
+        let status = child.wait().expect("wait");
+        outcomes[usize::from(status.success())] += 1;
+        let found = assert_one_complete_run(&out);
+        assert!(found == 2.0 || found == 2.5);
+        assert!(temporaries(&out).len() <= 1, "{:?}", temporaries(&out));
+    }
+    // The next run removes what a kill left.
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(assert_one_complete_run(&out), 2.0);
+    assert!(temporaries(&out).is_empty());
+    let name = out
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .into_owned();
+    assert!(!out.with_file_name(format!(".{name}.desens-lock")).exists());
+    eprintln!(
+        "kill loop: {} killed, {} finished",
+        outcomes[0], outcomes[1]
+    );
+}
+
+#[test]
+fn sigterm_ends_a_run_cleanly_and_keeps_the_folder() {
+    let out = scratch("term");
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let before = std::fs::read(out.join("solution.json")).expect("plan");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_desens"))
+        .args([
+            "sweep",
+            "--case",
+            "mass-spring",
+            "--points",
+            "100000",
+            "--out",
+            s(&out),
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let kill = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(kill.success());
+    let o = child.wait_with_output().expect("wait");
+    assert_eq!(o.status.code(), Some(143), "{}", stderr(&o));
+    assert!(stderr(&o).contains("SIGTERM"), "{}", stderr(&o));
+    assert_eq!(
+        std::fs::read(out.join("solution.json")).expect("kept"),
+        before
+    );
+    assert!(temporaries(&out).is_empty());
+}
+
+#[test]
+fn a_second_run_into_a_locked_folder_is_refused_before_solving() {
+    let out = scratch("lock");
+    std::fs::create_dir_all(out.parent().expect("parent")).expect("parent");
+    let name = out
+        .file_name()
+        .expect("name")
+        .to_string_lossy()
+        .into_owned();
+    let lock = std::fs::File::create(out.with_file_name(format!(".{name}.desens-lock")))
+        .expect("lock file");
+    lock.try_lock().expect("locked by the test");
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_input_error(&o, "another desens run");
+    assert!(stdout(&o).is_empty(), "refused before solving");
+    assert!(!out.exists());
+}
+
+#[test]
+fn an_unwritable_or_foreign_out_is_refused_before_solving() {
+    let base = scratch("unwritable");
+    std::fs::create_dir_all(&base).expect("dir");
+    let file = base.join("a-file");
+    std::fs::write(&file, "x").expect("file");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--out",
+        s(&file.join("sub")),
+    ]);
+    assert_input_error(&o, "--out");
+    assert!(stdout(&o).is_empty());
+    // A folder with files desens did not write is not replaced.
+    let foreign = base.join("home");
+    std::fs::create_dir_all(&foreign).expect("dir");
+    std::fs::write(foreign.join("thesis.tex"), "precious").expect("file");
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&foreign)]);
+    assert_input_error(&o, "thesis.tex");
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("thesis.tex")).expect("kept"),
+        "precious"
+    );
+}
+
+#[test]
+fn endless_and_oversized_inputs_are_refused_fast() {
+    let start = std::time::Instant::now();
+    let o = desens(&["solve", "--problem", "/dev/zero"]);
+    assert_input_error(&o, "larger than the input limit");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--guess",
+        "/dev/zero",
+        "--max-input-mib",
+        "1",
+    ]);
+    assert_input_error(&o, "larger than the input limit of 1048576 bytes");
+    let o = desens(&["simulate", "--plan", "/dev/zero", "--case", "mass-spring"]);
+    assert_input_error(&o, "larger than the input limit");
+    assert!(
+        start.elapsed().as_secs_f64() < 20.0,
+        "{:?}",
+        start.elapsed()
+    );
+}
+
+#[test]
+fn huge_counts_are_refused_with_a_clear_error() {
+    for args in [
+        &["sweep", "--case", "mass-spring", "--points", "1000000000"][..],
+        &["reproduce", "--points", "1000000000", "--out", "unused"][..],
+    ] {
+        let o = desens(args);
+        assert_input_error(&o, "--points must be from 1 to 100000");
+    }
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--max-iterations",
+        "1000000000000",
+    ]);
+    assert_input_error(&o, "--max-iterations");
+}
+
+#[test]
+fn tampered_and_mixed_plans_are_refused() {
+    let out = scratch("tamper");
+    let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // Edited in place: the manifest catches it.
+    let mut plan = json(&out.join("solution.json"));
+    plan["tf"] = serde_json::json!(5.0);
+    let text = serde_json::to_string(&plan).expect("json");
+    std::fs::write(out.join("solution.json"), &text).expect("write");
+    let o = desens(&["simulate", "--plan", s(&out.join("solution.json"))]);
+    assert_input_error(&o, "manifest");
+    // The same plan alone (no manifest): its knots end at 2 but it claims tf = 5.
+    let alone = scratch("tamper-alone");
+    std::fs::create_dir_all(&alone).expect("dir");
+    std::fs::write(alone.join("plan.json"), &text).expect("write");
+    let o = desens(&[
+        "simulate",
+        "--plan",
+        s(&alone.join("plan.json")),
+        "--case",
+        "mass-spring",
+    ]);
+    assert_input_error(&o, "the knots do not end at tf");
+    // A problem.json of another run beside the plan.
+    let other = scratch("tamper-other");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--tf",
+        "2.5",
+        "--out",
+        s(&other),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    std::fs::copy(other.join("problem.json"), out.join("problem.json")).expect("copy");
+    let o = desens(&["simulate", "--plan", s(&other.join("solution.json"))]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let o = desens(&["simulate", "--plan", s(&out.join("nominal.json"))]);
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+}
+
+#[test]
+fn problem_file_defects_give_clear_messages() {
+    let dir = scratch("messages");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let write = |name: &str, text: &str| {
+        let p = dir.join(name);
+        std::fs::write(&p, text).expect("write");
+        p
+    };
+    // A BOM is skipped.
+    let bom = write(
+        "bom.json",
+        "\u{feff}{\"plant\": {\"case\": \"mass-spring\"}, \"tf\": 2}",
+    );
+    let o = desens(&["solve", "--problem", s(&bom)]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // A continuation that could never advance σ.
+    let endless = write(
+        "endless.json",
+        r#"{"plant": {"case": "mass-spring"}, "tf": 2, "desensitize": ["k"],
+            "solver": {"continuation": {"initial_step": 1e-300, "min_step": 1e-300, "growth": 1}}}"#,
+    );
+    let o = desens(&["solve", "--problem", s(&endless)]);
+    assert_input_error(&o, "min_step = 1e-300");
+    // A tolerance f64 cannot resolve.
+    let rtol = write(
+        "rtol.json",
+        r#"{"plant": {"case": "mass-spring"}, "tf": 2,
+            "solver": {"shooting": {"integrator": {"rtol": 1e-300}}}}"#,
+    );
+    let o = desens(&["solve", "--problem", s(&rtol)]);
+    assert_input_error(&o, "rtol");
+    // t0 and tf by name; tiny numbers in exponent form.
+    let o = desens(&["solve", "--case", "mass-spring", "--tf", "nan"]);
+    assert_input_error(&o, "tf is not finite");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--t0",
+        "3",
+        "--tf",
+        "1e-300",
+    ]);
+    assert_input_error(&o, "tf = 1e-300");
+    assert!(stderr(&o).len() < 200, "{}", stderr(&o));
+}
+
+#[test]
+fn the_time_limit_ends_a_solve_and_a_sweep_with_status_1_and_the_last_iterate() {
+    let out = scratch("time-limit");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--robust",
+        "--time-limit",
+        "1e-6",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("time limit"), "{}", stderr(&o));
+    let report = json(&out.join("failed/report.json"));
+    assert_eq!(report["converged"], false);
+    assert!(
+        report["failure"]
+            .as_str()
+            .expect("failure")
+            .contains("time limit")
+    );
+    assert!(out.join("failed/last_iterate.json").is_file());
+    // The same from the problem file's solver block, for a sweep.
+    let dir = scratch("time-limit-file");
+    std::fs::create_dir_all(&dir).expect("dir");
+    let file = dir.join("p.json");
+    std::fs::write(
+        &file,
+        r#"{"plant": {"case": "mass-spring"}, "tf": 2, "solver": {"time_limit": 1e-6}}"#,
+    )
+    .expect("write");
+    let sweep = dir.join("sweep");
+    let o = desens(&[
+        "sweep",
+        "--problem",
+        s(&file),
+        "--points",
+        "50",
+        "--out",
+        s(&sweep),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let summary = json(&sweep.join("failed/sweep.json"));
+    assert!(
+        summary["sweep"]["robust_error"].is_array() || summary["robust"]["failure"].is_string()
+    );
+    let o = desens(&["solve", "--case", "mass-spring", "--time-limit", "-1"]);
+    assert_input_error(&o, "time limit");
+}
+
+#[test]
+fn an_integration_failure_exits_1_with_a_report_and_a_hint() {
+    let out = scratch("integration");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--tf",
+        "1e300",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(stderr(&o).contains("--integrator bdf"), "{}", stderr(&o));
+    let report = json(&out.join("failed/report.json"));
+    assert_eq!(report["converged"], false);
+    assert!(
+        report["failure"]
+            .as_str()
+            .expect("failure")
+            .contains("integration")
+    );
+}
+
+#[test]
+fn a_sweep_point_that_diverges_is_a_nan_row_not_a_lost_study() {
+    let out = scratch("diverging");
+    let o = desens(&[
+        "sweep",
+        "--case",
+        "mass-spring",
+        "--from",
+        "-200",
+        "--to",
+        "1.4",
+        "--points",
+        "5",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let summary = json(&out.join("sweep.json"));
+    let errors = summary["sweep"]["nominal_error"]
+        .as_array()
+        .expect("errors");
+    assert_eq!(errors.len(), 5);
+    assert!(errors[0].is_string(), "{summary}");
+    assert!(errors[4].is_null(), "{summary}");
+    let peaks = summary["sweep"]["nominal_peak"].as_array().expect("peaks");
+    assert!(peaks[4].as_f64().expect("finite").is_finite());
+    assert!(stderr(&o).contains("warning"), "{}", stderr(&o));
 }

@@ -9,13 +9,20 @@ use std::error::Error;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-/// The `--out DIR` argument, or `default`.
+/// The examples' command line (parsed with clap, like the `desens` tool's).
+#[derive(Debug, clap::Parser)]
+struct ExampleArgs {
+    /// Directory for the CSV files and figures.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+/// The `--out DIR` argument, or `default`. `--help` prints the usage; an unknown argument is
+/// an error (status 2).
 pub fn out_dir(default: &str) -> PathBuf {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == "--out")
-        .and_then(|i| args.get(i + 1))
-        .map_or_else(|| PathBuf::from(default), PathBuf::from)
+    <ExampleArgs as clap::Parser>::parse()
+        .out
+        .unwrap_or_else(|| PathBuf::from(default))
 }
 
 /// Writes columns of a sweep as CSV.
