@@ -12,6 +12,7 @@ pub use crate::pmp::PmpError;
 pub use crate::problem::ProblemError;
 pub use crate::shooting::ShootingError;
 pub use crate::simulate::SimulationError;
+pub use crate::format::num;
 
 /// Failures to read, parse or write a file: a problem file, a saved solution, an output
 /// (the I/O layer). Every variant names the file.
@@ -26,6 +27,14 @@ pub enum FileError {
         /// The underlying error.
         #[source]
         source: std::io::Error,
+    },
+    /// The file is larger than the reader's cap (or endless, like `/dev/zero`).
+    #[error("{path} is larger than the input limit of {max_bytes} bytes")]
+    TooLarge {
+        /// The file.
+        path: String,
+        /// The cap.
+        max_bytes: u64,
     },
     /// The file could not be written (or renamed into place).
     #[error("cannot write {path}: {source}")]
@@ -147,6 +156,48 @@ impl From<crate::simulate::SimulationError> for Error {
             S::Integration(e) => Error::Integration(e),
             S::Control(e) => Error::Pmp(e),
             other => Error::Analysis(other.into()),
+        }
+    }
+}
+
+impl Error {
+    /// True when the error is the caller's (invalid input: a bad problem, option, file or
+    /// guess) rather than the numerics' (non-convergence, integration breakdown, a stalled
+    /// continuation). The `desens` tool exits with status 2 for the first kind and 1 for the
+    /// second.
+    pub fn is_input(&self) -> bool {
+        use crate::analysis::AnalysisError;
+        match self {
+            Error::Problem(_)
+            | Error::File(_)
+            | Error::Solution(_)
+            | Error::Io { .. }
+            | Error::Json { .. } => true,
+            Error::Integration(e) => matches!(e, IntegrationError::InvalidOption { .. }),
+            Error::Nonlinear(e) => matches!(e, NonlinearError::InvalidOption { .. }),
+            Error::Shooting(e) => matches!(
+                e,
+                ShootingError::InvalidOption { .. }
+                    | ShootingError::GuessDimension { .. }
+                    | ShootingError::GuessNonFinite { .. }
+                    | ShootingError::Nonlinear(NonlinearError::InvalidOption { .. })
+            ),
+            Error::Collocation(e) => matches!(
+                e,
+                CollocationError::InvalidOption { .. }
+                    | CollocationError::GuessDimension { .. }
+                    | CollocationError::GuessNonFinite { .. }
+            ),
+            Error::Continuation(e) => matches!(**e, ContinuationError::InvalidOption { .. }),
+            Error::Robust(e) => e.stage_error().is_input(),
+            Error::Analysis(e) => matches!(
+                e,
+                AnalysisError::InvalidOption { .. }
+                    | AnalysisError::DimensionMismatch { .. }
+                    | AnalysisError::ParameterIndex { .. }
+                    | AnalysisError::StateIndex { .. }
+            ),
+            _ => false,
         }
     }
 }

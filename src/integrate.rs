@@ -144,6 +144,11 @@ impl fmt::Display for Method {
     }
 }
 
+/// Smallest relative tolerance [`IntegratorOptions::validate`] accepts: a few units of the
+/// `f64` roundoff (2.2e-16). Tighter requests cannot be met; diffsol then fails with step
+/// sizes that underflow, reported as a non-finite value at an undefined time.
+pub const MIN_RTOL: f64 = 1e-15;
+
 /// Options of [`integrate`]. Check them with [`IntegratorOptions::validate`] (which
 /// [`integrate`] also calls). Deserialisation rejects unknown fields and fills missing ones
 /// with their defaults.
@@ -180,7 +185,7 @@ impl Default for IntegratorOptions {
 }
 
 impl IntegratorOptions {
-    /// Checks: `rtol`, `atol` positive and finite, `max_steps >= 1`, `initial_step` (if any)
+    /// Checks: `rtol` finite and at least [`MIN_RTOL`], `atol` positive and finite, `max_steps >= 1`, `initial_step` (if any)
     /// positive and finite. Errors are [`IntegrationError::InvalidOption`].
     pub fn validate(&self) -> Result<(), IntegrationError> {
         fn positive_finite(name: &'static str, v: f64) -> Result<(), IntegrationError> {
@@ -189,11 +194,20 @@ impl IntegratorOptions {
             } else {
                 Err(IntegrationError::InvalidOption {
                     name,
-                    value: v.to_string(),
+                    value: crate::format::num(v),
                 })
             }
         }
         positive_finite("rtol", self.rtol)?;
+        if self.rtol < MIN_RTOL {
+            return Err(IntegrationError::InvalidOption {
+                name: "rtol",
+                value: format!(
+                    "{} (below {MIN_RTOL:e}: f64 cannot resolve it)",
+                    crate::format::num(self.rtol)
+                ),
+            });
+        }
         positive_finite("atol", self.atol)?;
         if self.max_steps == 0 {
             return Err(IntegrationError::InvalidOption {
@@ -280,7 +294,7 @@ pub enum IntegrationError {
     /// The interval is empty, reversed, or not finite, or too short for diffsol to resolve
     /// (shorter than about `100 ε (|t_end| + h)`, e.g. a length-1 interval at `t ≈ 1e15`).
     #[error(
-        "invalid integration interval: t_start = {t_start}, t_end = {t_end} (need finite t_start < t_end)"
+        "invalid integration interval: t_start = {t_start:e}, t_end = {t_end:e} (need finite t_start < t_end)"
     )]
     InvalidInterval { t_start: f64, t_end: f64 },
     /// The field has dimension 0.

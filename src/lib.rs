@@ -82,6 +82,7 @@ pub mod collocation;
 pub mod continuation;
 pub mod error;
 pub mod expr;
+pub mod format;
 pub mod free_time;
 pub mod friction;
 pub mod hybrid;

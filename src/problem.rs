@@ -30,7 +30,7 @@ pub enum ProblemError {
     #[error("the plant has no controls")]
     NoControls,
     /// `tf <= t0`.
-    #[error("tf must be greater than t0 (t0 = {t0}, tf = {tf})")]
+    #[error("tf must be greater than t0 (t0 = {}, tf = {})", crate::format::num(*t0), crate::format::num(*tf))]
     EmptyHorizon {
         /// Initial time.
         t0: f64,
@@ -48,7 +48,7 @@ pub enum ProblemError {
         found: usize,
     },
     /// A value is NaN or infinite.
-    #[error("{what}: entry {index} is not finite")]
+    #[error("{}", crate::format::non_finite(what, *index))]
     NonFinite {
         /// Which input.
         what: &'static str,
@@ -56,7 +56,7 @@ pub enum ProblemError {
         index: usize,
     },
     /// A parameter value is outside its valid range.
-    #[error("parameter {name} = {value} is invalid: {reason}")]
+    #[error("parameter {name} = {} is invalid: {reason}", crate::format::num(*value))]
     InvalidParameter {
         /// The parameter.
         name: String,
@@ -181,9 +181,10 @@ impl<P: Plant> ProblemBuilder<P> {
             return Err(ProblemError::NoControls);
         }
         if !self.t0.is_finite() || !self.tf.is_finite() {
+            // Entry 0 is t0, entry 1 is tf (the message names them).
             return Err(ProblemError::NonFinite {
                 what: "horizon",
-                index: 0,
+                index: usize::from(self.t0.is_finite()),
             });
         }
         if self.tf <= self.t0 {

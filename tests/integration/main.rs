@@ -13,3 +13,4 @@ mod no_panic;
 mod test_case_one;
 mod test_case_two;
 mod expression_plant;
+mod cart_friction;
