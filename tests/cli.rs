@@ -614,7 +614,7 @@ fn sigterm_ends_a_run_cleanly_and_keeps_the_folder() {
     let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let before = std::fs::read(out.join("solution.json")).expect("plan");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_desens"))
+    let child = Command::new(env!("CARGO_BIN_EXE_desens"))
         .args([
             "sweep",
             "--case",
