@@ -871,7 +871,7 @@ fn the_time_limit_ends_a_solve_and_a_sweep_with_status_1_and_the_last_iterate() 
     assert!(
         summary["sweep"]["robust_error"].is_array() || summary["robust"]["failure"].is_string()
     );
-    let o = desens(&["solve", "--case", "mass-spring", "--time-limit", "-1"]);
+    let o = desens(&["solve", "--case", "mass-spring", "--time-limit", "0"]);
     assert_input_error(&o, "time limit");
 }
 
