@@ -614,7 +614,7 @@ fn sigterm_ends_a_run_cleanly_and_keeps_the_folder() {
     let o = desens(&["solve", "--case", "mass-spring", "--out", s(&out)]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let before = std::fs::read(out.join("solution.json")).expect("plan");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_desens"))
+    let child = Command::new(env!("CARGO_BIN_EXE_desens"))
         .args([
             "sweep",
             "--case",
@@ -871,7 +871,7 @@ fn the_time_limit_ends_a_solve_and_a_sweep_with_status_1_and_the_last_iterate() 
     assert!(
         summary["sweep"]["robust_error"].is_array() || summary["robust"]["failure"].is_string()
     );
-    let o = desens(&["solve", "--case", "mass-spring", "--time-limit", "-1"]);
+    let o = desens(&["solve", "--case", "mass-spring", "--time-limit", "0"]);
     assert_input_error(&o, "time limit");
 }
 
