@@ -6,13 +6,13 @@
 
 pub use crate::collocation::CollocationError;
 pub use crate::continuation::ContinuationError;
+pub use crate::format::num;
 pub use crate::integrate::IntegrationError;
 pub use crate::nonlinear::NonlinearError;
 pub use crate::pmp::PmpError;
 pub use crate::problem::ProblemError;
 pub use crate::shooting::ShootingError;
 pub use crate::simulate::SimulationError;
-pub use crate::format::num;
 
 /// Failures to read, parse or write a file: a problem file, a saved solution, an output
 /// (the I/O layer). Every variant names the file.

@@ -317,7 +317,9 @@ pub enum NonlinearError {
 }
 
 /// Which solver [`solve`] uses.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 pub enum NonlinearMethod {
     /// [`Newton`] with backtracking Armijo line search.
     #[default]
@@ -327,7 +329,9 @@ pub enum NonlinearMethod {
 }
 
 /// How [`Newton`] damps its steps.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default, schemars::JsonSchema,
+)]
 pub enum Globalization {
     /// Backtracking Armijo line search on `½‖r‖₂²`.
     Armijo,

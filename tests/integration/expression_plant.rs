@@ -150,8 +150,8 @@ fn ad_derivatives_of_an_expression_plant_match_finite_differences() {
         }
     }
     // Second derivative of the running cost in u by nested duals: 2.
-    let ud = [Dual::new(Dual::new(0.8, 1.0), Dual::new(1.0, 0.0))];
-    let xd = [Dual::from(Dual::from(0.4)), Dual::from(Dual::from(-0.35))];
+    let ud: [Dual<Dual<f64>>; 1] = [Dual::new(Dual::new(0.8, 1.0), Dual::new(1.0, 0.0))];
+    let xd: [Dual<Dual<f64>>; 2] = [Dual::from(Dual::from(0.4)), Dual::from(Dual::from(-0.35))];
     let l = plant.running_cost(t, &xd, &ud);
     assert!((l.eps.eps - 2.0).abs() < 1e-14);
     assert!((plant.terminal_cost(&x) - 0.16 * -0.35).abs() < 1e-15);
@@ -413,8 +413,8 @@ proptest! {
             if let Ok(plant) = random_plant(&v) {
                 let mut dx = [0.0; 2];
                 plant.dynamics(0.3, &[0.5, -1.5], &[0.25], &[2.0], &mut dx);
-                let mut dd = [Dual::from(Dual::from(0.0)); 2];
-                let xd = [Dual::new(Dual::new(0.5, 1.0), Dual::new(1.0, 0.0)), Dual::from(Dual::from(-1.5))];
+                let mut dd: [Dual<Dual<f64>>; 2] = [Dual::from(Dual::from(0.0)); 2];
+                let xd: [Dual<Dual<f64>>; 2] = [Dual::new(Dual::new(0.5, 1.0), Dual::new(1.0, 0.0)), Dual::from(Dual::from(-1.5))];
                 plant.dynamics(0.3, &xd, &[Dual::from(Dual::from(0.25))], &[Dual::from(Dual::from(2.0))], &mut dd);
                 // The AD value is the plain value.
                 prop_assert!(dd[0].re.re == dx[0] || (dd[0].re.re.is_nan() && dx[0].is_nan()));

@@ -4,13 +4,13 @@
 
 mod analysis;
 mod bad_input;
+mod cart_friction;
 mod cli;
 mod closed_form;
 mod collocation;
 mod event_sensitivity;
+mod expression_plant;
 mod mathematics;
 mod no_panic;
 mod test_case_one;
 mod test_case_two;
-mod expression_plant;
-mod cart_friction;

@@ -120,7 +120,9 @@ fn main() -> ExitCode {
         Command::Schema => {
             println!(
                 "{}",
-                String::from_utf8_lossy(&commands::solve::json_bytes(&desens::problem_file::json_schema()))
+                String::from_utf8_lossy(&commands::solve::json_bytes(
+                    &desens::problem_file::json_schema()
+                ))
             );
             Ok(())
         }

@@ -364,7 +364,11 @@ pub(crate) fn sweep_command(args: &SweepArgs) -> Result<(), Failure> {
     let deadline = deadline(&args.problem, Some(&spec))?;
     let progress = Progress::new(&args.problem);
     // Cheap checks of the sweep's own arguments before the output folder is locked.
-    if let Some(parameter) = args.parameter.clone().or_else(|| spec.uncertain_parameter()) {
+    if let Some(parameter) = args
+        .parameter
+        .clone()
+        .or_else(|| spec.uncertain_parameter())
+    {
         sweep_values(&spec, &parameter, args.from, args.to, args.points)?;
     }
     window_length(&spec, args.window)?;
