@@ -25,6 +25,7 @@
 //! | [`collocation`] | Lobatto IIIA collocation with residual control and mesh refinement (as `solve_bvp`) |
 //! | [`continuation`] | adaptive homotopy driver that keeps the last good solution |
 //! | [`robust`] | nominal solve, embedding, and the σ-ramp of `S(tf)` to the robust plan |
+//! | [`range`] | robust over an interval: second-order desensitization, ensemble (multi-model) and minimax plans, vibration-limited designs, redundant terminal conditions |
 //! | [`solution`] | dense output of `x, S, λ, u`, cost, residuals, counters; serde, with structural validation on reading |
 //! | [`simulate`] | feed-forward evaluation of a plan on a perturbed plant |
 //! | [`analysis`] | robustness analysis: residual vibration, energy sensitivity (forward and adjoint), spectra, parallel sweeps, Monte Carlo, ZV/ZVD shapers |
@@ -85,6 +86,7 @@ pub mod plant;
 pub mod pmp;
 pub mod problem;
 pub mod problem_file;
+pub mod range;
 pub mod robust;
 pub mod shooting;
 pub mod simulate;
