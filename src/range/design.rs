@@ -99,7 +99,7 @@ pub fn pareto_front<P, S, M>(
 ) -> Result<Vec<(EnsemblePlan<P>, ParetoPoint)>, RangeError>
 where
     P: Plant + Clone,
-    S: BvpSolver,
+    S: BvpSolver<Error = crate::error::Error>,
     M: Fn(&EnsemblePlan<P>) -> Result<RangeResiduals, RangeError>,
 {
     let mut out: Vec<(EnsemblePlan<P>, ParetoPoint)> = Vec::with_capacity(weights.len());
@@ -125,7 +125,7 @@ pub fn vibration_limited<P, S, M>(
 ) -> Result<VibrationLimitedPlan<P>, RangeError>
 where
     P: Plant + Clone,
-    S: BvpSolver,
+    S: BvpSolver<Error = crate::error::Error>,
     M: Fn(&EnsemblePlan<P>) -> Result<RangeResiduals, RangeError>,
 {
     if !(limit > 0.0 && limit.is_finite()) {
@@ -225,7 +225,7 @@ pub fn cost_limited<P, S>(
 ) -> Result<EnsemblePlan<P>, RangeError>
 where
     P: Plant + Clone,
-    S: BvpSolver,
+    S: BvpSolver<Error = crate::error::Error>,
 {
     if !(budget >= start.cost && budget.is_finite()) {
         return Err(RangeError::InvalidOption {

@@ -392,7 +392,7 @@ impl<P: Plant + Clone> EnsemblePlan<P> {
 
     /// The same penalty plan at another weight, by continuation from this one (geometric in
     /// the weight when both are positive).
-    pub fn with_weight<S: BvpSolver>(
+    pub fn with_weight<S: BvpSolver<Error = crate::error::Error>>(
         &self,
         weight: f64,
         solver: &S,
@@ -472,7 +472,7 @@ fn finish<P: Plant + Clone>(
 
 /// Solves the ensemble plan of `base` over `range` by continuation from the converged nominal
 /// plan `nominal` of `base.nominal()` (module docs). Every solve runs on `solver`.
-pub fn solve_ensemble<P: Plant + Clone, S: BvpSolver>(
+pub fn solve_ensemble<P: Plant + Clone, S: BvpSolver<Error = crate::error::Error>>(
     base: &Problem<P>,
     nominal: &Solution,
     range: &RangeSpec,

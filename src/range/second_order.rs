@@ -177,7 +177,7 @@ impl<P: Plant + Clone> SecondOrderPlan<P> {
 /// conditions and parameter values are used): nominal plan, first-order plan by the σ-ramp,
 /// then the second-order plan by a second σ-ramp from the first-order one. Every solve runs on
 /// `solver`; the embeddings on `MultipleShooting::default()`'s nodes.
-pub fn solve_second_order<P: Plant + Clone, S: BvpSolver>(
+pub fn solve_second_order<P: Plant + Clone, S: BvpSolver<Error = crate::error::Error>>(
     base: &Problem<P>,
     parameter: &str,
     solver: &S,
