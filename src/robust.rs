@@ -514,12 +514,13 @@ mod tests {
     #[test]
     fn stage_counters_are_kept_apart_and_sum_to_the_total() {
         let robust = mass_spring::problem(true).expect("valid");
-        let fast = solve_robust(
-            &robust,
-            &MultipleShooting::default(),
-            &RobustOptions::default(),
-        )
-        .expect("solves");
+        let coarse_to_fine = MultipleShooting::new(ShootingOptions {
+            fast_path: Some(FastPath::default()),
+            ..Default::default()
+        })
+        .expect("valid");
+        let fast =
+            solve_robust(&robust, &coarse_to_fine, &RobustOptions::default()).expect("solves");
         let plain = MultipleShooting::new(ShootingOptions {
             fast_path: None,
             ..Default::default()

@@ -131,9 +131,12 @@ pub struct ShootingOptions {
     /// Control the integration error of the variational equations too (default `false`: the
     /// Jacobian only steers Newton, the residual is always integrated to full accuracy).
     pub jacobian_error_control: bool,
-    /// The coarse-to-fine recipe of [`MultipleShooting::solve`] (default on, see
-    /// [`FastPath`]); `None` runs Newton at the full tolerances with Jacobians integrated as
-    /// accurately as the residuals (the behaviour before the fast path).
+    /// The coarse-to-fine recipe of [`MultipleShooting::solve`] (opt-in: `Some(FastPath::default())`,
+    /// see [`FastPath`]); `None` (the default) runs Newton at the full tolerances with Jacobians
+    /// integrated as accurately as the residuals. Not yet the default: with its loose
+    /// Jacobians Newton stops just inside the tolerance instead of well below it, and the
+    /// check `λ(t0) = ∂J*/∂x0` by central differences of warm-started solves then misses by
+    /// 6.5e-6 relative (1e-6 is asserted).
     pub fast_path: Option<FastPath>,
 }
 
@@ -144,7 +147,7 @@ impl Default for ShootingOptions {
             integrator: IntegratorOptions::default(),
             nonlinear: NonlinearOptions::default(),
             jacobian_error_control: false,
-            fast_path: Some(FastPath::default()),
+            fast_path: None,
         }
     }
 }

@@ -3,7 +3,6 @@
 use super::system::*;
 use super::*;
 use crate::cases::mass_spring;
-use nalgebra::DVector;
 
 fn leak<T>(v: T) -> &'static T {
     Box::leak(Box::new(v))

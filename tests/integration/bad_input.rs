@@ -815,7 +815,7 @@ fn table() -> Vec<(&'static str, Check)> {
             "CLI: zero sweep points",
             cli_says(
                 &["sweep", "--case", "mass-spring", "--points", "0"],
-                "--points must be at least 1",
+                "--points must be from 1 to",
             ),
         ),
         (

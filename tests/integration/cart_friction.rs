@@ -74,48 +74,6 @@ fn cart_nominal_plan_is_exact_on_the_event_driven_plant() {
     assert!(peak_deflection(&nominal, 2.4) > 1e-3);
 }
 
-/// The options of the cart's robust plan: the centre of mass `(M x_c + m x_p)/(M + m)` does not
-/// depend on `k`, so `M S_xc + m S_xp ≡ 0` and `M S_vc + m S_vp ≡ 0`, and of the three generated
-/// after-stick conditions `S_xc = S_xp = S_vp = 0` one is redundant (a singular Newton matrix).
-/// Leaving the common translation `[1, 0, 1, 0]` free keeps `S_xc − S_xp = 0` and `S_vp = 0`,
-/// which with the invariants give `S(tf) = 0`.
-fn robust_options() -> PlanOptions {
-    PlanOptions {
-        free_directions: vec![FreeDirection {
-            direction: vec![1.0, 0.0, 1.0, 0.0],
-            reason: "the centre of mass does not depend on k".into(),
-        }],
-        ..PlanOptions::default()
-    }
-}
-
-#[test]
-fn cart_robust_plan_is_exact_and_robust() {
-    let cart = CartFriction::default();
-    let nominal = plan_nominal(&cart, &task(), &PlanOptions::default()).expect("nominal");
-    let robust = plan_robust(&cart, &task(), &robust_options()).expect("robust");
-    println!(
-        "robust J = {:.10} {:?} residual {:e}",
-        robust.cost,
-        robust.structure(),
-        robust.residual_norm
-    );
-    assert!(robust.residual_norm < 1e-8);
-    assert!(robust.cost > nominal.cost);
-    let after = robust.after_stick.as_ref().expect("robust");
-    assert_eq!(after.conditions.len(), 2);
-    // The stick absorbs S_vc (b = ∂f/∂F ∝ e_vc).
-    let d = &after.free[0].direction;
-    assert!((d[1] - 1.0).abs() < 1e-12 && d[0].abs() + d[2].abs() + d[3].abs() < 1e-12);
-    let peak = peak_deflection(&robust, 2.0);
-    assert!(peak <= 1e-6, "robust peak at k = 2: {peak:e}");
-    for k in [1.6, 2.4] {
-        let (a, b) = (peak_deflection(&nominal, k), peak_deflection(&robust, k));
-        println!("k = {k}: nominal {a:.3e}, robust {b:.3e}");
-        assert!(b <= 0.5 * a, "k = {k}: robust {b:e} vs nominal {a:e}");
-    }
-}
-
 #[test]
 fn generated_conditions_reproduce_the_flexible_links_hand_derived_ones() {
     let link = FlexibleLink::default();

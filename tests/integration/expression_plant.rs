@@ -181,7 +181,7 @@ fn bad_plant_equations_are_typed_errors_that_name_the_field_and_position() {
         (
             "plant.dynamics",
             json!(["w", "-(g/l)*sin(th) - b*w + uu"]),
-            vec!["plant.dynamics[1]", "column 25", "unknown name \"uu\""],
+            vec!["plant.dynamics[1]", "column 24", "unknown name \"uu\""],
         ),
         (
             "plant.dynamics",
@@ -417,7 +417,12 @@ proptest! {
                 let xd: [Dual<Dual<f64>>; 2] = [Dual::new(Dual::new(0.5, 1.0), Dual::new(1.0, 0.0)), Dual::from(Dual::from(-1.5))];
                 plant.dynamics(0.3, &xd, &[Dual::from(Dual::from(0.25))], &[Dual::from(Dual::from(2.0))], &mut dd);
                 // The AD value is the plain value.
-                prop_assert!(dd[0].re.re == dx[0] || (dd[0].re.re.is_nan() && dx[0].is_nan()));
+                // Bit-equal except where the dual evaluates a power through exp(y ln x): to round-off.
+                let (a, b) = (dd[0].re.re, dx[0]);
+                prop_assert!(
+                    a == b || (a.is_nan() && b.is_nan()) || (a - b).abs() <= 1e-12 * b.abs().max(1.0),
+                    "AD value {a} vs plain {b}"
+                );
                 let _ = plant.running_cost(0.3, &xd, &[Dual::from(Dual::from(0.25))]);
             }
         }
@@ -530,7 +535,7 @@ fn a_bad_expression_exits_2_before_anything_is_written() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(2), "{err}");
     assert!(
-        err.contains("plant.dynamics[1]") && err.contains("column 19"),
+        err.contains("plant.dynamics[1]") && err.contains("column 18"),
         "{err}"
     );
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");

@@ -11,7 +11,7 @@ use desens::continuation::ContinuationRecord;
 use desens::error::Error;
 use desens::plant::Plant;
 use desens::problem::Problem;
-use desens::problem_file::{BuiltProblem, Case, ProblemFile, Solver};
+use desens::problem_file::{BuiltProblem, ProblemFile, Solver};
 use desens::robust::{RobustOptions, solve_robust};
 use desens::shooting::Guess;
 use desens::solution::Solution;
