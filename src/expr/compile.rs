@@ -111,8 +111,15 @@ fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
     }
 }
 
-/// `a^b` for a variable exponent: `exp(b ln a)`, with the real power's value.
+/// `a^b` for a variable exponent: `exp(b ln a)`, with the real power's value. A negative base
+/// with an integer exponent is `a^n` (as `f64::powf` gives it), so that the AD value equals the
+/// plain value; its derivative in the exponent is taken as 0 there (the power is not real
+/// for the neighbouring non-integer exponents).
 fn power<T: Scalar>(a: T, b: T) -> T {
+    let n = b.re();
+    if a.re() < 0.0 && n.is_finite() && n == n.round() && n.abs() <= f64::from(i32::MAX) {
+        return a.powi(n as i32);
+    }
     a.powd(b)
 }
 
