@@ -117,8 +117,14 @@ fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
 /// for the neighbouring non-integer exponents).
 fn power<T: Scalar>(a: T, b: T) -> T {
     let n = b.re();
-    if a.re() < 0.0 && n.is_finite() && n == n.round() && n.abs() <= f64::from(i32::MAX) {
-        return a.powi(n as i32);
+    if a.re() < 0.0 && n.is_finite() && n == n.round() {
+        if n.abs() <= f64::from(i32::MAX) {
+            return a.powi(n as i32);
+        }
+        // A huge integer exponent: |a|^n with the sign of (-1)^n (every such f64 above 2^53 is
+        // even), as `f64::powf` evaluates it.
+        let magnitude = (-a).powf(n);
+        return if n % 2.0 == 0.0 { magnitude } else { -magnitude };
     }
     a.powd(b)
 }

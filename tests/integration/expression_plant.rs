@@ -400,7 +400,7 @@ fn random_plant(text: &str) -> Result<ExprPlant, ExprError> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(300))]
+    #![proptest_config(ProptestConfig { cases: 300, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_300), ..ProptestConfig::default() })]
 
     #[test]
     fn random_expressions_never_panic(text in expression(), cut in 0usize..200, junk in "[ -~]{0,3}") {

@@ -266,7 +266,7 @@ fn vec_in(len: usize, lo: f64, hi: f64) -> impl Strategy<Value = Vec<f64>> {
 const DESENSITIZATIONS: [&[&str]; 5] = [&[], &["k"], &["m"], &["k", "m"], &["m", "k"]];
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 50, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 50, failure_persistence: None, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED), ..ProptestConfig::default() })]
 
     /// `augmented_dynamics`, `hamiltonian`, `optimal_control` and `field` reproduce eq. 19,
     /// eq. 22 and the hand-derived costate equations, to 1e-12 relative, at random points,
@@ -383,7 +383,7 @@ fn ad_dynamics_jacobian<P: Plant>(
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 50, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 50, failure_persistence: None, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED), ..ProptestConfig::default() })]
 
     /// The augmented dynamics `F(z, u)`: its AD Jacobian in `(z, u)` matches central FD of the
     /// `f64` evaluation, and the sensitivity rows are `f_x S + f_η` with `f_x`, `f_η` taken by

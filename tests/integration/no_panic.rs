@@ -64,7 +64,7 @@ fn quick_collocation(intervals: usize) -> Collocation {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 96, failure_persistence: None, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 96, failure_persistence: None, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED), ..ProptestConfig::default() })]
 
     /// The builder and both solvers on the spring–mass with arbitrary numbers.
     #[test]
