@@ -296,37 +296,69 @@ pub enum IntegrationError {
     #[error(
         "invalid integration interval: t_start = {t_start:e}, t_end = {t_end:e} (need finite t_start < t_end)"
     )]
-    InvalidInterval { t_start: f64, t_end: f64 },
+    InvalidInterval {
+        /// Start of the interval.
+        t_start: f64,
+        /// End of the interval.
+        t_end: f64,
+    },
     /// The field has dimension 0.
     #[error("the vector field has dimension 0")]
     ZeroDimension,
     /// An input has the wrong size.
     #[error("dimension mismatch in {what}: expected {expected}, found {found}")]
     DimensionMismatch {
+        /// The input.
         what: &'static str,
+        /// Its expected length.
         expected: usize,
+        /// Its length.
         found: usize,
     },
     /// An input (`y_start` or `directions`) holds NaN or an infinity.
     #[error("non-finite value in input {what}")]
-    NonFiniteInput { what: &'static str },
+    NonFiniteInput {
+        /// The input.
+        what: &'static str,
+    },
     /// The field produced NaN or an infinity (at `time`, the first time it did) and the
     /// integration could not proceed, or the end state is not finite.
     #[error("the vector field produced a non-finite value at t = {time}")]
-    NonFinite { time: f64 },
+    NonFinite {
+        /// The time of the first non-finite value.
+        time: f64,
+    },
     /// The step size fell below diffsol's minimum.
     #[error("step size too small at t = {time}")]
-    StepSizeTooSmall { time: f64 },
+    StepSizeTooSmall {
+        /// The solver's time.
+        time: f64,
+    },
     /// The step budget ran out.
     #[error("maximum number of steps ({max_steps}) reached at t = {time}")]
-    TooManySteps { time: f64, max_steps: usize },
+    TooManySteps {
+        /// The solver's time.
+        time: f64,
+        /// The step budget.
+        max_steps: usize,
+    },
     /// An option is out of range.
     #[error("invalid option {name} = {value}")]
-    InvalidOption { name: &'static str, value: String },
+    InvalidOption {
+        /// The option.
+        name: &'static str,
+        /// Its value, formatted.
+        value: String,
+    },
     /// Any other diffsol failure (repeated error-test or Newton failures, …), with diffsol's
     /// message; `time` is the solver's time when it failed.
     #[error("solver failure at t = {time}: {message}")]
-    Solver { time: f64, message: String },
+    Solver {
+        /// The solver's time.
+        time: f64,
+        /// diffsol's message.
+        message: String,
+    },
 }
 
 /// Work and health of the closures given to diffsol.
