@@ -43,7 +43,6 @@ fn solve(file: &ProblemFile) -> Solution {
         CaseProblem::MassSpring(p) => go!(p),
         CaseProblem::FlexibleLink(p) => go!(p),
         CaseProblem::Equations(p) => go!(p),
-        _ => unreachable!(),
     };
     assert!(s.converged(), "{:?}", s.termination);
     s
