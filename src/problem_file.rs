@@ -46,7 +46,9 @@ use crate::cases::mass_spring::{self, MassSpring};
 use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
 use crate::continuation::ContinuationOptions;
 use crate::error::{Error, FileError, ProblemError};
-use crate::expr::{Equations, ExprError, ExprErrorKind, ExprPlant};
+use crate::expr::{
+    Equations, ExprError, ExprPlant, FrictionEquations, FrictionLevel, linear_output,
+};
 use crate::integrate::{IntegratorOptions, Method};
 use crate::nonlinear::NonlinearOptions;
 use crate::plant::Plant;
@@ -59,6 +61,9 @@ use serde::{Deserialize, Serialize, Serializer};
 use std::collections::BTreeMap;
 use std::fmt;
 use std::path::Path;
+
+mod friction;
+pub use friction::{FrictionFileError, FrictionProblem, SavedArc, SavedFrictionPlan};
 
 /// The built-in plants a problem file can name.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -177,6 +182,128 @@ impl From<FrictionSpec> for Friction {
     }
 }
 
+/// The `friction` field of a plant: a smoothed model (the flexible link) or an exact friction
+/// block (a plant given as equations). Told apart by their keys: `tanh` or `sqrt` is a smoothed
+/// model, anything else is read as an exact block.
+#[derive(Clone, Debug, PartialEq, Serialize, schemars::JsonSchema)]
+#[serde(untagged)]
+pub enum PlantFriction {
+    /// A smoothed friction model of the flexible link.
+    Smoothed(FrictionSpec),
+    /// Exact Coulomb friction with stiction in plant equations.
+    Exact(ExactFrictionSpec),
+}
+
+impl<'de> Deserialize<'de> for PlantFriction {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let value = serde_json::Value::deserialize(d)?;
+        let smoothed = value
+            .as_object()
+            .is_some_and(|m| m.contains_key("tanh") || m.contains_key("sqrt"));
+        // Re-read with the path inside the block, so that the message names the field.
+        fn inner<T: serde::de::DeserializeOwned, E: de::Error>(
+            v: serde_json::Value,
+        ) -> Result<T, E> {
+            serde_path_to_error::deserialize(v).map_err(|e| {
+                let path = e.path().to_string();
+                if path == "." {
+                    E::custom(e.into_inner())
+                } else {
+                    E::custom(format_args!("{path}: {}", e.into_inner()))
+                }
+            })
+        }
+        if smoothed {
+            inner(value).map(PlantFriction::Smoothed)
+        } else {
+            inner(value).map(PlantFriction::Exact)
+        }
+    }
+}
+
+/// A friction level in a problem file: a number or the name of a declared parameter.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LevelSpec(pub FrictionLevel);
+
+impl Serialize for LevelSpec {
+    fn serialize<S: Serializer>(&self, serializer: S) -> Result<S::Ok, S::Error> {
+        match &self.0 {
+            FrictionLevel::Value(v) => serializer.serialize_f64(*v),
+            FrictionLevel::Parameter(p) => serializer.serialize_str(p),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for LevelSpec {
+    fn deserialize<D: Deserializer<'de>>(deserializer: D) -> Result<Self, D::Error> {
+        struct LevelVisitor;
+        impl Visitor<'_> for LevelVisitor {
+            type Value = LevelSpec;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str("a number or the name of a parameter")
+            }
+            fn visit_f64<E: de::Error>(self, v: f64) -> Result<Self::Value, E> {
+                Ok(LevelSpec(FrictionLevel::Value(v)))
+            }
+            fn visit_i64<E: de::Error>(self, v: i64) -> Result<Self::Value, E> {
+                Ok(LevelSpec(FrictionLevel::Value(v as f64)))
+            }
+            fn visit_u64<E: de::Error>(self, v: u64) -> Result<Self::Value, E> {
+                Ok(LevelSpec(FrictionLevel::Value(v as f64)))
+            }
+            fn visit_str<E: de::Error>(self, v: &str) -> Result<Self::Value, E> {
+                Ok(LevelSpec(FrictionLevel::Parameter(v.to_string())))
+            }
+        }
+        deserializer.deserialize_any(LevelVisitor)
+    }
+}
+
+impl schemars::JsonSchema for LevelSpec {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "FrictionLevel".into()
+    }
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "description": "A force level [N]: a number, or the name of a declared parameter (so that it may be uncertain).",
+            "oneOf": [{ "type": "number" }, { "type": "string" }]
+        })
+    }
+}
+
+/// Exact Coulomb friction with stiction in a plant given as equations (see
+/// [`crate::expr::ExprFrictionPlant`]): the dynamics name the friction force `force`; the
+/// library applies `±Fc` while the slip velocity is nonzero and the holding force (up to `Fs`)
+/// while it is zero. With it `desens solve` plans with exact friction
+/// ([`crate::friction::plan`]) and `desens simulate` evaluates plans on the event-driven
+/// stick–slip plant.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ExactFrictionSpec {
+    /// The slip-velocity state (the relative velocity of the sliding surfaces).
+    pub slip_velocity: String,
+    /// The Coulomb level `Fc > 0` (the force while sliding): a number or a parameter name.
+    pub coulomb: LevelSpec,
+    /// The stiction level `Fs ≥ Fc` (the largest holding force): a number or a parameter name
+    /// (default: the Coulomb level).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stiction: Option<LevelSpec>,
+    /// The name of the friction force in `dynamics` (it must appear in the slip velocity's
+    /// dynamics, affinely, and nowhere in the costs).
+    pub force: String,
+}
+
+impl From<&ExactFrictionSpec> for FrictionEquations {
+    fn from(s: &ExactFrictionSpec) -> Self {
+        FrictionEquations {
+            slip_velocity: s.slip_velocity.clone(),
+            coulomb: s.coulomb.0.clone(),
+            stiction: s.stiction.as_ref().map(|l| l.0.clone()),
+            force: s.force.clone(),
+        }
+    }
+}
+
 /// The plant of a problem file: a built-in [`Case`] (`case`, with `parameters` overriding its
 /// nominal values), or a plant given as equations (`states`, `controls`, `parameters` declaring
 /// every parameter with its nominal value, `dynamics`, `running_cost`, `terminal_cost`; see
@@ -208,13 +335,17 @@ pub struct PlantSpec {
     /// Equations: the terminal cost `φ(x(tf))` (default 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub terminal_cost: Option<String>,
-    /// Equations: the state whose residual vibration `sweep` and `simulate` measure (default
-    /// the first state).
+    /// Equations: the output whose residual vibration `sweep` and `simulate` measure: a state
+    /// name or a linear combination of the states such as `"x_c - x_p"` (default the first
+    /// state).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub output: Option<String>,
-    /// Friction model (flexible link only; default [`FrictionSpec::default`]).
+    /// Friction: a smoothed model for the flexible link (`{"tanh": {"eps": 2}}`, default
+    /// [`FrictionSpec::default`]), or, for a plant given as equations, an exact Coulomb friction
+    /// force with stiction (`{"slip_velocity": …, "coulomb": …, "stiction": …, "force": …}`,
+    /// [`ExactFrictionSpec`]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub friction: Option<FrictionSpec>,
+    pub friction: Option<PlantFriction>,
 }
 
 impl PlantSpec {
@@ -231,8 +362,24 @@ impl PlantSpec {
             output: None,
             friction: match case {
                 Case::MassSpring => None,
-                Case::FlexibleLink => Some(FrictionSpec::default()),
+                Case::FlexibleLink => Some(PlantFriction::Smoothed(FrictionSpec::default())),
             },
+        }
+    }
+
+    /// The smoothed friction model, if that is what `friction` gives.
+    pub fn smoothed_friction(&self) -> Option<FrictionSpec> {
+        match &self.friction {
+            Some(PlantFriction::Smoothed(f)) => Some(*f),
+            _ => None,
+        }
+    }
+
+    /// The exact friction block, if that is what `friction` gives.
+    pub fn exact_friction(&self) -> Option<&ExactFrictionSpec> {
+        match &self.friction {
+            Some(PlantFriction::Exact(f)) => Some(f),
+            _ => None,
         }
     }
 
@@ -244,10 +391,10 @@ impl PlantSpec {
     /// The equations of a plant given as equations, checked for the fields that must or must
     /// not be there ([`ExprError::MissingField`], [`ExprError::NotApplicable`]).
     pub fn equations(&self) -> Result<Equations, ExprError> {
-        if self.friction.is_some() {
+        if self.smoothed_friction().is_some() {
             return Err(ExprError::NotApplicable {
                 field: "plant.friction",
-                reason: "a plant given as equations writes its friction in its dynamics",
+                reason: "a smoothed friction model is for the flexible link; a plant given as equations writes a smoothed friction in its dynamics, or gives an exact friction block {\"slip_velocity\", \"coulomb\", \"stiction\", \"force\"}",
             });
         }
         if self.states.is_empty() {
@@ -281,6 +428,12 @@ impl PlantSpec {
 
     /// Rejects the equation fields on a built-in case.
     fn check_case_fields(&self) -> Result<(), ExprError> {
+        if self.exact_friction().is_some() {
+            return Err(ExprError::NotApplicable {
+                field: "plant.friction",
+                reason: "an exact friction block is for a plant given as equations (the flexible link plans exact friction with `--friction exact`)",
+            });
+        }
         let given: [(&'static str, bool); 6] = [
             ("plant.states", !self.states.is_empty()),
             ("plant.controls", !self.controls.is_empty()),
@@ -800,15 +953,7 @@ impl ProblemFile {
                 Some(name) => match self.plant.states.iter().position(|s| s == name) {
                     Some(i) => Output::State(i),
                     None => {
-                        return Err(ExprError::at(
-                            "plant.output",
-                            name,
-                            0,
-                            ExprErrorKind::UnknownName {
-                                name: name.clone(),
-                                available: self.plant.states.clone(),
-                            },
-                        ));
+                        Output::Linear(linear_output(name, &self.plant.states, "plant.output")?)
                     }
                 },
             },
@@ -888,7 +1033,7 @@ impl ProblemFile {
             if case == Case::FlexibleLink {
                 full.plant
                     .friction
-                    .get_or_insert_with(FrictionSpec::default);
+                    .get_or_insert_with(|| PlantFriction::Smoothed(FrictionSpec::default()));
             }
         }
         Ok(full)
@@ -935,6 +1080,17 @@ impl ProblemFile {
 
     /// The validated problem alone.
     pub fn problem(&self) -> Result<CaseProblem, ProblemError> {
+        if self.plant.case.is_none() && self.plant.exact_friction().is_some() {
+            // Checks the plant and the task first, so that their errors come before this one.
+            if let Err(Error::Problem(e)) = self.friction_problem() {
+                return Err(e);
+            }
+            return Err(ExprError::NotApplicable {
+                field: "plant.friction",
+                reason: "a plant with exact friction is planned arc by arc (ProblemFile::friction_problem): `desens solve` plans it and `desens simulate` evaluates the plan on the event-driven plant; `sweep` does not take it",
+            }
+            .into());
+        }
         let Some(case) = self.plant.case else {
             let plant = self.expression_plant()?;
             return Ok(CaseProblem::Equations(self.builder(plant).build()?));
@@ -953,7 +1109,7 @@ impl ProblemFile {
                 Ok(CaseProblem::MassSpring(self.builder(plant).build()?))
             }
             Case::FlexibleLink => {
-                let friction: Friction = self.plant.friction.unwrap_or_default().into();
+                let friction: Friction = self.plant.smoothed_friction().unwrap_or_default().into();
                 friction.validate()?;
                 let plant = FlexibleLink {
                     c: p[0],

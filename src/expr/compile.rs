@@ -16,6 +16,7 @@ enum Op {
     Control(usize),
     Param(usize),
     Time,
+    Friction,
     Neg,
     Add,
     Sub,
@@ -51,6 +52,8 @@ pub(crate) struct Env<'a, T> {
     pub x: &'a [T],
     pub u: &'a [T],
     pub p: &'a [T],
+    /// The friction force (read only by plants with exact friction).
+    pub f: T,
 }
 
 fn unary<T: Scalar>(f: Func, a: T) -> T {
@@ -124,7 +127,11 @@ fn power<T: Scalar>(a: T, b: T) -> T {
         // A huge integer exponent: |a|^n with the sign of (-1)^n (every such f64 above 2^53 is
         // even), as `f64::powf` evaluates it.
         let magnitude = (-a).powf(n);
-        return if n % 2.0 == 0.0 { magnitude } else { -magnitude };
+        return if n % 2.0 == 0.0 {
+            magnitude
+        } else {
+            -magnitude
+        };
     }
     a.powd(b)
 }
@@ -164,13 +171,18 @@ pub(crate) fn fold(node: Node) -> Node {
 
 /// The polynomial degree of `node` in the controls; `None` when it is not a polynomial in them.
 pub(crate) fn control_degree(node: &Node) -> Option<u32> {
+    degree(node, &|v| matches!(v, Var::Control(_)))
+}
+
+/// The polynomial degree of `node` in the variables `of` selects; `None` when it is not a
+/// polynomial in them.
+pub(crate) fn degree(node: &Node, of: &dyn Fn(Var) -> bool) -> Option<u32> {
     match node {
         Node::Num(_) => Some(0),
-        Node::Var(Var::Control(_)) => Some(1),
-        Node::Var(_) => Some(0),
-        Node::Neg(a) => control_degree(a),
+        Node::Var(v) => Some(u32::from(of(*v))),
+        Node::Neg(a) => degree(a, of),
         Node::Bin(op, a, b) => {
-            let (da, db) = (control_degree(a)?, control_degree(b)?);
+            let (da, db) = (degree(a, of)?, degree(b, of)?);
             match op {
                 BinOp::Add | BinOp::Sub => Some(da.max(db)),
                 BinOp::Mul => da.checked_add(db),
@@ -179,7 +191,7 @@ pub(crate) fn control_degree(node: &Node) -> Option<u32> {
             }
         }
         Node::Call(f, args) => {
-            let degrees: Option<Vec<u32>> = args.iter().map(control_degree).collect();
+            let degrees: Option<Vec<u32>> = args.iter().map(|a| degree(a, of)).collect();
             let degrees = degrees?;
             if degrees.iter().all(|&d| d == 0) {
                 Some(0)
@@ -232,6 +244,7 @@ impl Emitter {
             Node::Var(Var::Control(i)) => self.push(Op::Control(*i)),
             Node::Var(Var::Param(i)) => self.push(Op::Param(*i)),
             Node::Var(Var::Time) => self.push(Op::Time),
+            Node::Var(Var::Friction) => self.push(Op::Friction),
             Node::Neg(a) => {
                 self.emit(a);
                 self.reduce(Op::Neg, 1);
@@ -375,6 +388,10 @@ impl Program {
                     stack[top] = T::from(env.t);
                     top += 1;
                 }
+                Op::Friction => {
+                    stack[top] = env.f;
+                    top += 1;
+                }
                 Op::Neg => stack[top - 1] = -stack[top - 1],
                 Op::AddC(c) => stack[top - 1] += c,
                 Op::MulC(c) => stack[top - 1] *= c,
@@ -428,6 +445,7 @@ mod tests {
             x: &[x],
             u: &[u],
             p: &[3.0],
+            f: 0.0,
         };
         Program::compile(&node).expect("compiles").eval(&env)
     }

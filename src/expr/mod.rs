@@ -45,12 +45,14 @@
 //! * `terminal_cost` is a function of the states only (no `t`, no controls).
 
 mod compile;
+mod friction;
 pub mod parse;
 mod plant;
 
 pub use compile::{MAX_STACK, Program};
+pub use friction::{ExprFrictionPlant, FrictionEquations, FrictionLevel};
 pub use parse::{BinOp, Node, parse};
-pub use plant::{Equations, ExprPlant};
+pub use plant::{Equations, ExprPlant, linear_output};
 
 use std::fmt;
 
@@ -65,6 +67,8 @@ pub enum Var {
     Param(usize),
     /// The time `t`.
     Time,
+    /// The friction force `F` of a plant with exact friction ([`ExprFrictionPlant`]).
+    Friction,
 }
 
 /// The functions of the language.
@@ -220,6 +224,11 @@ pub enum ExprErrorKind {
         /// Arguments given.
         found: usize,
     },
+    /// An output that is not a linear combination of the states.
+    #[error(
+        "not a linear combination of the states (c1*x1 + c2*x2 + …, constant coefficients, no constant term)"
+    )]
+    NotLinear,
     /// The expression nests too deeply or needs too large a stack.
     #[error("the expression nests too deeply (limit {limit})")]
     TooDeep {
@@ -313,6 +322,14 @@ pub enum ExprError {
         /// The declared parameters.
         declared: Vec<String>,
     },
+    /// A friction block that does not fit the equations (see [`ExprFrictionPlant`]).
+    #[error("{field}: {reason}")]
+    Friction {
+        /// The field, e.g. `plant.friction.stiction`.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
     /// A field that an equation plant needs is missing.
     #[error("{field}: required for a plant given as equations")]
     MissingField {
@@ -353,6 +370,7 @@ impl fmt::Display for Var {
             Var::Control(i) => write!(f, "u[{i}]"),
             Var::Param(i) => write!(f, "p[{i}]"),
             Var::Time => f.write_str("t"),
+            Var::Friction => f.write_str("F"),
         }
     }
 }

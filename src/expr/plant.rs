@@ -1,7 +1,7 @@
 //! [`ExprPlant`]: a [`Plant`] compiled from [`Equations`].
 
 use super::compile::{Env, Program, control_degree, fold};
-use super::parse::parse;
+use super::parse::{Node, parse};
 use super::{ExprError, ExprErrorKind, Var, is_identifier, is_reserved};
 use crate::plant::{Plant, Scalar};
 
@@ -47,6 +47,7 @@ pub struct Equations {
 pub struct ExprPlant {
     equations: Equations,
     dynamics: Vec<Program>,
+    trees: Vec<Node>,
     running_cost: Program,
     terminal_cost: Option<Program>,
     control_affine: bool,
@@ -65,6 +66,17 @@ impl ExprPlant {
     /// Checks the names and compiles every expression. `prefix` names the plant's field in
     /// errors (`"plant"` gives `plant.dynamics[1]`).
     pub fn new(equations: &Equations, prefix: &str) -> Result<Self, ExprError> {
+        Self::compile(equations, prefix, None)
+    }
+
+    /// [`Self::new`], with `force` (a plant with exact friction) the name of the friction force:
+    /// it may appear in the dynamics only, and `t` may not appear at all (the planner's arcs run
+    /// on scaled time from 0).
+    pub(crate) fn compile(
+        equations: &Equations,
+        prefix: &str,
+        force: Option<&str>,
+    ) -> Result<Self, ExprError> {
         check_names(equations, prefix)?;
         if equations.dynamics.len() != equations.states.len() {
             return Err(ExprError::WrongNumberOfDynamics {
@@ -74,7 +86,7 @@ impl ExprPlant {
             });
         }
         let compile = |site: Site, field: String, text: &str| {
-            let node = parse(text, &|name| resolve(equations, site, name))
+            let node = parse(text, &|name| resolve(equations, site, force, name))
                 .map_err(|(offset, cause)| ExprError::at(&field, text, offset, cause))?;
             let node = match site {
                 Site::Dynamics => node,
@@ -85,17 +97,19 @@ impl ExprPlant {
             let degree = control_degree(&node);
             let program =
                 Program::compile(&node).map_err(|cause| ExprError::at(&field, text, 0, cause))?;
-            Ok::<_, ExprError>((program, degree))
+            Ok::<_, ExprError>((program, degree, node))
         };
         let mut dynamics = Vec::with_capacity(equations.states.len());
+        let mut trees = Vec::with_capacity(equations.states.len());
         let mut control_affine = true;
         for (i, text) in equations.dynamics.iter().enumerate() {
-            let (program, degree) =
+            let (program, degree, tree) =
                 compile(Site::Dynamics, format!("{prefix}.dynamics[{i}]"), text)?;
             control_affine &= degree.is_some_and(|d| d <= 1);
             dynamics.push(program);
+            trees.push(tree);
         }
-        let (running_cost, degree) = compile(
+        let (running_cost, degree, _) = compile(
             Site::RunningCost,
             format!("{prefix}.running_cost"),
             &equations.running_cost,
@@ -109,6 +123,7 @@ impl ExprPlant {
         Ok(Self {
             equations: equations.clone(),
             dynamics,
+            trees,
             running_cost,
             terminal_cost,
             control_affine,
@@ -124,6 +139,34 @@ impl ExprPlant {
     /// The compiled dynamics, one program per state.
     pub fn programs(&self) -> &[Program] {
         &self.dynamics
+    }
+
+    /// The dynamics with the friction force `force` (read by the programs of a plant compiled
+    /// with a friction force, ignored by the others).
+    pub(crate) fn dynamics_with_force<T: Scalar>(
+        &self,
+        t: f64,
+        x: &[T],
+        u: &[T],
+        p: &[T],
+        force: T,
+        dx: &mut [T],
+    ) {
+        let env = Env {
+            t,
+            x,
+            u,
+            p,
+            f: force,
+        };
+        for (d, program) in dx.iter_mut().zip(&self.dynamics) {
+            *d = program.eval(&env);
+        }
+    }
+
+    /// The folded trees of the dynamics (kept for the analyses of [`super::ExprFrictionPlant`]).
+    pub(crate) fn trees(&self) -> &[Node] {
+        &self.trees
     }
 }
 
@@ -174,7 +217,27 @@ fn check_names(eq: &Equations, prefix: &str) -> Result<(), ExprError> {
     Ok(())
 }
 
-fn resolve(eq: &Equations, site: Site, name: &str) -> Result<Var, ExprErrorKind> {
+fn resolve(
+    eq: &Equations,
+    site: Site,
+    force: Option<&str>,
+    name: &str,
+) -> Result<Var, ExprErrorKind> {
+    if force == Some(name) {
+        return match site {
+            Site::Dynamics => Ok(Var::Friction),
+            Site::RunningCost | Site::TerminalCost => Err(ExprErrorKind::NotAvailable {
+                name: name.to_string(),
+                reason: "the friction force may appear in the dynamics only",
+            }),
+        };
+    }
+    if force.is_some() && name == "t" && site != Site::TerminalCost {
+        return Err(ExprErrorKind::NotAvailable {
+            name: name.to_string(),
+            reason: "a plant with exact friction is time-invariant (its arcs are planned on scaled time)",
+        });
+    }
     let var = if name == "t" {
         Some(Var::Time)
     } else if let Some(i) = eq.states.iter().position(|n| n == name) {
@@ -203,7 +266,10 @@ fn resolve(eq: &Equations, site: Site, name: &str) -> Result<Var, ExprErrorKind>
                 available.extend(eq.controls.iter().cloned());
             }
             available.extend(eq.parameters.iter().map(|(n, _)| n.clone()));
-            if site != Site::TerminalCost {
+            if site == Site::Dynamics {
+                available.extend(force.map(String::from));
+            }
+            if site != Site::TerminalCost && force.is_none() {
                 available.push("t".into());
             }
             available.push("pi".into());
@@ -249,13 +315,16 @@ impl Plant for ExprPlant {
         self.equations.parameters.iter().map(|p| p.1).collect()
     }
     fn dynamics<T: Scalar>(&self, t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]) {
-        let env = Env { t, x, u, p };
-        for (d, program) in dx.iter_mut().zip(&self.dynamics) {
-            *d = program.eval(&env);
-        }
+        self.dynamics_with_force(t, x, u, p, T::from(0.0), dx);
     }
     fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
-        self.running_cost.eval(&Env { t, x, u, p: &[] })
+        self.running_cost.eval(&Env {
+            t,
+            x,
+            u,
+            p: &[],
+            f: T::from(0.0),
+        })
     }
     fn terminal_cost<T: Scalar>(&self, x: &[T]) -> T {
         match &self.terminal_cost {
@@ -264,6 +333,7 @@ impl Plant for ExprPlant {
                 x,
                 u: &[],
                 p: &[],
+                f: T::from(0.0),
             }),
             None => T::from(0.0),
         }
@@ -283,4 +353,48 @@ impl Plant for ExprPlant {
     fn parameters(&self) -> usize {
         self.equations.parameters.len()
     }
+}
+
+/// The weights `c` of an output `y = cᵀ x` written as an expression of the states, e.g.
+/// `"x_c - x_p"` or `"0.5*(q1 + q2)"`: a linear combination with constant coefficients (no
+/// controls, parameters, `t` or constant term). `field` names it in errors.
+pub fn linear_output(text: &str, states: &[String], field: &str) -> Result<Vec<f64>, ExprError> {
+    let resolve = |name: &str| match states.iter().position(|s| s == name) {
+        Some(i) => Ok(Var::State(i)),
+        None => Err(ExprErrorKind::UnknownName {
+            name: name.to_string(),
+            available: states.iter().cloned().chain(["pi".to_string()]).collect(),
+        }),
+    };
+    let node =
+        fold(parse(text, &resolve).map_err(|(o, cause)| ExprError::at(field, text, o, cause))?);
+    if !super::compile::degree(&node, &|_| true).is_some_and(|d| d <= 1) {
+        return Err(ExprError::at(field, text, 0, ExprErrorKind::NotLinear));
+    }
+    let program = Program::compile(&node).map_err(|cause| ExprError::at(field, text, 0, cause))?;
+    let n = states.len();
+    let at = |x: &[f64]| {
+        program.eval(&Env {
+            t: 0.0,
+            x,
+            u: &[],
+            p: &[],
+            f: 0.0,
+        })
+    };
+    let mut x = vec![0.0; n];
+    let offset = at(&x);
+    if offset != 0.0 {
+        return Err(ExprError::at(field, text, 0, ExprErrorKind::NotLinear));
+    }
+    let mut weights = Vec::with_capacity(n);
+    for i in 0..n {
+        x[i] = 1.0;
+        weights.push(at(&x));
+        x[i] = 0.0;
+    }
+    if weights.iter().any(|w| !w.is_finite()) {
+        return Err(ExprError::at(field, text, 0, ExprErrorKind::NotLinear));
+    }
+    Ok(weights)
 }

@@ -43,7 +43,6 @@ fn solve(file: &ProblemFile) -> Solution {
         CaseProblem::MassSpring(p) => go!(p),
         CaseProblem::FlexibleLink(p) => go!(p),
         CaseProblem::Equations(p) => go!(p),
-        _ => unreachable!(),
     };
     assert!(s.converged(), "{:?}", s.termination);
     s
@@ -540,4 +539,354 @@ fn a_bad_expression_exits_2_before_anything_is_written() {
     );
     assert_eq!(err.trim_end().lines().count(), 1, "{err}");
     assert!(!out.exists());
+}
+
+/// The cart–spring–payload plant of `desens::cases::cart_friction` as a problem file with an
+/// exact friction block.
+fn cart_problem() -> desens::problem_file::FrictionProblem {
+    example("cart_friction.json")
+        .friction_problem()
+        .expect("valid")
+        .expect("an exact friction block")
+}
+
+/// Peak spring deflection `|x_c - x_p|` over 10 s after tf on the event-driven plant with `k`.
+fn cart_peak(
+    problem: &desens::problem_file::FrictionProblem,
+    plan: &desens::friction::plan::FrictionPlan<desens::expr::ExprFrictionPlant>,
+    k: f64,
+) -> f64 {
+    use desens::analysis::{Output, ResidualWindow};
+    let file = example("cart_friction.json");
+    let names = file.parameter_names();
+    let mut p = file.parameter_values().expect("valid");
+    p[names.iter().position(|n| n == "k").expect("k")] = k;
+    let window = ResidualWindow {
+        output: file.response_output().expect("valid"),
+        duration: 10.0,
+    };
+    assert!(
+        matches!(&window.output, Output::Linear(c) if c == &[1.0, 0.0, -1.0, 0.0]),
+        "{:?}",
+        window.output
+    );
+    problem
+        .evaluate(plan, &p, &window)
+        .expect("simulates")
+        .0
+        .peak
+}
+
+#[test]
+fn the_cart_with_exact_friction_as_a_file_plans_like_the_built_in_case() {
+    use desens::friction::plan::ArcMode;
+    use desens::problem_file::SavedFrictionPlan;
+    let problem = cart_problem();
+    let plan = problem.plan().expect("plans");
+    // The built-in case's nominal J (tests/integration/cart_friction.rs), to 1e-8 relative.
+    assert!(
+        relative(plan.cost, 0.9192676450) < 1e-8,
+        "J = {:.12}",
+        plan.cost
+    );
+    let structure = plan.structure();
+    assert_eq!(structure.len(), 1);
+    assert_eq!(structure[0].mode, ArcMode::Forward);
+    assert!(plan.residual_norm < 1e-8);
+    // Exact on the event-driven plant at the nominal k = 2, a real vibration at k = 2.4.
+    let peak = cart_peak(&problem, &plan, 2.0);
+    assert!(peak <= 1e-6, "peak at k = 2: {peak:e}");
+    assert!(cart_peak(&problem, &plan, 2.4) > 1e-3);
+    // A saved plan restores to the same control and the same residual.
+    let saved = SavedFrictionPlan::new(&plan, &problem.task.desensitize);
+    let text = serde_json::to_string(&saved).expect("serializes");
+    let back: SavedFrictionPlan = serde_json::from_str(&text).expect("reads");
+    let restored = problem.restore(&back).expect("restores");
+    for t in [0.0, 0.7, 1.9, 2.999] {
+        assert_eq!(restored.control(t), plan.control(t), "u({t})");
+    }
+    assert_eq!(
+        cart_peak(&problem, &restored, 2.4),
+        cart_peak(&problem, &plan, 2.4)
+    );
+}
+
+#[test]
+fn bad_friction_blocks_are_typed_errors_that_name_the_field() {
+    use serde_json::json;
+    let text = std::fs::read_to_string(
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/problems/cart_friction.json"),
+    )
+    .expect("reads");
+    let base: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let with = |path: &[&str], value: serde_json::Value| {
+        let mut v = base.clone();
+        let mut target = &mut v;
+        for part in &path[..path.len() - 1] {
+            target = &mut target[*part];
+        }
+        target[path[path.len() - 1]] = value;
+        v.to_string()
+    };
+    let f = |key| ["plant", "friction", key];
+    let dynamics = |row: &str| json!(["v_c", row, "v_p", "k*(x_c - x_p)/m"]);
+    let table: Vec<(String, Vec<&str>)> = vec![
+        (
+            with(&f("slip_velocity"), json!("v")),
+            vec![
+                "plant.friction.slip_velocity",
+                "unknown name \"v\"",
+                "x_c, v_c, x_p, v_p",
+            ],
+        ),
+        (
+            with(&f("stiction"), json!(0.3)),
+            vec![
+                "plant.friction.stiction",
+                "at least the Coulomb level 0.4",
+                "0.3",
+            ],
+        ),
+        (
+            with(&f("coulomb"), json!("mu")),
+            vec![
+                "plant.friction.coulomb",
+                "\"mu\" is not a declared parameter",
+            ],
+        ),
+        (
+            with(&f("coulomb"), json!(0.0)),
+            vec!["plant.friction.coulomb", "finite and positive"],
+        ),
+        (
+            with(&f("force"), json!("k")),
+            vec![
+                "plant.friction.force",
+                "already declared as plant.parameters.k",
+            ],
+        ),
+        (
+            with(&f("force"), json!("v_p")),
+            vec![
+                "plant.friction.force",
+                "already declared as plant.states[3]",
+            ],
+        ),
+        (
+            with(&f("force"), json!("sign")),
+            vec!["plant.friction.force", "reserved"],
+        ),
+        (
+            with(&f("force"), json!("Ff")),
+            vec!["plant.dynamics[1]", "unknown name \"F\"", "Ff"],
+        ),
+        (
+            with(&["plant", "dynamics"], dynamics("(u - k*(x_c - x_p))/M")),
+            vec![
+                "plant.friction.force",
+                "does not appear in plant.dynamics[1]",
+            ],
+        ),
+        (
+            with(
+                &["plant", "dynamics"],
+                dynamics("(u - k*(x_c - x_p) - F^2)/M"),
+            ),
+            vec!["plant.dynamics[1]", "affine in the friction force"],
+        ),
+        (
+            with(
+                &["plant", "dynamics"],
+                dynamics("(u - k*(x_c - x_p) - tanh(F))/M"),
+            ),
+            vec!["plant.dynamics[1]", "affine in the friction force"],
+        ),
+        (
+            with(
+                &["plant", "dynamics"],
+                dynamics("(u*sin(t) - k*(x_c - x_p) - F)/M"),
+            ),
+            vec![
+                "plant.dynamics[1]",
+                "\"t\" cannot appear here",
+                "time-invariant",
+            ],
+        ),
+        (
+            with(&["plant", "running_cost"], json!("0.5*u^2 + F")),
+            vec!["plant.running_cost", "in the dynamics only"],
+        ),
+        (
+            with(&["terminal"], json!([1.0, 0.0, "free", 0.0])),
+            vec!["terminal[2]", "rest to rest"],
+        ),
+        (
+            with(&["terminal"], json!([1.0, 0.5, 1.0, 0.0])),
+            vec!["terminal[1]", "slip velocity must be 0"],
+        ),
+        (with(&["t0"], json!(1.0)), vec!["t0", "starts at t0 = 0"]),
+        (
+            with(&["desensitize"], json!(["K"])),
+            vec!["desensitize[0]", "\"K\" is not a declared parameter"],
+        ),
+        (
+            with(&["plant", "output"], json!("x_c*x_p")),
+            vec!["plant.output", "not a linear combination"],
+        ),
+    ];
+    for (text, needles) in table {
+        let file = ProblemFile::from_json(&text, "t").expect("parses");
+        let err = file
+            .friction_problem()
+            .expect_err(&format!("{text} must be rejected"));
+        assert!(err.is_input(), "{err:?}");
+        let message = err.to_string();
+        for needle in needles {
+            assert!(message.contains(needle), "{needle:?} not in {message:?}");
+        }
+        // The one-problem path refuses the file as well, with the same message first.
+        let err = file.build().expect_err("rejected");
+        assert!(err.to_string().contains(&message), "{err}");
+    }
+    // Parse errors inside the block name the key.
+    let text = with(
+        &["plant", "friction"],
+        json!({"slip_velocity": "v_c", "coulomb": "Fc", "force": "F", "level": 1}),
+    );
+    let err = ProblemFile::from_json(&text, "t").expect_err("unknown key");
+    assert!(
+        err.to_string().contains("plant.friction")
+            && err.to_string().contains("unknown field `level`"),
+        "{err}"
+    );
+    let text = with(
+        &["plant", "friction"],
+        json!({"slip_velocity": "v_c", "coulomb": [0.4], "force": "F"}),
+    );
+    let err = ProblemFile::from_json(&text, "t").expect_err("bad level");
+    assert!(
+        err.to_string().contains("coulomb")
+            && err
+                .to_string()
+                .contains("a number or the name of a parameter"),
+        "{err}"
+    );
+    // A smoothed model is still the flexible link's; an exact block is not a case's.
+    let text = with(&["plant", "friction"], json!({"tanh": {"eps": 1.0}}));
+    let err = ProblemFile::from_json(&text, "t")
+        .expect("parses")
+        .build()
+        .expect_err("not for equations");
+    assert!(err.to_string().contains("plant.friction"), "{err}");
+    let text = r#"{"plant": {"case": "mass-spring", "friction": {"slip_velocity": "v", "coulomb": 1, "force": "F"}}, "tf": 2}"#;
+    let err = ProblemFile::from_json(text, "t")
+        .expect("parses")
+        .build()
+        .expect_err("not for a case");
+    assert!(
+        err.to_string().contains("plant.friction")
+            && err.to_string().contains("exact friction block"),
+        "{err}"
+    );
+}
+
+#[test]
+fn the_cli_plans_the_cart_with_exact_friction_and_simulates_it_on_the_event_driven_plant() {
+    let out = scratch("cart");
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/problems/cart_friction.json");
+    let o = desens_cli(&[
+        "solve",
+        "--problem",
+        file.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(stdout.contains("J = 0.91926764"), "{stdout}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).expect("written"))
+            .expect("json");
+    assert!(relative(report["cost"].as_f64().expect("cost"), 0.9192676450) < 1e-8);
+    assert_eq!(report["arcs"][0]["mode"], "forward");
+    let back = ProblemFile::load(&out.join("problem.json")).expect("reads back");
+    assert_eq!(back.plant.parameters.len(), 5);
+    assert!(back.plant.exact_friction().is_some());
+    let plan = out.join("friction_plan.json");
+    let simulate = |extra: &[&str]| {
+        let mut args = vec![
+            "simulate",
+            "--plan",
+            plan.to_str().expect("utf-8"),
+            "--window",
+            "10",
+        ];
+        args.extend_from_slice(extra);
+        desens_cli(&args)
+    };
+    let peak = |o: &std::process::Output| -> f64 {
+        let s = String::from_utf8_lossy(&o.stdout).to_string();
+        let at = s.find("peak ").unwrap_or_else(|| panic!("{s}")) + 5;
+        s[at..]
+            .split(',')
+            .next()
+            .expect("number")
+            .trim()
+            .parse()
+            .expect("a number")
+    };
+    let o = simulate(&[]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(peak(&o) <= 1e-6, "{}", String::from_utf8_lossy(&o.stdout));
+    let o = simulate(&["--perturb", "k=2.4"]);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(peak(&o) > 1e-3);
+    let o = simulate(&["--perturb", "q=1"]);
+    assert_eq!(o.status.code(), Some(2));
+    // sweep does not take an exact-friction plant: status 2, one line naming the field.
+    let o = desens_cli(&[
+        "sweep",
+        "--problem",
+        file.to_str().expect("utf-8"),
+        "--points",
+        "3",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("plant.friction"), "{err}");
+    // A bad friction block exits 2 before anything is written.
+    let dir = scratch("cart-bad");
+    std::fs::create_dir_all(&dir).expect("mkdir");
+    let bad = dir.join("bad.json");
+    let text = std::fs::read_to_string(&file)
+        .expect("reads")
+        .replace("\"Fs\": 0.4", "\"Fs\": 0.2");
+    std::fs::write(&bad, text).expect("write");
+    let target = dir.join("out");
+    let o = desens_cli(&[
+        "solve",
+        "--problem",
+        bad.to_str().expect("utf-8"),
+        "--out",
+        target.to_str().expect("utf-8"),
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("plant.friction.stiction"), "{err}");
+    assert!(!target.exists());
 }

@@ -6,6 +6,7 @@
 //! | `output` | all-or-nothing writing of result files |
 //! | `commands` | one file per subcommand (`solve`, `sweep`, `simulate`, `reproduce`) |
 //! | `exact` | `--friction exact`: test case II with exact friction |
+//! | `friction_file` | problem files with an exact `friction` block: `solve` and `simulate` |
 //! | `main` (here) | the exit status |
 //!
 //! Exit status (docs/cli.md says what each leaves on disk): 0 on success, the results
@@ -17,6 +18,7 @@
 mod args;
 mod commands;
 mod exact;
+mod friction_file;
 mod output;
 
 use args::{Cli, Command};

@@ -17,7 +17,9 @@ use crate::Failure;
 use crate::args::{FrictionArg, IntegratorArg, ProblemArgs, SolverArg};
 use crate::output::{Target, check_manifest};
 use desens::integrate::Method;
-use desens::problem_file::{Case, FrictionSpec, ProblemFile, SolverMethod, load_solution_capped};
+use desens::problem_file::{
+    Case, FrictionSpec, PlantFriction, ProblemFile, SolverMethod, load_solution_capped,
+};
 use desens::solution::Solution;
 use std::io::IsTerminal as _;
 use std::path::Path;
@@ -81,8 +83,8 @@ pub(crate) fn problem_file(
     if (args.friction.is_some() && args.friction != Some(FrictionArg::Exact)) || args.eps.is_some()
     {
         let current = match case {
-            Some(Case::FlexibleLink) => Some(spec.plant.friction.unwrap_or_default()),
-            _ => spec.plant.friction,
+            Some(Case::FlexibleLink) => Some(spec.plant.smoothed_friction().unwrap_or_default()),
+            _ => spec.plant.smoothed_friction(),
         };
         // For the spring–mass this is reported as not applicable when the problem is built.
         let eps_now = match current {
@@ -95,11 +97,11 @@ pub(crate) fn problem_file(
             Some(FrictionArg::Tanh | FrictionArg::Exact) => false,
             None => matches!(current, Some(FrictionSpec::Sqrt { .. })),
         };
-        spec.plant.friction = Some(if sqrt {
+        spec.plant.friction = Some(PlantFriction::Smoothed(if sqrt {
             FrictionSpec::Sqrt { eps }
         } else {
             FrictionSpec::Tanh { eps }
-        });
+        }));
     }
     if !args.desensitize.is_empty() {
         spec.desensitize = args.desensitize.clone();

@@ -13,6 +13,9 @@ use std::path::PathBuf;
 
 pub(crate) fn simulate_command(args: &SimulateArgs) -> Result<(), Failure> {
     check_out(args.out.as_deref())?;
+    if let Some(result) = crate::friction_file::simulate(args) {
+        return result;
+    }
     let (plan, status) = load_plan(&args.plan, &args.problem)?;
     let converged = plan.converged() && status.as_deref() != Some("failed");
     if !converged && !args.allow_unconverged {

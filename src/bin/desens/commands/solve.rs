@@ -315,6 +315,9 @@ pub(crate) fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
         return exact::solve(args);
     }
     let spec = problem_file(&args.problem, None)?;
+    if let Some(friction) = spec.friction_problem()? {
+        return crate::friction_file::solve(args, &spec, &friction);
+    }
     let built = spec.build()?;
     let guess = args
         .guess
