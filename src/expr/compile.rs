@@ -33,6 +33,20 @@ enum Op {
     RSubC(f64),
     /// `a * a`
     Square,
+    /// `a op v` with `v` a state, control or parameter read in place (one instruction instead
+    /// of a push and a binary operator).
+    AddX(usize),
+    AddU(usize),
+    AddP(usize),
+    SubX(usize),
+    SubU(usize),
+    SubP(usize),
+    MulX(usize),
+    MulU(usize),
+    MulP(usize),
+    DivX(usize),
+    DivU(usize),
+    DivP(usize),
     PowI(i32),
     PowF(f64),
     Call1(Func),
@@ -71,7 +85,19 @@ fn unary<T: Scalar>(f: Func, a: T) -> T {
                 a
             }
         }
-        Func::Tanh => a.tanh(),
+        Func::Tanh => {
+            // num-dual's tanh is sinh/cosh, NaN once they overflow (|a| > 710); beyond 20 the
+            // value is ±1 and the derivatives vanish to double precision, so there it is
+            // (1 - e)/(1 + e) with e = exp(-2|a|) ≤ 4e-18, which cannot overflow.
+            let r = a.re();
+            if r.abs() > 20.0 {
+                let s = if r < 0.0 { -1.0 } else { 1.0 };
+                let e = (a * (-2.0 * s)).exp();
+                ((-e + 1.0) / (e + 1.0)) * s
+            } else {
+                a.tanh()
+            }
+        }
         Func::Sinh => a.sinh(),
         Func::Cosh => a.cosh(),
         Func::Atan => a.atan(),
@@ -219,6 +245,25 @@ fn integer_power(n: f64) -> Option<i32> {
     (n.fract() == 0.0 && n.abs() <= 64.0).then_some(n as i32)
 }
 
+/// The fused instruction `a op v` for a state, control or parameter `v`.
+fn fused(op: BinOp, v: Var) -> Option<Op> {
+    Some(match (op, v) {
+        (BinOp::Add, Var::State(i)) => Op::AddX(i),
+        (BinOp::Add, Var::Control(i)) => Op::AddU(i),
+        (BinOp::Add, Var::Param(i)) => Op::AddP(i),
+        (BinOp::Sub, Var::State(i)) => Op::SubX(i),
+        (BinOp::Sub, Var::Control(i)) => Op::SubU(i),
+        (BinOp::Sub, Var::Param(i)) => Op::SubP(i),
+        (BinOp::Mul, Var::State(i)) => Op::MulX(i),
+        (BinOp::Mul, Var::Control(i)) => Op::MulU(i),
+        (BinOp::Mul, Var::Param(i)) => Op::MulP(i),
+        (BinOp::Div, Var::State(i)) => Op::DivX(i),
+        (BinOp::Div, Var::Control(i)) => Op::DivU(i),
+        (BinOp::Div, Var::Param(i)) => Op::DivP(i),
+        _ => return None,
+    })
+}
+
 struct Emitter {
     ops: Vec<Op>,
     depth: usize,
@@ -278,6 +323,19 @@ impl Emitter {
                         None => Op::PowF(*n),
                     };
                     self.reduce(op, 1);
+                }
+                // `a op v` reads the variable in place; `v + b` and `v * b` are `b + v` and
+                // `b * v` (bitwise the same: IEEE sums and products commute, and so do the
+                // dual numbers' componentwise sums and product rule).
+                (op @ (BinOp::Add | BinOp::Sub | BinOp::Mul | BinOp::Div), a, Node::Var(v))
+                    if fused(*op, *v).is_some() =>
+                {
+                    self.emit(a);
+                    self.reduce(fused(*op, *v).unwrap_or(Op::Add), 1);
+                }
+                (op @ (BinOp::Add | BinOp::Mul), Node::Var(v), b) if fused(*op, *v).is_some() => {
+                    self.emit(b);
+                    self.reduce(fused(*op, *v).unwrap_or(Op::Add), 1);
                 }
                 (op, a, b) => {
                     self.emit(a);
@@ -398,6 +456,18 @@ impl Program {
                 Op::DivC(c) => stack[top - 1] /= c,
                 Op::RSubC(c) => stack[top - 1] = T::from(c) - stack[top - 1],
                 Op::Square => stack[top - 1] = stack[top - 1] * stack[top - 1],
+                Op::AddX(i) => stack[top - 1] = stack[top - 1] + read(env.x, i),
+                Op::AddU(i) => stack[top - 1] = stack[top - 1] + read(env.u, i),
+                Op::AddP(i) => stack[top - 1] = stack[top - 1] + read(env.p, i),
+                Op::SubX(i) => stack[top - 1] = stack[top - 1] - read(env.x, i),
+                Op::SubU(i) => stack[top - 1] = stack[top - 1] - read(env.u, i),
+                Op::SubP(i) => stack[top - 1] = stack[top - 1] - read(env.p, i),
+                Op::MulX(i) => stack[top - 1] = stack[top - 1] * read(env.x, i),
+                Op::MulU(i) => stack[top - 1] = stack[top - 1] * read(env.u, i),
+                Op::MulP(i) => stack[top - 1] = stack[top - 1] * read(env.p, i),
+                Op::DivX(i) => stack[top - 1] = stack[top - 1] / read(env.x, i),
+                Op::DivU(i) => stack[top - 1] = stack[top - 1] / read(env.u, i),
+                Op::DivP(i) => stack[top - 1] = stack[top - 1] / read(env.p, i),
                 Op::PowI(k) => stack[top - 1] = stack[top - 1].powi(k),
                 Op::PowF(n) => stack[top - 1] = stack[top - 1].powf(n),
                 Op::Call1(f) => stack[top - 1] = unary(f, stack[top - 1]),
@@ -453,7 +523,7 @@ mod tests {
     #[test]
     fn evaluates_like_rust() {
         let (x, u) = (0.7_f64, -1.3_f64);
-        let cases: [(&str, f64); 14] = [
+        let cases: [(&str, f64); 15] = [
             (
                 "-(k/2)*sin(x) - 0.1*x + u",
                 -(3.0 / 2.0) * x.sin() - 0.1 * x + u,
@@ -480,6 +550,7 @@ mod tests {
             ("-x^2", -(x * x)),
             ("2^-1 + pi", 0.5 + std::f64::consts::PI),
             ("cos(x)^2 + sin(x)^2", 1.0),
+            ("tanh(-807.5 + x) + tanh(30*x)", -1.0 + 1.0),
         ];
         for (text, expected) in cases {
             let v = value(text, x, u);
@@ -507,8 +578,12 @@ mod tests {
     #[test]
     fn stack_depth_is_exact() {
         let p = |s: &str| Program::compile(&fold(parse(s, &vars).expect("parses"))).expect("ok");
-        assert_eq!(p("x + x + x + x").stack_depth(), 2);
-        assert_eq!(p("x*(x*(x*(x + 1)))").stack_depth(), 4);
+        assert_eq!(p("x + x + x + x").stack_depth(), 1);
+        assert_eq!(p("x + x + x + x").len(), 4);
+        // (-k*x - k*x^3 + u)/k: Param Neg MulX | State PowI MulP | Sub AddU DivP.
+        assert_eq!(p("(-k*x - k*x^3 + u)/k").len(), 9);
+        assert_eq!(p("x*(x*(x*(x + 1)))").stack_depth(), 1);
+        assert_eq!(p("sin(x) + cos(x)*sin(x)").stack_depth(), 3);
         assert_eq!(p("2*3 + 4").len(), 1);
     }
 }

@@ -27,7 +27,9 @@
 //!    [`crate::plant::Plant::cost_quadratic_in_control`] (running cost of degree ≤ 2), so the
 //!    one-Newton-step `u*` path is used for plants like the pendulum, as for a Rust plant.
 //! 4. **Compile** to postfix code for a stack machine, with the common shapes fused into single
-//!    instructions (`x*c`, `x+c`, `x/c`, `c-x`, `x^2`, integer and real constant powers). The
+//!    instructions (`x*c`, `x+c`, `x/c`, `c-x`, `x^2`, integer and real constant powers, and
+//!    `a + v`, `a - v`, `a * v`, `a / v` with `v` a state, control or parameter read in place,
+//!    `v + a` and `v * a` commuted to them, which is bitwise exact). The
 //!    largest stack depth is computed at compile time; evaluation runs on a fixed-size array on
 //!    the call stack (4, 8, 16 or [`MAX_STACK`] entries), so an evaluation allocates nothing.
 //!

@@ -863,6 +863,8 @@ fn the_cli_plans_the_cart_with_exact_friction_and_simulates_it_on_the_event_driv
         "sweep",
         "--problem",
         file.to_str().expect("utf-8"),
+        "--parameter",
+        "k",
         "--points",
         "3",
     ]);
