@@ -16,6 +16,7 @@ enum Op {
     Control(usize),
     Param(usize),
     Time,
+    Friction,
     Neg,
     Add,
     Sub,
@@ -32,6 +33,20 @@ enum Op {
     RSubC(f64),
     /// `a * a`
     Square,
+    /// `a op v` with `v` a state, control or parameter read in place (one instruction instead
+    /// of a push and a binary operator).
+    AddX(usize),
+    AddU(usize),
+    AddP(usize),
+    SubX(usize),
+    SubU(usize),
+    SubP(usize),
+    MulX(usize),
+    MulU(usize),
+    MulP(usize),
+    DivX(usize),
+    DivU(usize),
+    DivP(usize),
     PowI(i32),
     PowF(f64),
     Call1(Func),
@@ -51,6 +66,8 @@ pub(crate) struct Env<'a, T> {
     pub x: &'a [T],
     pub u: &'a [T],
     pub p: &'a [T],
+    /// The friction force (read only by plants with exact friction).
+    pub f: T,
 }
 
 fn unary<T: Scalar>(f: Func, a: T) -> T {
@@ -68,7 +85,19 @@ fn unary<T: Scalar>(f: Func, a: T) -> T {
                 a
             }
         }
-        Func::Tanh => a.tanh(),
+        Func::Tanh => {
+            // num-dual's tanh is sinh/cosh, NaN once they overflow (|a| > 710); beyond 20 the
+            // value is ±1 and the derivatives vanish to double precision, so there it is
+            // (1 - e)/(1 + e) with e = exp(-2|a|) ≤ 4e-18, which cannot overflow.
+            let r = a.re();
+            if r.abs() > 20.0 {
+                let s = if r < 0.0 { -1.0 } else { 1.0 };
+                let e = (a * (-2.0 * s)).exp();
+                ((-e + 1.0) / (e + 1.0)) * s
+            } else {
+                a.tanh()
+            }
+        }
         Func::Sinh => a.sinh(),
         Func::Cosh => a.cosh(),
         Func::Atan => a.atan(),
@@ -124,7 +153,11 @@ fn power<T: Scalar>(a: T, b: T) -> T {
         // A huge integer exponent: |a|^n with the sign of (-1)^n (every such f64 above 2^53 is
         // even), as `f64::powf` evaluates it.
         let magnitude = (-a).powf(n);
-        return if n % 2.0 == 0.0 { magnitude } else { -magnitude };
+        return if n % 2.0 == 0.0 {
+            magnitude
+        } else {
+            -magnitude
+        };
     }
     a.powd(b)
 }
@@ -164,13 +197,18 @@ pub(crate) fn fold(node: Node) -> Node {
 
 /// The polynomial degree of `node` in the controls; `None` when it is not a polynomial in them.
 pub(crate) fn control_degree(node: &Node) -> Option<u32> {
+    degree(node, &|v| matches!(v, Var::Control(_)))
+}
+
+/// The polynomial degree of `node` in the variables `of` selects; `None` when it is not a
+/// polynomial in them.
+pub(crate) fn degree(node: &Node, of: &dyn Fn(Var) -> bool) -> Option<u32> {
     match node {
         Node::Num(_) => Some(0),
-        Node::Var(Var::Control(_)) => Some(1),
-        Node::Var(_) => Some(0),
-        Node::Neg(a) => control_degree(a),
+        Node::Var(v) => Some(u32::from(of(*v))),
+        Node::Neg(a) => degree(a, of),
         Node::Bin(op, a, b) => {
-            let (da, db) = (control_degree(a)?, control_degree(b)?);
+            let (da, db) = (degree(a, of)?, degree(b, of)?);
             match op {
                 BinOp::Add | BinOp::Sub => Some(da.max(db)),
                 BinOp::Mul => da.checked_add(db),
@@ -179,7 +217,7 @@ pub(crate) fn control_degree(node: &Node) -> Option<u32> {
             }
         }
         Node::Call(f, args) => {
-            let degrees: Option<Vec<u32>> = args.iter().map(control_degree).collect();
+            let degrees: Option<Vec<u32>> = args.iter().map(|a| degree(a, of)).collect();
             let degrees = degrees?;
             if degrees.iter().all(|&d| d == 0) {
                 Some(0)
@@ -207,6 +245,25 @@ fn integer_power(n: f64) -> Option<i32> {
     (n.fract() == 0.0 && n.abs() <= 64.0).then_some(n as i32)
 }
 
+/// The fused instruction `a op v` for a state, control or parameter `v`.
+fn fused(op: BinOp, v: Var) -> Option<Op> {
+    Some(match (op, v) {
+        (BinOp::Add, Var::State(i)) => Op::AddX(i),
+        (BinOp::Add, Var::Control(i)) => Op::AddU(i),
+        (BinOp::Add, Var::Param(i)) => Op::AddP(i),
+        (BinOp::Sub, Var::State(i)) => Op::SubX(i),
+        (BinOp::Sub, Var::Control(i)) => Op::SubU(i),
+        (BinOp::Sub, Var::Param(i)) => Op::SubP(i),
+        (BinOp::Mul, Var::State(i)) => Op::MulX(i),
+        (BinOp::Mul, Var::Control(i)) => Op::MulU(i),
+        (BinOp::Mul, Var::Param(i)) => Op::MulP(i),
+        (BinOp::Div, Var::State(i)) => Op::DivX(i),
+        (BinOp::Div, Var::Control(i)) => Op::DivU(i),
+        (BinOp::Div, Var::Param(i)) => Op::DivP(i),
+        _ => return None,
+    })
+}
+
 struct Emitter {
     ops: Vec<Op>,
     depth: usize,
@@ -232,6 +289,7 @@ impl Emitter {
             Node::Var(Var::Control(i)) => self.push(Op::Control(*i)),
             Node::Var(Var::Param(i)) => self.push(Op::Param(*i)),
             Node::Var(Var::Time) => self.push(Op::Time),
+            Node::Var(Var::Friction) => self.push(Op::Friction),
             Node::Neg(a) => {
                 self.emit(a);
                 self.reduce(Op::Neg, 1);
@@ -265,6 +323,19 @@ impl Emitter {
                         None => Op::PowF(*n),
                     };
                     self.reduce(op, 1);
+                }
+                // `a op v` reads the variable in place; `v + b` and `v * b` are `b + v` and
+                // `b * v` (bitwise the same: IEEE sums and products commute, and so do the
+                // dual numbers' componentwise sums and product rule).
+                (op @ (BinOp::Add | BinOp::Sub | BinOp::Mul | BinOp::Div), a, Node::Var(v))
+                    if fused(*op, *v).is_some() =>
+                {
+                    self.emit(a);
+                    self.reduce(fused(*op, *v).unwrap_or(Op::Add), 1);
+                }
+                (op @ (BinOp::Add | BinOp::Mul), Node::Var(v), b) if fused(*op, *v).is_some() => {
+                    self.emit(b);
+                    self.reduce(fused(*op, *v).unwrap_or(Op::Add), 1);
                 }
                 (op, a, b) => {
                     self.emit(a);
@@ -375,12 +446,28 @@ impl Program {
                     stack[top] = T::from(env.t);
                     top += 1;
                 }
+                Op::Friction => {
+                    stack[top] = env.f;
+                    top += 1;
+                }
                 Op::Neg => stack[top - 1] = -stack[top - 1],
                 Op::AddC(c) => stack[top - 1] += c,
                 Op::MulC(c) => stack[top - 1] *= c,
                 Op::DivC(c) => stack[top - 1] /= c,
                 Op::RSubC(c) => stack[top - 1] = T::from(c) - stack[top - 1],
                 Op::Square => stack[top - 1] = stack[top - 1] * stack[top - 1],
+                Op::AddX(i) => stack[top - 1] = stack[top - 1] + read(env.x, i),
+                Op::AddU(i) => stack[top - 1] = stack[top - 1] + read(env.u, i),
+                Op::AddP(i) => stack[top - 1] = stack[top - 1] + read(env.p, i),
+                Op::SubX(i) => stack[top - 1] = stack[top - 1] - read(env.x, i),
+                Op::SubU(i) => stack[top - 1] = stack[top - 1] - read(env.u, i),
+                Op::SubP(i) => stack[top - 1] = stack[top - 1] - read(env.p, i),
+                Op::MulX(i) => stack[top - 1] = stack[top - 1] * read(env.x, i),
+                Op::MulU(i) => stack[top - 1] = stack[top - 1] * read(env.u, i),
+                Op::MulP(i) => stack[top - 1] = stack[top - 1] * read(env.p, i),
+                Op::DivX(i) => stack[top - 1] = stack[top - 1] / read(env.x, i),
+                Op::DivU(i) => stack[top - 1] = stack[top - 1] / read(env.u, i),
+                Op::DivP(i) => stack[top - 1] = stack[top - 1] / read(env.p, i),
                 Op::PowI(k) => stack[top - 1] = stack[top - 1].powi(k),
                 Op::PowF(n) => stack[top - 1] = stack[top - 1].powf(n),
                 Op::Call1(f) => stack[top - 1] = unary(f, stack[top - 1]),
@@ -428,6 +515,7 @@ mod tests {
             x: &[x],
             u: &[u],
             p: &[3.0],
+            f: 0.0,
         };
         Program::compile(&node).expect("compiles").eval(&env)
     }
@@ -435,7 +523,7 @@ mod tests {
     #[test]
     fn evaluates_like_rust() {
         let (x, u) = (0.7_f64, -1.3_f64);
-        let cases: [(&str, f64); 14] = [
+        let cases: [(&str, f64); 15] = [
             (
                 "-(k/2)*sin(x) - 0.1*x + u",
                 -(3.0 / 2.0) * x.sin() - 0.1 * x + u,
@@ -462,6 +550,7 @@ mod tests {
             ("-x^2", -(x * x)),
             ("2^-1 + pi", 0.5 + std::f64::consts::PI),
             ("cos(x)^2 + sin(x)^2", 1.0),
+            ("tanh(-807.5 + x) + tanh(30*x)", -1.0 + 1.0),
         ];
         for (text, expected) in cases {
             let v = value(text, x, u);
@@ -489,8 +578,12 @@ mod tests {
     #[test]
     fn stack_depth_is_exact() {
         let p = |s: &str| Program::compile(&fold(parse(s, &vars).expect("parses"))).expect("ok");
-        assert_eq!(p("x + x + x + x").stack_depth(), 2);
-        assert_eq!(p("x*(x*(x*(x + 1)))").stack_depth(), 4);
+        assert_eq!(p("x + x + x + x").stack_depth(), 1);
+        assert_eq!(p("x + x + x + x").len(), 4);
+        // (-k*x - k*x^3 + u)/k: Param Neg MulX | State PowI MulP | Sub AddU DivP.
+        assert_eq!(p("(-k*x - k*x^3 + u)/k").len(), 9);
+        assert_eq!(p("x*(x*(x*(x + 1)))").stack_depth(), 1);
+        assert_eq!(p("sin(x) + cos(x)*sin(x)").stack_depth(), 3);
         assert_eq!(p("2*3 + 4").len(), 1);
     }
 }

@@ -27,7 +27,9 @@
 //!    [`crate::plant::Plant::cost_quadratic_in_control`] (running cost of degree ≤ 2), so the
 //!    one-Newton-step `u*` path is used for plants like the pendulum, as for a Rust plant.
 //! 4. **Compile** to postfix code for a stack machine, with the common shapes fused into single
-//!    instructions (`x*c`, `x+c`, `x/c`, `c-x`, `x^2`, integer and real constant powers). The
+//!    instructions (`x*c`, `x+c`, `x/c`, `c-x`, `x^2`, integer and real constant powers, and
+//!    `a + v`, `a - v`, `a * v`, `a / v` with `v` a state, control or parameter read in place,
+//!    `v + a` and `v * a` commuted to them, which is bitwise exact). The
 //!    largest stack depth is computed at compile time; evaluation runs on a fixed-size array on
 //!    the call stack (4, 8, 16 or [`MAX_STACK`] entries), so an evaluation allocates nothing.
 //!
@@ -45,12 +47,14 @@
 //! * `terminal_cost` is a function of the states only (no `t`, no controls).
 
 mod compile;
+mod friction;
 pub mod parse;
 mod plant;
 
 pub use compile::{MAX_STACK, Program};
+pub use friction::{ExprFrictionPlant, FrictionEquations, FrictionLevel};
 pub use parse::{BinOp, Node, parse};
-pub use plant::{Equations, ExprPlant};
+pub use plant::{Equations, ExprPlant, linear_output};
 
 use std::fmt;
 
@@ -65,6 +69,8 @@ pub enum Var {
     Param(usize),
     /// The time `t`.
     Time,
+    /// The friction force `F` of a plant with exact friction ([`ExprFrictionPlant`]).
+    Friction,
 }
 
 /// The functions of the language.
@@ -220,6 +226,11 @@ pub enum ExprErrorKind {
         /// Arguments given.
         found: usize,
     },
+    /// An output that is not a linear combination of the states.
+    #[error(
+        "not a linear combination of the states (c1*x1 + c2*x2 + …, constant coefficients, no constant term)"
+    )]
+    NotLinear,
     /// The expression nests too deeply or needs too large a stack.
     #[error("the expression nests too deeply (limit {limit})")]
     TooDeep {
@@ -313,6 +324,14 @@ pub enum ExprError {
         /// The declared parameters.
         declared: Vec<String>,
     },
+    /// A friction block that does not fit the equations (see [`ExprFrictionPlant`]).
+    #[error("{field}: {reason}")]
+    Friction {
+        /// The field, e.g. `plant.friction.stiction`.
+        field: String,
+        /// What is wrong.
+        reason: String,
+    },
     /// A field that an equation plant needs is missing.
     #[error("{field}: required for a plant given as equations")]
     MissingField {
@@ -353,6 +372,7 @@ impl fmt::Display for Var {
             Var::Control(i) => write!(f, "u[{i}]"),
             Var::Param(i) => write!(f, "p[{i}]"),
             Var::Time => f.write_str("t"),
+            Var::Friction => f.write_str("F"),
         }
     }
 }
