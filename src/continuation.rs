@@ -10,6 +10,7 @@
 //! `S(tf) = (1 - σ) S_nominal(tf)` ([`crate::robust`]); any other homotopy (for example a friction
 //! smoothing parameter) uses the same driver with its own step closure.
 
+use crate::nonlinear::{ProgressEvent, ProgressHook, emit};
 use crate::shooting::Guess;
 use crate::solution::{Solution, SolveCounters};
 use serde::{Deserialize, Serialize};
@@ -41,6 +42,10 @@ pub struct ContinuationOptions {
     /// A point in time of this process: never serialized.
     #[serde(skip)]
     pub deadline: Option<std::time::Instant>,
+    /// Told of every step, accepted or rejected ([`ProgressEvent::Continuation`]); default
+    /// `None`. Never serialized.
+    #[serde(skip)]
+    pub progress: Option<ProgressHook>,
 }
 
 /// Smallest continuation step [`ContinuationOptions::validate`] accepts. σ runs over [0, 1],
@@ -64,6 +69,7 @@ impl Default for ContinuationOptions {
             max_steps: 200,
             secant_predictor: true,
             deadline: None,
+            progress: None,
         }
     }
 }
@@ -240,6 +246,16 @@ where
             Ok(sol) => {
                 counters.add(&sol.counters);
                 counters.continuation_steps += 1;
+                emit(
+                    options.progress.as_ref(),
+                    ProgressEvent::Continuation {
+                        parameter: "σ",
+                        value: target,
+                        accepted: sol.converged(),
+                        iterations: sol.counters.newton_iterations,
+                        residual_norm: sol.residual_norm,
+                    },
+                );
                 if sol.converged() {
                     let iterations = sol.counters.newton_iterations;
                     path.push(ContinuationRecord {

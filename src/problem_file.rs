@@ -549,6 +549,7 @@ impl From<&ContinuationSpec> for ContinuationOptions {
             max_steps: s.max_steps,
             secant_predictor: s.secant_predictor,
             deadline: None,
+            progress: None,
         }
     }
 }
@@ -566,8 +567,10 @@ pub struct SolverSpec {
     /// The σ-ramp to the robust plan (shooting with a desensitized problem).
     pub continuation: ContinuationSpec,
     /// Wall-clock limit of a solve, sweep or continuation [s] (default: none). The `desens`
-    /// tool checks it between stages, continuation steps ([`ContinuationOptions::deadline`])
-    /// and sweep points, and ends the run with status 1 and the last iterate written.
+    /// tool turns it into the deadline of every Newton iteration
+    /// ([`NonlinearOptions::deadline`], [`CollocationOptions::deadline`]), shooting
+    /// integration, continuation step ([`ContinuationOptions::deadline`]) and sweep point,
+    /// and ends the run with status 1 and the last iterate written.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub time_limit: Option<f64>,
 }

@@ -20,7 +20,9 @@
 //! the full tolerances then polishes, as `exact_friction::robust_vibration` does.
 
 use crate::collocation::Collocation;
-use crate::continuation::{ContinuationOptions, ContinuationRecord, continuation};
+use crate::continuation::{
+    ContinuationError, ContinuationOptions, ContinuationRecord, continuation,
+};
 use crate::error::{Error, ShootingError};
 use crate::integrate::{IntegratorOptions, integrate};
 use crate::nonlinear::NonlinearOptions;
@@ -84,6 +86,7 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
         .continuation
         .validate()
         .map_err(|e| Error::Continuation(Box::new(e)))?;
+    stage(options, "nominal solve");
     let nominal = solver
         .solve_bvp(&robust.nominal(), &Guess::Default)
         .and_then(|s| require_converged("nominal solve", s))
@@ -100,6 +103,14 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
         options,
         stages,
     )
+}
+
+/// Tells the progress hook of `options`, if any, that a stage begins.
+fn stage(options: &RobustOptions, name: &'static str) {
+    crate::nonlinear::emit(
+        options.continuation.progress.as_ref(),
+        crate::nonlinear::ProgressEvent::Stage(name),
+    );
 }
 
 /// Options of the robust chain.
@@ -322,6 +333,7 @@ pub fn solve_robust<P: Plant + Clone>(
         .validate()
         .map_err(|e| Error::Continuation(Box::new(e)))?;
     let nominal_problem = robust.nominal();
+    stage(options, "nominal solve");
     let nominal = solver
         .solve(&nominal_problem, &Guess::Default)
         .map_err(Error::from)
@@ -373,7 +385,20 @@ fn fast_ramp<P: Plant + Clone>(
         Ok(plan) => {
             spent = plan.stages.embedding;
             spent.add(&plan.stages.ramp);
+            stage(options, "polish of the coarse robust plan");
             let polished = fine.solve(robust, &Guess::Solution(&plan.robust));
+            if crate::nonlinear::expired(options.continuation.deadline) {
+                // No time for the ramp at full tolerances: the coarse plan at σ = 1 is the
+                // best iterate there is.
+                let steps = plan.path.len();
+                return Err(RobustError::at(RobustStage::SigmaRamp)(
+                    Error::Continuation(Box::new(ContinuationError::TimeLimit {
+                        sigma: 1.0,
+                        steps,
+                        last_good: Box::new(plan.robust),
+                    })),
+                ));
+            }
             match polished {
                 Ok(robust_solution) if robust_solution.converged() => {
                     stages.embedding = plan.stages.embedding;
@@ -392,6 +417,8 @@ fn fast_ramp<P: Plant + Clone>(
                 Err(_) => {}
             }
         }
+        // A coarse ramp stopped by the time limit: the full ramp would stop at once.
+        Err(e) if crate::nonlinear::expired(options.continuation.deadline) => return Err(e),
         Err(_) => {}
     }
     // The coarse chain failed (its work is counted in the ramp): the ramp at full tolerances.
@@ -485,6 +512,7 @@ fn ramp<P: Plant + Clone, S: BvpSolver<Error = Error>>(
     let (embedded, s_nominal) = embed_nominal(robust, &nominal, embedding)
         .map_err(|e| RobustError::at(RobustStage::Embedding)(e.into()))?;
     stages.embedding = embedded.counters;
+    stage(options, "σ-ramp");
     let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
         let mut p = robust.clone();
         let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();

@@ -99,6 +99,14 @@ pub enum ShootingError {
     /// The nonlinear solver broke down.
     #[error(transparent)]
     Nonlinear(#[from] NonlinearError),
+    /// The deadline ([`NonlinearOptions::deadline`]) passed before shooting interval
+    /// `interval` was integrated. Inside a Newton run this only ends the run at its last
+    /// iterate ([`nonlinear::Termination::TimeLimit`]).
+    #[error("the time limit passed before shooting interval {interval} was integrated")]
+    TimeLimit {
+        /// Interval index.
+        interval: usize,
+    },
 }
 
 /// Placement of the shooting nodes.
@@ -399,6 +407,8 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     last_flows: RefCell<Option<(DVector<f64>, Vec<crate::integrate::Flow>)>>,
     /// Whether residual-only evaluations record their flows (see `last_flows`).
     record_flows: bool,
+    /// Checked before each interval's integration ([`ShootingError::TimeLimit`]).
+    deadline: Option<std::time::Instant>,
 }
 
 impl<'a, P: Plant> ShootingSystem<'a, P> {
@@ -421,7 +431,14 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             failure: RefCell::new(None),
             last_flows: RefCell::new(None),
             record_flows: true,
+            deadline: None,
         }
+    }
+
+    /// Stops evaluations between intervals once `deadline` has passed.
+    pub(crate) fn with_deadline(mut self, deadline: Option<std::time::Instant>) -> Self {
+        self.deadline = deadline;
+        self
     }
 
     /// Residual evaluations do not record their steps (a stage whose solution is never built).
@@ -519,6 +536,9 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         let record = !with_jacobian && self.record_flows;
         let mut flows = Vec::with_capacity(if record { kk } else { 0 });
         for k in 0..kk {
+            if nonlinear::expired(self.deadline) {
+                return Err(ShootingError::TimeLimit { interval: k });
+            }
             let s = x.rows(k * d, d);
             let flow = self.flow(k, s.as_slice(), with_jacobian, record)?;
             if k + 1 < kk {
@@ -685,6 +705,7 @@ impl<P: Plant> argmin::core::Operator for ShootingSystem<'_, P> {
             .set(self.residual_evaluations.get() + 1);
         match self.evaluate(x, false) {
             Ok((r, _)) => Ok(r),
+            Err(ShootingError::TimeLimit { .. }) => Err(nonlinear::DeadlinePassed.into()),
             Err(e) => {
                 // An unusable trial point (blow-up, NaN): the line search steps back. The typed
                 // failure is kept in case the solve cannot recover.
@@ -704,6 +725,7 @@ impl<P: Plant> argmin::core::Jacobian for ShootingSystem<'_, P> {
         match self.evaluate(x, true) {
             Ok((_, Some(j))) => Ok(j),
             Ok((_, None)) => Err(argmin::core::Error::msg("no Jacobian")),
+            Err(ShootingError::TimeLimit { .. }) => Err(nonlinear::DeadlinePassed.into()),
             Err(e) => Err(self.store_failure(e)),
         }
     }
@@ -868,6 +890,7 @@ impl MultipleShooting {
             self.options.jacobian_error_control,
         )
         .with_jacobian_integrator(jacobian)
+        .with_deadline(self.options.nonlinear.deadline)
     }
 
     /// The coarse-to-fine recipe of [`FastPath`].

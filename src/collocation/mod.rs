@@ -276,6 +276,12 @@ pub struct CollocationOptions {
     pub max_backtracks: u32,
     /// Sufficient-decrease constant σ of the damping test, in `(0, 0.5)` (default 0.2).
     pub armijo: f64,
+    /// Wall-clock deadline, checked before every Newton iteration (default `None`, no limit);
+    /// when it has passed the solve ends with [`CollocationTermination::TimeLimit`] at the last
+    /// iterate. A point in time of this process: never serialized.
+    #[serde(skip)]
+    #[schemars(skip)]
+    pub deadline: Option<std::time::Instant>,
 }
 
 impl Default for CollocationOptions {
@@ -293,6 +299,7 @@ impl Default for CollocationOptions {
             max_newton_iterations: 20,
             max_backtracks: 10,
             armijo: 0.2,
+            deadline: None,
         }
     }
 }
@@ -472,6 +479,8 @@ pub enum CollocationTermination {
     NewtonStalled,
     /// The Newton method reached its iteration limit on a mesh that needs no refinement.
     NewtonMaxIterations,
+    /// [`CollocationOptions::deadline`] passed.
+    TimeLimit,
 }
 
 impl fmt::Display for CollocationTermination {
@@ -482,6 +491,7 @@ impl fmt::Display for CollocationTermination {
             Self::RefinementLimit => "refinement limit reached",
             Self::NewtonStalled => "Newton method stalled",
             Self::NewtonMaxIterations => "Newton iteration limit reached",
+            Self::TimeLimit => "time limit reached",
         })
     }
 }
@@ -497,6 +507,7 @@ impl From<CollocationTermination> for Termination {
             | CollocationTermination::RefinementLimit
             | CollocationTermination::NewtonMaxIterations => Termination::MaxIterations,
             CollocationTermination::NewtonStalled => Termination::LineSearchFailed,
+            CollocationTermination::TimeLimit => Termination::TimeLimit,
         }
     }
 }
@@ -510,6 +521,8 @@ pub enum NewtonStatus {
     Stalled,
     /// [`CollocationOptions::max_newton_iterations`] reached.
     MaxIterations,
+    /// [`CollocationOptions::deadline`] passed.
+    TimeLimit,
 }
 
 /// One Newton solve on one mesh.
@@ -766,8 +779,9 @@ impl Collocation {
                 NewtonStatus::Converged => CollocationTermination::Converged,
                 NewtonStatus::Stalled => CollocationTermination::NewtonStalled,
                 NewtonStatus::MaxIterations => CollocationTermination::NewtonMaxIterations,
+                NewtonStatus::TimeLimit => CollocationTermination::TimeLimit,
             };
-            if !options.adapt_mesh {
+            if !options.adapt_mesh || newton == NewtonStatus::TimeLimit {
                 stages.push(stage);
                 break (newton_end, rms);
             }

@@ -48,6 +48,9 @@ impl<P: Plant> CollocationSystem<'_, P> {
             (false, false, false, false);
         let mut cost = 0.0;
         while iterations < self.options.max_newton_iterations {
+            if crate::nonlinear::expired(self.options.deadline) {
+                return Ok((NewtonStatus::TimeLimit, iterations));
+            }
             if !have_step {
                 if !factorised || want_fresh {
                     fresh = self.assemble_and_factor(want_fresh)?;

@@ -18,6 +18,7 @@ pub struct LevenbergMarquardt {
     mu: Option<f64>,
     nu: f64,
     dims: Option<(usize, usize)>,
+    deadline: Option<Instant>,
 }
 
 impl LevenbergMarquardt {
@@ -30,6 +31,7 @@ impl LevenbergMarquardt {
             mu: None,
             nu: 2.0,
             dims: None,
+            deadline: None,
         }
     }
 
@@ -43,6 +45,12 @@ impl LevenbergMarquardt {
     pub fn with_initial_damping(mut self, tau: f64) -> Result<Self, NonlinearError> {
         self.initial_damping = check_initial_damping(tau)?;
         Ok(self)
+    }
+
+    /// Wall-clock deadline (see [`NonlinearOptions::deadline`]); `None` for no limit.
+    pub fn with_deadline(mut self, deadline: Option<Instant>) -> Self {
+        self.deadline = deadline;
+        self
     }
 
     /// Convergence threshold on `‖r‖∞`.
@@ -80,6 +88,22 @@ where
     }
 
     fn next_iter(
+        &mut self,
+        problem: &mut Problem<O>,
+        state: NonlinearState,
+    ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
+        let deadline = self.deadline;
+        with_deadline(deadline, state, |state| self.iterate(problem, state))
+    }
+
+    fn terminate(&mut self, state: &NonlinearState) -> TerminationStatus {
+        status_with_deadline(state, self.tolerance, self.deadline)
+    }
+}
+
+impl LevenbergMarquardt {
+    /// One LM iteration from `state` (see [`Solver::next_iter`]).
+    fn iterate<O: ResidualSystem>(
         &mut self,
         problem: &mut Problem<O>,
         state: NonlinearState,
@@ -126,8 +150,8 @@ where
 
         let x_norm = x.norm();
         let mut rejections: u32 = 0;
-        for _ in 0..LM_MAX_TRIALS {
-            if !(mu.is_finite() && mu <= mu_cap) {
+        for trial in 0..LM_MAX_TRIALS {
+            if !(mu.is_finite() && mu <= mu_cap) || (trial > 0 && expired(self.deadline)) {
                 break;
             }
             let Some(h) = damped_solve(&a, &g, mu) else {
@@ -174,9 +198,5 @@ where
         }
         self.mu = Some(mu);
         stagnated(state, mu)
-    }
-
-    fn terminate(&mut self, state: &NonlinearState) -> TerminationStatus {
-        converged_status(state, self.tolerance)
     }
 }

@@ -169,11 +169,13 @@ mod tests;
 pub use levenberg_marquardt::{LM_MAX_DAMPING, LevenbergMarquardt};
 pub use linear::{DenseLinearSolve, LinearSolve};
 pub use newton::Newton;
-pub use observer::IterationLog;
+pub use observer::{IterationLog, ProgressObserver};
 
 use std::cell::RefCell;
 use std::fmt;
 use std::rc::Rc;
+use std::sync::Arc;
+use std::time::Instant;
 
 use argmin::core::observers::{Observe, ObserverMode};
 use argmin::core::{
@@ -216,6 +218,87 @@ pub const EXIT_LINE_SEARCH_FAILED: &str =
     "line search failed: no sufficient decrease of the merit function";
 /// argmin's [`TerminationReason::SolverExit`] message used by [`LevenbergMarquardt`] on stagnation.
 pub const EXIT_STAGNATED: &str = "stagnated: no acceptable step (stationary point of the merit)";
+/// argmin's [`TerminationReason::SolverExit`] message used by both solvers when
+/// [`NonlinearOptions::deadline`] has passed.
+pub const EXIT_TIME_LIMIT: &str = "time limit reached";
+
+// ---------------------------------------------------------------------------------------------
+// Deadline and progress
+// ---------------------------------------------------------------------------------------------
+
+/// The error a problem returns from `apply` or `jacobian` to say "the deadline passed while I
+/// was evaluating" (for example between the integrations of two shooting intervals). The
+/// solvers then end the run with [`Termination::TimeLimit`] at the last accepted iterate
+/// instead of failing. Returned while evaluating the initial guess it is an error
+/// ([`NonlinearError::Problem`] with this as its source): there is no iterate yet.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("the time limit passed")]
+pub struct DeadlinePassed;
+
+/// True once `deadline` has passed.
+pub fn expired(deadline: Option<Instant>) -> bool {
+    deadline.is_some_and(|d| Instant::now() >= d)
+}
+
+/// A progress callback shared by clones of the options that carry it (nonlinear solves,
+/// continuations). It is called on the solving thread; rate limiting is the callee's business.
+#[derive(Clone)]
+pub struct ProgressHook(Arc<dyn Fn(&ProgressEvent) + Send + Sync>);
+
+impl ProgressHook {
+    /// Wraps a callback.
+    pub fn new(f: impl Fn(&ProgressEvent) + Send + Sync + 'static) -> Self {
+        Self(Arc::new(f))
+    }
+
+    /// Calls the callback.
+    pub fn emit(&self, event: &ProgressEvent) {
+        (self.0)(event)
+    }
+}
+
+impl fmt::Debug for ProgressHook {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("ProgressHook")
+    }
+}
+
+impl PartialEq for ProgressHook {
+    /// Two hooks are equal when they share one callback.
+    fn eq(&self, other: &Self) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
+/// What a [`ProgressHook`] is told.
+#[derive(Clone, Debug, PartialEq)]
+#[non_exhaustive]
+pub enum ProgressEvent {
+    /// A solver stage begins (`"nominal solve"`, `"σ-ramp"`, `"ε-chain"`, …).
+    Stage(&'static str),
+    /// One nonlinear iteration ended (Newton or Levenberg–Marquardt).
+    Iteration(IterationRecord),
+    /// A continuation step ended.
+    Continuation {
+        /// Name of the homotopy parameter (`"σ"`, `"ε"`, …).
+        parameter: &'static str,
+        /// The value the step aimed at.
+        value: f64,
+        /// Whether the step was accepted.
+        accepted: bool,
+        /// Newton iterations of the step's solve.
+        iterations: u64,
+        /// `‖r‖∞` at the step's solution.
+        residual_norm: f64,
+    },
+}
+
+/// Calls `hook`, if any, with `event`.
+pub fn emit(hook: Option<&ProgressHook>, event: ProgressEvent) {
+    if let Some(h) = hook {
+        h.emit(&event);
+    }
+}
 
 // ---------------------------------------------------------------------------------------------
 // Errors, options, outcome
@@ -373,6 +456,19 @@ pub struct NonlinearOptions {
     pub divergence_factor: f64,
     /// LM: `τ` in `μ₀ = τ·max diag(JᵀJ)`, finite and `> 0`. Default `1e-3`.
     pub initial_damping: f64,
+    /// Wall-clock deadline, checked before every iteration and between the trial points of a
+    /// line search (default `None`, no limit). When it has passed the run ends with
+    /// [`Termination::TimeLimit`] and the last accepted iterate; a problem can also end the
+    /// current evaluation early by returning [`DeadlinePassed`]. A point in time of this
+    /// process: never serialized.
+    #[serde(skip)]
+    #[schemars(skip)]
+    pub deadline: Option<Instant>,
+    /// Called after every iteration with its record (default `None`): live progress for long
+    /// solves. Never serialized.
+    #[serde(skip)]
+    #[schemars(skip)]
+    pub progress: Option<ProgressHook>,
 }
 
 impl Default for NonlinearOptions {
@@ -389,6 +485,8 @@ impl Default for NonlinearOptions {
             correction_tolerance: 1e-11,
             divergence_factor: 1e12,
             initial_damping: 1e-3,
+            deadline: None,
+            progress: None,
         }
     }
 }
@@ -419,7 +517,10 @@ pub enum Termination {
     Stagnated,
     /// argmin's target cost was reached (only when a caller sets one via argmin directly).
     TargetCostReached,
-    /// Stopped from outside the solver: argmin interrupt, timeout, or an unrecognised exit.
+    /// The wall-clock deadline ([`NonlinearOptions::deadline`], or argmin's timeout) passed
+    /// first; the outcome holds the last accepted iterate.
+    TimeLimit,
+    /// Stopped from outside the solver: argmin interrupt, or an unrecognised exit.
     Interrupted,
 }
 
@@ -434,6 +535,8 @@ impl Termination {
                 Termination::LineSearchFailed
             }
             TerminationReason::SolverExit(s) if s == EXIT_STAGNATED => Termination::Stagnated,
+            TerminationReason::SolverExit(s) if s == EXIT_TIME_LIMIT => Termination::TimeLimit,
+            TerminationReason::Timeout => Termination::TimeLimit,
             _ => Termination::Interrupted,
         }
     }
@@ -447,6 +550,7 @@ impl fmt::Display for Termination {
             Termination::LineSearchFailed => "line search failed",
             Termination::Stagnated => "stagnated",
             Termination::TargetCostReached => "target cost reached",
+            Termination::TimeLimit => "time limit reached",
             Termination::Interrupted => "interrupted",
         };
         f.write_str(s)
@@ -709,6 +813,69 @@ fn no_step_kv(r: &DVector<f64>, damping: Option<f64>) -> KV {
     kv
 }
 
+/// Whether a problem error is a [`DeadlinePassed`] signal.
+fn is_deadline(e: &ArgminError) -> bool {
+    match e.downcast_ref::<NonlinearError>() {
+        Some(NonlinearError::Problem { source, .. }) => {
+            source.downcast_ref::<DeadlinePassed>().is_some()
+        }
+        Some(_) => false,
+        None => e.downcast_ref::<DeadlinePassed>().is_some(),
+    }
+}
+
+/// Ends the run at `state` (the last accepted iterate) with [`Termination::TimeLimit`].
+fn time_limited(state: NonlinearState, r: &DVector<f64>) -> (NonlinearState, Option<KV>) {
+    let kv = no_step_kv(r, None);
+    let state = state.terminate_with(TerminationReason::SolverExit(EXIT_TIME_LIMIT.to_owned()));
+    (state, Some(kv))
+}
+
+/// Runs one iteration `step` on a copy of `state`; a [`DeadlinePassed`] from the problem, or a
+/// deadline that passed during the iteration without a step, ends the run at `state`.
+fn with_deadline<F>(
+    deadline: Option<Instant>,
+    state: NonlinearState,
+    step: F,
+) -> Result<(NonlinearState, Option<KV>), ArgminError>
+where
+    F: FnOnce(NonlinearState) -> Result<(NonlinearState, Option<KV>), ArgminError>,
+{
+    let keep = deadline.map(|_| state.clone());
+    match (step(state), keep) {
+        (Err(e), Some(kept)) if is_deadline(&e) => {
+            let r = kept.get_residuals().cloned().unwrap_or_default();
+            Ok(time_limited(kept, &r))
+        }
+        (Ok((s, _)), Some(kept))
+            if expired(deadline)
+                && matches!(
+                    s.get_termination_reason(),
+                    Some(TerminationReason::SolverExit(m)) if m == EXIT_LINE_SEARCH_FAILED || m == EXIT_STAGNATED
+                ) =>
+        {
+            // The line search was cut short by the deadline: that is not a stagnation.
+            let r = kept.get_residuals().cloned().unwrap_or_default();
+            Ok(time_limited(kept, &r))
+        }
+        (other, _) => other,
+    }
+}
+
+/// Convergence first, then the deadline.
+fn status_with_deadline(
+    state: &NonlinearState,
+    tolerance: f64,
+    deadline: Option<Instant>,
+) -> TerminationStatus {
+    match converged_status(state, tolerance) {
+        TerminationStatus::NotTerminated if expired(deadline) => {
+            TerminationStatus::Terminated(TerminationReason::SolverExit(EXIT_TIME_LIMIT.to_owned()))
+        }
+        other => other,
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Driver
 // ---------------------------------------------------------------------------------------------
@@ -776,14 +943,16 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
                 .with_line_search(options.line_search)
                 .with_globalization(options.globalization)
                 .with_correction_tolerance(options.correction_tolerance)?
+                .with_deadline(options.deadline)
                 .with_linear_solver(linear_solver);
-            run(problem, x0, solver, options.max_iterations)
+            run(problem, x0, solver, options)
         }
         NonlinearMethod::LevenbergMarquardt => {
             let solver = LevenbergMarquardt::new()
                 .with_tolerance(options.tolerance)?
-                .with_initial_damping(options.initial_damping)?;
-            run(problem, x0, solver, options.max_iterations)
+                .with_initial_damping(options.initial_damping)?
+                .with_deadline(options.deadline);
+            run(problem, x0, solver, options)
         }
     }
 }
@@ -792,19 +961,22 @@ fn run<'a, P, S>(
     problem: &'a P,
     x0: DVector<f64>,
     solver: S,
-    max_iterations: u64,
+    options: &NonlinearOptions,
 ) -> Result<NonlinearOutcome, NonlinearError>
 where
     P: ResidualSystem,
     S: Solver<ByRef<'a, P>, NonlinearState>,
 {
     let log = IterationLog::new();
-    let result = Executor::new(ByRef(problem), solver)
+    let max_iterations = options.max_iterations;
+    let mut executor = Executor::new(ByRef(problem), solver)
         .configure(|s| s.param(x0).max_iters(max_iterations).counting(true))
         .ctrlc(false)
-        .add_observer(log.clone(), ObserverMode::Always)
-        .run()
-        .map_err(from_argmin_error)?;
+        .add_observer(log.clone(), ObserverMode::Always);
+    if let Some(hook) = &options.progress {
+        executor = executor.add_observer(ProgressObserver::new(hook.clone()), ObserverMode::Always);
+    }
+    let result = executor.run().map_err(from_argmin_error)?;
     let state = result.state;
     let x = state
         .get_param()

@@ -18,6 +18,7 @@ pub struct Newton<L = DenseLinearSolve> {
     correction_tolerance: f64,
     correction_converged: bool,
     divergence_factor: f64,
+    deadline: Option<Instant>,
     linear_solver: L,
     /// `(m, n)`, set by `init`.
     dims: Option<(usize, usize)>,
@@ -41,6 +42,7 @@ impl Newton<DenseLinearSolve> {
             correction_tolerance: d.correction_tolerance,
             correction_converged: false,
             divergence_factor: d.divergence_factor,
+            deadline: None,
             linear_solver: DenseLinearSolve,
             dims: None,
             initial_residual_norm: f64::NAN,
@@ -106,6 +108,12 @@ impl<L> Newton<L> {
         Ok(self)
     }
 
+    /// Wall-clock deadline (see [`NonlinearOptions::deadline`]); `None` for no limit.
+    pub fn with_deadline(mut self, deadline: Option<Instant>) -> Self {
+        self.deadline = deadline;
+        self
+    }
+
     /// Chooses the damping strategy used when the line search is on.
     pub fn with_globalization(mut self, globalization: Globalization) -> Self {
         self.globalization = globalization;
@@ -124,6 +132,7 @@ impl<L> Newton<L> {
             correction_tolerance: self.correction_tolerance,
             correction_converged: false,
             divergence_factor: self.divergence_factor,
+            deadline: self.deadline,
             linear_solver,
             dims: None,
             initial_residual_norm: f64::NAN,
@@ -171,7 +180,7 @@ impl<L: LinearSolve> Newton<L> {
     ) -> Result<Option<Accepted>, NonlinearError> {
         let mut alpha = 1.0f64;
         for k in 0..=self.max_backtracks {
-            if alpha < self.min_step {
+            if alpha < self.min_step || (k > 0 && expired(self.deadline)) {
                 return Ok(None);
             }
             let xt = x + dx * alpha;
@@ -234,7 +243,7 @@ impl<L: LinearSolve> Newton<L> {
         };
         let mut raised = false;
         for k in 0..=self.max_backtracks {
-            if lambda < self.min_step {
+            if lambda < self.min_step || (k > 0 && expired(self.deadline)) {
                 return Ok(None);
             }
             let xt = x + dx * lambda;
@@ -347,6 +356,25 @@ where
         problem: &mut Problem<O>,
         state: NonlinearState,
     ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
+        let deadline = self.deadline;
+        with_deadline(deadline, state, |state| self.iterate(problem, state))
+    }
+
+    fn terminate(&mut self, state: &NonlinearState) -> TerminationStatus {
+        if self.correction_converged {
+            return TerminationStatus::Terminated(TerminationReason::SolverConverged);
+        }
+        status_with_deadline(state, self.tolerance, self.deadline)
+    }
+}
+
+impl<L: LinearSolve> Newton<L> {
+    /// One Newton iteration from `state` (see [`Solver::next_iter`]).
+    fn iterate<O: ResidualSystem>(
+        &mut self,
+        problem: &mut Problem<O>,
+        state: NonlinearState,
+    ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
         let iteration = state.get_iter() + 1;
         let dims @ (m, _) = self
             .dims
@@ -437,12 +465,5 @@ where
         }
         let state = state.param(accepted.x).residuals(accepted.r).cost(cost);
         Ok((state, Some(kv)))
-    }
-
-    fn terminate(&mut self, state: &NonlinearState) -> TerminationStatus {
-        if self.correction_converged {
-            return TerminationStatus::Terminated(TerminationReason::SolverConverged);
-        }
-        converged_status(state, self.tolerance)
     }
 }

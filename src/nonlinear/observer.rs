@@ -1,4 +1,5 @@
-//! The argmin observer that records one [`IterationRecord`] per iteration.
+//! The argmin observers: [`IterationLog`] records one [`IterationRecord`] per iteration,
+//! [`ProgressObserver`] hands each one to a [`ProgressHook`] as it happens.
 
 use super::*;
 
@@ -50,6 +51,39 @@ fn kv_float(kv: &KV, key: &str) -> Option<f64> {
     kv.get(key).and_then(KvValue::get_float)
 }
 
+fn record_of<I: State>(state: &I, kv: &KV) -> IterationRecord {
+    IterationRecord {
+        iteration: state.get_iter() + 1,
+        residual_norm: kv_float(kv, "residual_norm").unwrap_or(f64::NAN),
+        step_length: kv_float(kv, "step_length").unwrap_or(f64::NAN),
+        step_norm: kv_float(kv, "step_norm").unwrap_or(f64::NAN),
+        damping: kv_float(kv, "damping"),
+    }
+}
+
+/// argmin observer that passes every iteration's [`IterationRecord`] to a [`ProgressHook`]
+/// as [`ProgressEvent::Iteration`] (the driver attaches one when
+/// [`NonlinearOptions::progress`] is set).
+#[derive(Clone, Debug)]
+pub struct ProgressObserver {
+    hook: ProgressHook,
+}
+
+impl ProgressObserver {
+    /// An observer calling `hook`.
+    pub fn new(hook: ProgressHook) -> Self {
+        Self { hook }
+    }
+}
+
+impl<I: State> Observe<I> for ProgressObserver {
+    fn observe_iter(&mut self, state: &I, kv: &KV) -> Result<(), ArgminError> {
+        self.hook
+            .emit(&ProgressEvent::Iteration(record_of(state, kv)));
+        Ok(())
+    }
+}
+
 impl<I: State> Observe<I> for IterationLog {
     fn observe_init(&mut self, _name: &str, _state: &I, kv: &KV) -> Result<(), ArgminError> {
         self.inner
@@ -60,13 +94,7 @@ impl<I: State> Observe<I> for IterationLog {
     }
 
     fn observe_iter(&mut self, state: &I, kv: &KV) -> Result<(), ArgminError> {
-        let record = IterationRecord {
-            iteration: state.get_iter() + 1,
-            residual_norm: kv_float(kv, "residual_norm").unwrap_or(f64::NAN),
-            step_length: kv_float(kv, "step_length").unwrap_or(f64::NAN),
-            step_norm: kv_float(kv, "step_norm").unwrap_or(f64::NAN),
-            damping: kv_float(kv, "damping"),
-        };
+        let record = record_of(state, kv);
         self.inner
             .try_borrow_mut()
             .map_err(|_| ArgminError::from(internal("iteration log is borrowed")))?

@@ -831,7 +831,11 @@ fn termination_mapping() {
     );
     assert_eq!(
         Termination::from_reason(&R::Timeout),
-        Termination::Interrupted
+        Termination::TimeLimit
+    );
+    assert_eq!(
+        Termination::from_reason(&R::SolverExit(EXIT_TIME_LIMIT.into())),
+        Termination::TimeLimit
     );
     assert_eq!(
         Termination::from_reason(&R::SolverExit("other".into())),
@@ -924,4 +928,131 @@ mod prop {
             }
         }
     }
+}
+
+/// `r(x) = x − 1` with a Jacobian 1000 times too large: every Newton step is a thousandth of
+/// the right one, so the residual falls by 0.999 per iteration (thousands of iterations).
+fn crawling() -> Sys<impl Fn(&DVector<f64>) -> Res, impl Fn(&DVector<f64>) -> Jac> {
+    Sys::new(
+        |x: &DVector<f64>| {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            Ok(dvector![x[0] - 1.0])
+        },
+        |_: &DVector<f64>| Ok(DMatrix::from_element(1, 1, 1000.0)),
+    )
+}
+
+#[test]
+fn a_deadline_ends_newton_and_lm_with_the_last_iterate() {
+    for method in [NonlinearMethod::Newton, NonlinearMethod::LevenbergMarquardt] {
+        let problem = crawling();
+        let start = Instant::now();
+        let options = NonlinearOptions {
+            method,
+            globalization: Globalization::Armijo,
+            max_iterations: 1_000_000,
+            deadline: Some(start + std::time::Duration::from_millis(60)),
+            ..Default::default()
+        };
+        let out = solve(&problem, dvector![3.0], &options).expect("no error");
+        let elapsed = start.elapsed().as_secs_f64();
+        assert!(elapsed < 2.0, "{method:?}: {elapsed} s");
+        if method == NonlinearMethod::LevenbergMarquardt {
+            // LM's damping adapts to the wrong Jacobian scale; it may converge in time.
+            assert!(
+                matches!(
+                    out.termination,
+                    Termination::TimeLimit | Termination::Converged
+                ),
+                "{:?}",
+                out.termination
+            );
+            continue;
+        }
+        assert_eq!(out.termination, Termination::TimeLimit, "{method:?}");
+        assert_eq!(out.termination.to_string(), "time limit reached");
+        // Work was done, and the outcome is the last iterate, between x0 and the root.
+        assert!(out.iterations >= 5, "{}", out.iterations);
+        assert!(out.x[0] < 3.0 && out.x[0] > 1.0, "{}", out.x[0]);
+        assert_abs_diff_eq!(out.residual[0], out.x[0] - 1.0, epsilon = 1e-15);
+        assert_eq!(out.log.len() as u64, out.iterations);
+    }
+}
+
+#[test]
+fn a_passed_deadline_takes_no_iteration() {
+    let problem = crawling();
+    let options = NonlinearOptions {
+        deadline: Some(Instant::now()),
+        ..Default::default()
+    };
+    let out = solve(&problem, dvector![3.0], &options).expect("no error");
+    assert_eq!(out.termination, Termination::TimeLimit);
+    assert_eq!(out.iterations, 0);
+    assert_eq!(out.x[0], 3.0);
+    // An exact initial guess is still converged.
+    let out = solve(&problem, dvector![1.0], &options).expect("no error");
+    assert_eq!(out.termination, Termination::Converged);
+}
+
+#[test]
+fn a_problem_signalling_the_deadline_ends_the_run_at_the_last_accepted_iterate() {
+    // From the 4th residual evaluation on, the problem says the deadline passed.
+    let calls = Cell::new(0u32);
+    let problem = Sys::new(
+        |x: &DVector<f64>| {
+            calls.set(calls.get() + 1);
+            if calls.get() > 3 {
+                return Err(DeadlinePassed.into());
+            }
+            Ok(dvector![x[0] * x[0] - 2.0])
+        },
+        |x: &DVector<f64>| Ok(DMatrix::from_element(1, 1, 2.0 * x[0])),
+    );
+    let options = NonlinearOptions {
+        globalization: Globalization::Armijo,
+        deadline: Some(Instant::now() + std::time::Duration::from_secs(3600)),
+        ..Default::default()
+    };
+    let out = solve(&problem, dvector![1.0], &options).expect("no error");
+    assert_eq!(out.termination, Termination::TimeLimit);
+    // x0 = 1 → 1.5 → 1.41666…; the third iteration's trial point was refused.
+    assert_eq!(out.iterations, 3);
+    assert_abs_diff_eq!(out.x[0], 17.0 / 12.0, epsilon = 1e-15);
+    assert_abs_diff_eq!(
+        out.residual_norm,
+        (17.0f64 / 12.0).powi(2) - 2.0,
+        epsilon = 1e-15
+    );
+    // At the initial guess it is an error carrying the signal.
+    calls.set(10);
+    let err = solve(&problem, dvector![1.0], &options).expect_err("no iterate");
+    let source = std::error::Error::source(&err).expect("source");
+    assert_eq!(source.to_string(), "the time limit passed");
+}
+
+#[test]
+fn the_progress_hook_sees_every_iteration() {
+    let seen = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let sink = seen.clone();
+    let options = NonlinearOptions {
+        progress: Some(ProgressHook::new(move |e| {
+            if let ProgressEvent::Iteration(r) = e {
+                sink.lock()
+                    .expect("lock")
+                    .push((r.iteration, r.residual_norm));
+            }
+        })),
+        ..Default::default()
+    };
+    let out = solve(&circle_line(), dvector![1.0, 0.5], &options).expect("solves");
+    assert_eq!(out.termination, Termination::Converged);
+    let seen = seen.lock().expect("lock").clone();
+    let logged: Vec<_> = out
+        .log
+        .iter()
+        .map(|r| (r.iteration, r.residual_norm))
+        .collect();
+    assert_eq!(seen, logged);
+    assert!(seen.len() >= 3, "{seen:?}");
 }

@@ -927,3 +927,87 @@ fn a_sweep_point_that_diverges_is_a_nan_row_not_a_lost_study() {
     assert!(peaks[4].as_f64().expect("finite").is_finite());
     assert!(stderr(&o).contains("warning"), "{}", stderr(&o));
 }
+
+#[test]
+fn the_time_limit_bounds_a_single_long_solve_and_keeps_the_good_plan() {
+    // A good plan first.
+    let out = scratch("time-limit-inside");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--robust",
+        "--out",
+        s(&out),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let good = std::fs::read(out.join("solution.json")).expect("good plan");
+    // The flexible link desensitized in all eight parameters: a 72-dimensional Hamiltonian
+    // system whose Newton matrices take minutes (the σ-ramp ran past 600 s before the limit
+    // reached into the solves).
+    let mut args = vec!["solve", "--case", "flexible-link", "--robust"];
+    for name in ["c", "mu_r", "m", "L", "Jm", "k", "n", "v"] {
+        args.extend(["--desensitize", name]);
+    }
+    args.extend(["--time-limit", "1", "--progress", "--out", s(&out)]);
+    let start = std::time::Instant::now();
+    let o = desens(&args);
+    let wall = start.elapsed().as_secs_f64();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    // Generous for a loaded machine; without the limit inside the solves this runs for minutes.
+    assert!(wall < 15.0, "{wall} s");
+    assert!(stderr(&o).contains("time limit"), "{}", stderr(&o));
+    let report = json(&out.join("failed/report.json"));
+    assert_eq!(report["converged"], false);
+    assert_eq!(report["time_limited"], true, "{report}");
+    assert!(
+        report["failure"]
+            .as_str()
+            .expect("failure")
+            .contains("time limit"),
+        "{report}"
+    );
+    let last = json(&out.join("failed/last_iterate.json"));
+    assert!(
+        last["knots"].as_array().is_some_and(|k| !k.is_empty()),
+        "the last iterate has knots"
+    );
+    // The good plan is untouched.
+    assert_eq!(
+        std::fs::read(out.join("solution.json")).expect("still there"),
+        good
+    );
+}
+
+#[test]
+fn progress_lines_name_the_stage_live_and_quiet_turns_them_off() {
+    let o = desens(&["solve", "--case", "mass-spring", "--robust", "--progress"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(err.contains("desens: nominal solve"), "{err}");
+    assert!(
+        err.contains("desens: nominal solve: Newton iteration 1, residual"),
+        "{err}"
+    );
+    assert!(
+        err.contains("desens: σ-ramp: σ = 1.000000 accepted"),
+        "{err}"
+    );
+    let o = desens(&["solve", "--case", "mass-spring", "--robust", "--quiet"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!stderr(&o).contains("desens: "), "{}", stderr(&o));
+    // Collocation and a nominal solve report too.
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--solver",
+        "shooting",
+        "--progress",
+    ]);
+    assert!(
+        stderr(&o).contains("nominal solve: Newton iteration"),
+        "{}",
+        stderr(&o)
+    );
+}

@@ -182,17 +182,21 @@ pub struct ProblemArgs {
     #[arg(long, value_name = "N")]
     pub max_iterations: Option<u64>,
     /// Wall-clock limit of the run [s] (overrides the problem file's `solver.time_limit`).
-    /// Checked between solver stages, continuation steps and sweep points; when it passes, the
+    /// Checked in every Newton iteration and line-search trial, before each shooting interval's
+    /// integration, between continuation steps and before each sweep point; when it passes, the
     /// run ends with status 1 and the last iterate is written to DIR/failed/.
     #[arg(long, value_name = "SECONDS")]
     pub time_limit: Option<f64>,
     /// Largest input file (--problem, --guess, --plan) read [MiB] (default 256).
     #[arg(long, value_name = "MIB", default_value_t = 256)]
     pub max_input_mib: u64,
-    /// Progress lines on stderr (stage, σ, iteration, residual). On by default when stderr is
-    /// a terminal.
-    #[arg(long)]
+    /// Live progress lines on stderr (stage, σ, Newton iteration, residual). On by default
+    /// when stderr is a terminal.
+    #[arg(long, conflicts_with = "quiet")]
     pub progress: bool,
+    /// No progress lines, even when stderr is a terminal.
+    #[arg(long)]
+    pub quiet: bool,
 }
 
 /// Options of `solve`.

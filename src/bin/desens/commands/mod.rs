@@ -17,10 +17,12 @@ use crate::Failure;
 use crate::args::{FrictionArg, IntegratorArg, ProblemArgs, SolverArg};
 use crate::output::{Target, check_manifest};
 use desens::integrate::Method;
+use desens::nonlinear::{ProgressEvent, ProgressHook};
 use desens::problem_file::{Case, FrictionSpec, ProblemFile, SolverMethod, load_solution_capped};
 use desens::solution::Solution;
 use std::io::IsTerminal as _;
 use std::path::Path;
+use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 /// Largest `--points` of a sweep.
@@ -204,10 +206,13 @@ pub(crate) fn expired(deadline: Option<Instant>) -> bool {
 #[derive(Clone, Copy)]
 pub(crate) struct Progress(pub(crate) bool);
 
+/// Least time between two Newton-iteration lines of one solve.
+const ITERATION_LINE_INTERVAL: Duration = Duration::from_millis(500);
+
 impl Progress {
-    /// On with `--progress`, or when stderr is a terminal.
+    /// On with `--progress`, or when stderr is a terminal; off with `--quiet`.
     pub(crate) fn new(args: &ProblemArgs) -> Self {
-        Self(args.progress || std::io::stderr().is_terminal())
+        Self(!args.quiet && (args.progress || std::io::stderr().is_terminal()))
     }
 
     /// Prints one line when enabled.
@@ -215,6 +220,52 @@ impl Progress {
         if self.0 {
             eprintln!("desens: {text}");
         }
+    }
+
+    /// The live progress of the solvers, when enabled: every continuation step, and a Newton
+    /// iteration at most every 0.5 s, each line naming the current stage (`stage` until the
+    /// solver names another).
+    pub(crate) fn hook(self, stage: &'static str) -> Option<ProgressHook> {
+        if !self.0 {
+            return None;
+        }
+        let state = Mutex::new((stage, None::<Instant>));
+        Some(ProgressHook::new(move |event| {
+            let Ok(mut state) = state.lock() else {
+                return;
+            };
+            match event {
+                ProgressEvent::Stage(name) => {
+                    state.0 = name;
+                    state.1 = None;
+                    eprintln!("desens: {name}");
+                }
+                ProgressEvent::Iteration(r) => {
+                    let now = Instant::now();
+                    if state.1.is_none_or(|t| now >= t + ITERATION_LINE_INTERVAL) {
+                        state.1 = Some(now);
+                        eprintln!(
+                            "desens: {}: Newton iteration {}, residual {:.3e}",
+                            state.0, r.iteration, r.residual_norm
+                        );
+                    }
+                }
+                ProgressEvent::Continuation {
+                    parameter,
+                    value,
+                    accepted,
+                    iterations,
+                    residual_norm,
+                } => {
+                    eprintln!(
+                        "desens: {}: {parameter} = {value:.6} {}, {iterations} Newton iterations, residual {residual_norm:.3e}",
+                        state.0,
+                        if *accepted { "accepted" } else { "rejected" },
+                    );
+                }
+                _ => {}
+            }
+        }))
     }
 }
 

@@ -3,7 +3,7 @@
 use crate::Failure;
 use crate::args::SolveArgs;
 use crate::commands::{
-    Progress, check_out, deadline, load_plan, on_case, prepare_out, problem_file,
+    Progress, check_out, deadline, expired, load_plan, on_case, prepare_out, problem_file,
 };
 use crate::exact;
 use crate::output::Target;
@@ -36,6 +36,9 @@ pub(crate) struct Planned {
     pub(crate) route: &'static str,
     /// Wall time.
     pub(crate) seconds: f64,
+    /// Whether the time limit had passed when the solve ended (only reported when it did
+    /// not converge).
+    pub(crate) time_limited: bool,
 }
 
 pub(crate) fn direct_solve<P: Plant>(
@@ -52,8 +55,9 @@ pub(crate) fn direct_solve<P: Plant>(
 /// Solves `problem`: from `guess` directly; else nominal problems and collocation directly from
 /// the default guess; else the shooting chain nominal → σ-continuation → robust.
 ///
-/// `deadline` ends the σ-continuation between steps (the last good plan comes back as a
-/// non-converged [`Planned`]); a direct Newton solve is bounded by its iteration limit.
+/// `deadline` ends every Newton iteration, line search, shooting integration and σ-step once
+/// it has passed (the last iterate, or the last good plan of the σ-ramp, comes back as a
+/// non-converged [`Planned`]).
 pub(crate) fn plan<P: Plant + Clone>(
     problem: &Problem<P>,
     solver: &Solver,
@@ -63,14 +67,30 @@ pub(crate) fn plan<P: Plant + Clone>(
     progress: Progress,
 ) -> Result<Planned, Error> {
     let start = Instant::now();
-    let mut robust = robust.clone();
-    robust.continuation.deadline = deadline;
-    let robust = &robust;
     let label = if problem.desensitized_names().is_empty() {
         "nominal"
     } else {
         "robust"
     };
+    // The deadline and the live progress reach into every Newton iteration and every step.
+    let hook = progress.hook(match (guess, solver) {
+        (None, Solver::Shooting(_)) if label == "robust" => "nominal solve",
+        _ if label == "robust" => "robust solve",
+        _ => "nominal solve",
+    });
+    let mut robust = robust.clone();
+    robust.continuation.deadline = deadline;
+    robust.continuation.progress = hook.clone();
+    let robust = &robust;
+    let mut solver = solver.clone();
+    match &mut solver {
+        Solver::Shooting(s) => {
+            s.options.nonlinear.deadline = deadline;
+            s.options.nonlinear.progress = hook;
+        }
+        Solver::Collocation(c) => c.options.deadline = deadline,
+    }
+    let solver = &solver;
     let single = |plan: Solution, route| {
         let converged = plan.converged();
         Planned {
@@ -86,6 +106,7 @@ pub(crate) fn plan<P: Plant + Clone>(
             converged,
             route,
             seconds: start.elapsed().as_secs_f64(),
+            time_limited: expired(deadline),
         }
     };
     if let Some(g) = guess {
@@ -132,6 +153,7 @@ pub(crate) fn plan<P: Plant + Clone>(
                 converged,
                 route,
                 seconds: start.elapsed().as_secs_f64(),
+                time_limited: expired(deadline),
             })
         }
         Err(Error::NotConverged {
@@ -149,6 +171,7 @@ pub(crate) fn plan<P: Plant + Clone>(
             )),
             route,
             seconds: start.elapsed().as_secs_f64(),
+            time_limited: expired(deadline),
         }),
         Err(Error::Continuation(e)) => match e.last_good() {
             Some(last) => Ok(Planned {
@@ -159,6 +182,7 @@ pub(crate) fn plan<P: Plant + Clone>(
                 failure: Some(format!("the robust solve did not converge: {e}")),
                 route,
                 seconds: start.elapsed().as_secs_f64(),
+                time_limited: expired(deadline),
             }),
             None => Err(Error::Continuation(e)),
         },
@@ -204,6 +228,7 @@ pub(crate) fn report<P: Plant + Clone>(
         "case": case,
         "desensitized": plan.desensitized,
         "converged": planned.converged,
+        "time_limited": !planned.converged && planned.time_limited,
         "failure": planned.failure,
         "route": planned.route,
         "method": plan.method,
