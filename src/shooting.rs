@@ -407,7 +407,8 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     last_flows: RefCell<Option<(DVector<f64>, Vec<crate::integrate::Flow>)>>,
     /// Whether residual-only evaluations record their flows (see `last_flows`).
     record_flows: bool,
-    /// Checked before each interval's integration ([`ShootingError::TimeLimit`]).
+    /// Checked before each interval's integration ([`ShootingError::TimeLimit`]), from the
+    /// second evaluation on.
     deadline: Option<std::time::Instant>,
 }
 
@@ -536,7 +537,10 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
         let record = !with_jacobian && self.record_flows;
         let mut flows = Vec::with_capacity(if record { kk } else { 0 });
         for k in 0..kk {
-            if nonlinear::expired(self.deadline) {
+            // The first evaluation (the initial guess) always completes, so that a solve
+            // stopped by the deadline has an iterate to return.
+            let first = self.residual_evaluations.get() + self.jacobian_evaluations.get() <= 1;
+            if !first && nonlinear::expired(self.deadline) {
                 return Err(ShootingError::TimeLimit { interval: k });
             }
             let s = x.rows(k * d, d);
