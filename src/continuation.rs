@@ -12,7 +12,7 @@
 
 use crate::nonlinear::{ProgressEvent, ProgressHook, emit};
 use crate::shooting::Guess;
-use crate::solution::{Solution, SolveCounters};
+use crate::solution::{Solution, SolveCounters, Termination};
 use serde::{Deserialize, Serialize};
 
 /// Step-size control of the continuation. Deserialisation is strict about field names and
@@ -100,6 +100,39 @@ impl ContinuationOptions {
     }
 }
 
+/// Why one continuation step failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum StepFailure {
+    /// The solve at the step's parameter value ended without converging.
+    #[error(
+        "{termination} with residual {residual_norm:e} after {iterations} Newton iterations at {parameter} = {value}"
+    )]
+    NotConverged {
+        /// Name of the homotopy parameter (`"σ"`, `"ε"`, …).
+        parameter: &'static str,
+        /// The value the step aimed at.
+        value: f64,
+        /// How the solve ended.
+        termination: Termination,
+        /// `‖r‖∞` of its last iterate.
+        residual_norm: f64,
+        /// Its Newton iterations.
+        iterations: u64,
+    },
+    /// The solve at the step's parameter value failed with an error.
+    #[error("{source} (at {parameter} = {value})")]
+    Solve {
+        /// Name of the homotopy parameter.
+        parameter: &'static str,
+        /// The value the step aimed at.
+        value: f64,
+        /// The solver's error.
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+}
+
 /// Errors of the continuation driver.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
@@ -123,7 +156,7 @@ pub enum ContinuationError {
         /// The step that failed.
         step: f64,
         /// Why the last attempt failed.
-        last_failure: String,
+        last_failure: StepFailure,
         /// The last converged solution, at `sigma`.
         last_good: Box<Solution>,
     },
@@ -189,17 +222,19 @@ pub struct ContinuationOutcome {
 /// Runs the homotopy from `start` (the converged solution at σ = 0) to σ = 1.
 ///
 /// `solve_at(σ, guess)` solves the problem at `σ` from the guess. It returns a solution
-/// (accepted if [`Solution::converged`]) or an error message (treated as a failed step).
+/// (accepted if [`Solution::converged`]) or an error (treated as a failed step and kept as the
+/// [`StepFailure::Solve`] source of a stall).
 ///
 /// The guess is the last converged solution for the first step, and afterwards the secant
 /// predictor `y_k + (σ - σ_k)/(σ_k - σ_{k-1}) · (y_k - y_{k-1})` through the last two.
-pub fn continuation<F>(
+pub fn continuation<F, E>(
     options: &ContinuationOptions,
     start: Solution,
     mut solve_at: F,
 ) -> Result<ContinuationOutcome, ContinuationError>
 where
-    F: FnMut(f64, &Guess) -> Result<Solution, String>,
+    F: FnMut(f64, &Guess) -> Result<Solution, E>,
+    E: Into<Box<dyn std::error::Error + Send + Sync>>,
 {
     options.validate()?;
     let mut sigma = 0.0;
@@ -270,14 +305,21 @@ where
                     }
                     continue;
                 }
-                format!(
-                    "{:?} with residual {:e} at σ = {target}",
-                    sol.termination, sol.residual_norm
-                )
+                StepFailure::NotConverged {
+                    parameter: "σ",
+                    value: target,
+                    termination: sol.termination,
+                    residual_norm: sol.residual_norm,
+                    iterations: sol.counters.newton_iterations,
+                }
             }
-            Err(message) => {
+            Err(source) => {
                 counters.continuation_steps += 1;
-                message
+                StepFailure::Solve {
+                    parameter: "σ",
+                    value: target,
+                    source: source.into(),
+                }
             }
         };
         rejected += 1;
@@ -323,7 +365,7 @@ mod tests {
         };
         let outcome = continuation(&options, start.clone(), |sigma, _| {
             sigmas.push(sigma);
-            Ok(start.clone())
+            Ok::<_, String>(start.clone())
         })
         .expect("completes");
         assert_eq!(sigmas, vec![0.25, 0.75, 1.0]);
@@ -399,7 +441,7 @@ mod tests {
         let mut calls = 0;
         let err = continuation(&options, start.clone(), |_, _| {
             calls += 1;
-            Ok(start.clone())
+            Ok::<_, String>(start.clone())
         })
         .expect_err("deadline passed");
         assert_eq!(calls, 0);

@@ -513,12 +513,11 @@ fn ramp<P: Plant + Clone, S: BvpSolver<Error = Error>>(
         .map_err(|e| RobustError::at(RobustStage::Embedding)(e.into()))?;
     stages.embedding = embedded.counters;
     stage(options, "σ-ramp");
-    let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, String> {
+    let solve_at = |sigma: f64, guess: &Guess| -> Result<Solution, Error> {
         let mut p = robust.clone();
         let target: Vec<f64> = s_nominal.iter().map(|s| (1.0 - sigma) * s).collect();
-        p.set_sensitivity_target(&target)
-            .map_err(|e| e.to_string())?;
-        solver.solve_bvp(&p, guess).map_err(|e| e.to_string())
+        p.set_sensitivity_target(&target)?;
+        solver.solve_bvp(&p, guess)
     };
     let outcome = continuation(&options.continuation, embedded, solve_at)
         .map_err(|e| RobustError::at(RobustStage::SigmaRamp)(Error::Continuation(Box::new(e))))?;

@@ -3,7 +3,9 @@
 
 use desens::analysis::{Output, Window, residual_spectrum};
 use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions, DirectPlan};
-use desens::cases::exact_friction::{self, Arc, ExactFrictionError, ExactOptions, ExactPlan};
+use desens::cases::exact_friction::{
+    self, ExactFrictionError, ExactOptions, ExactPlan, PlannedArc,
+};
 use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration};
 use desens::cases::smoothed_friction::{SmoothedOptions, SmoothingModel, eps_continuation};
 use desens::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation};
@@ -44,7 +46,7 @@ fn mode_name(mode: Mode) -> &'static str {
     }
 }
 
-fn arcs_json(arcs: &[Arc]) -> Value {
+fn arcs_json(arcs: &[PlannedArc]) -> Value {
     Value::Array(
         arcs.iter()
             .map(|a| json!({"mode": mode_name(a.mode), "t_start": a.t_start, "t_end": a.t_end}))
@@ -69,7 +71,7 @@ fn section(plan: &ExactPlan, solve_ms: f64, runs: usize) -> Value {
     })
 }
 
-fn direct_section(plan: &DirectPlan, arcs: &[Arc], solve_ms: f64, runs: usize) -> Value {
+fn direct_section(plan: &DirectPlan, arcs: &[PlannedArc], solve_ms: f64, runs: usize) -> Value {
     json!({
         "cost": plan.cost,
         "friction": "exact",
@@ -156,9 +158,9 @@ impl AnyPlan {
     fn simulate(&self, c: f64) -> Result<StickSlipSimulation, ExactFrictionError> {
         match self {
             AnyPlan::Exact(p) => p.simulate(c),
-            AnyPlan::Direct { plan, .. } => plan
-                .simulate(c)
-                .map_err(|e| ExactFrictionError::Robust(e.to_string())),
+            AnyPlan::Direct { plan, .. } => {
+                plan.simulate(c).map_err(ExactFrictionError::Simulation)
+            }
         }
     }
 }
@@ -193,8 +195,12 @@ fn sweep_c(plan: &AnyPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrict
         let hb = s.spawn(move || run(pb, b));
         (ha.join(), hb.join())
     });
-    let mut out = ra.map_err(|_| ExactFrictionError::Robust("sweep thread panicked".into()))??;
-    out.extend(rb.map_err(|_| ExactFrictionError::Robust("sweep thread panicked".into()))??);
+    let mut out = ra.map_err(|_| ExactFrictionError::Panicked {
+        what: "the c sweep",
+    })??;
+    out.extend(rb.map_err(|_| ExactFrictionError::Panicked {
+        what: "the c sweep",
+    })??);
     Ok(out)
 }
 

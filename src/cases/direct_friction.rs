@@ -52,7 +52,7 @@
 //! per grid node, in parallel. The iteration stops when the largest constraint violation is below
 //! [`DirectOptions::tolerance`].
 
-use crate::cases::exact_friction::Arc;
+use crate::cases::exact_friction::PlannedArc;
 use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink};
 use crate::cases::stick_slip::{self, Mode, StickSlipError, StickSlipOptions, StickSlipSimulation};
 use crate::error::ProblemError;
@@ -247,10 +247,8 @@ impl DirectPlan {
     }
 
     /// Applies the plan to the real plant with stiffness `c`, from 0 to `tf + 5 s`.
-    pub fn simulate(&self, c: f64) -> Result<StickSlipSimulation, DirectError> {
-        Ok(stick_slip::apply_plan(c, self.tf, self.nodes(), |t| {
-            self.control(t)
-        })?)
+    pub fn simulate(&self, c: f64) -> Result<StickSlipSimulation, StickSlipError> {
+        stick_slip::apply_plan(c, self.tf, self.nodes(), |t| self.control(t))
     }
 
     /// Peak residual vibration `max |Γ|/c` over `[tf, tf + 5 s]` on the real plant.
@@ -265,14 +263,14 @@ impl DirectPlan {
 
     /// The arc structure on `[0, tf]` at the nominal `c`, from the simulator's mode history
     /// (arcs shorter than `min_duration` are dropped).
-    pub fn structure(&self, min_duration: f64) -> Result<Vec<Arc>, DirectError> {
+    pub fn structure(&self, min_duration: f64) -> Result<Vec<PlannedArc>, DirectError> {
         let sim = self.simulate(FlexibleLink::default().c)?;
         let mut arcs = Vec::new();
         let mut start = 0.0;
         let mut mode = sim.initial_mode;
         for s in sim.switches.iter().filter(|s| s.time < self.tf) {
             if s.time - start >= min_duration {
-                arcs.push(Arc {
+                arcs.push(PlannedArc {
                     mode,
                     t_start: start,
                     t_end: s.time,
@@ -281,13 +279,13 @@ impl DirectPlan {
             start = s.time;
             mode = s.to;
         }
-        arcs.push(Arc {
+        arcs.push(PlannedArc {
             mode,
             t_start: start,
             t_end: self.tf,
         });
         // Merge neighbours of the same mode left by dropped arcs.
-        let mut merged: Vec<Arc> = Vec::with_capacity(arcs.len());
+        let mut merged: Vec<PlannedArc> = Vec::with_capacity(arcs.len());
         for a in arcs {
             match merged.last_mut() {
                 Some(last) if last.mode == a.mode => last.t_end = a.t_end,

@@ -73,7 +73,23 @@ pub enum ExactFrictionError {
     Shooting(#[from] ShootingError),
     /// The robust chain (the σ-ramp of the one-mode robust plan) failed.
     #[error("robust one-mode plan: {0}")]
-    Robust(String),
+    Robust(#[source] Box<crate::error::Error>),
+    /// [`robust_from_structure`] needs at least one arc and a robust smoothed guess.
+    #[error(
+        "robust plan from a structure: need at least one arc and a robust smoothed guess (8 augmented states), found {arcs} arcs and {augmented_states} augmented states"
+    )]
+    InvalidStructure {
+        /// Arcs given.
+        arcs: usize,
+        /// Augmented states of the guess.
+        augmented_states: usize,
+    },
+    /// A worker thread panicked.
+    #[error("a worker thread of {what} panicked")]
+    Panicked {
+        /// What the thread computed.
+        what: &'static str,
+    },
     /// A solve did not converge.
     #[error("{stage} did not converge (residual {residual:e})")]
     NotConverged {
@@ -100,7 +116,7 @@ pub enum ExactFrictionError {
 
 /// One arc of a plan, in real time.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Arc {
+pub struct PlannedArc {
     /// The friction mode on the arc.
     pub mode: Mode,
     /// Start time [s].
@@ -177,11 +193,11 @@ impl ExactPlan {
     }
 
     /// The arc structure, with the final rest.
-    pub fn structure(&self) -> Vec<Arc> {
-        let mut out: Vec<Arc> = self
+    pub fn structure(&self) -> Vec<PlannedArc> {
+        let mut out: Vec<PlannedArc> = self
             .arcs
             .iter()
-            .map(|a| Arc {
+            .map(|a| PlannedArc {
                 mode: a.mode,
                 t_start: a.t_start,
                 t_end: a.t_start + a.duration,
@@ -189,7 +205,7 @@ impl ExactPlan {
             .collect();
         let end = self.motion_end();
         if end < self.tf {
-            out.push(Arc {
+            out.push(PlannedArc {
                 mode: Mode::Stuck,
                 t_start: end,
                 t_end: self.tf,
@@ -523,7 +539,7 @@ pub fn robust_one_mode(options: &ExactOptions) -> Result<ExactPlan, ExactFrictio
         &Guess::Solution(&nominal_plan.arcs[0].solution),
     )?;
     let plan = ramp_from_nominal(&robust, s, &solver, &RobustOptions::default())
-        .map_err(|e| ExactFrictionError::Robust(e.to_string()))?;
+        .map_err(|e| ExactFrictionError::Robust(Box::new(e)))?;
     let mut counters = nominal_plan.counters;
     counters.add(&plan.counters);
     Ok(one_arc_plan(
@@ -628,7 +644,7 @@ pub fn robust_vibration(options: &ExactOptions) -> Result<ExactPlan, ExactFricti
                 &fine_steps,
                 &RobustOptions::default(),
             )
-            .map_err(|e| ExactFrictionError::Robust(e.to_string()))?;
+            .map_err(|e| ExactFrictionError::Robust(Box::new(e)))?;
             counters.add(&plan.counters);
             plan.robust
         }
@@ -953,7 +969,7 @@ pub fn robust(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
 /// `|θm'| ≤ threshold` the motor is taken to rest, elsewhere it slides in the direction of `θm'`.
 /// Arcs shorter than `min_duration` are merged into their neighbours. The final rest (from the
 /// last sliding arc to `tf`) is not listed.
-pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<Arc> {
+pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<PlannedArc> {
     let samples = 4000;
     let (t0, tf) = (plan.t0, plan.tf);
     let mode_at = |t: f64| {
@@ -966,7 +982,7 @@ pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<A
             Mode::Stuck
         }
     };
-    let mut arcs: Vec<Arc> = Vec::new();
+    let mut arcs: Vec<PlannedArc> = Vec::new();
     for i in 0..samples {
         let (a, b) = (
             t0 + (tf - t0) * i as f64 / samples as f64,
@@ -975,7 +991,7 @@ pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<A
         let mode = mode_at(0.5 * (a + b));
         match arcs.last_mut() {
             Some(last) if last.mode == mode => last.t_end = b,
-            _ => arcs.push(Arc {
+            _ => arcs.push(PlannedArc {
                 mode,
                 t_start: a,
                 t_end: b,
@@ -983,7 +999,7 @@ pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<A
         }
     }
     // Merge short arcs into the previous one (or the next, for the first).
-    let mut merged: Vec<Arc> = Vec::new();
+    let mut merged: Vec<PlannedArc> = Vec::new();
     for a in arcs {
         match merged.last_mut() {
             Some(last) if a.t_end - a.t_start < min_duration || last.mode == a.mode => {
@@ -1008,14 +1024,15 @@ pub fn structure_of(plan: &Solution, threshold: f64, min_duration: f64) -> Vec<A
 /// (real time, augmented with the sensitivities w.r.t. `c`). Reversals and stops get
 /// `θm' = 0` and `∂θm'/∂c = 0`; breakaways from a rest are continuous.
 pub fn robust_from_structure(
-    arcs: &[Arc],
+    arcs: &[PlannedArc],
     guess: &Solution,
     options: &ExactOptions,
 ) -> Result<ExactPlan, ExactFrictionError> {
     if arcs.is_empty() || guess.augmented_states() != 8 {
-        return Err(ExactFrictionError::Robust(
-            "need at least one arc and a robust smoothed guess (8 augmented states)".into(),
-        ));
+        return Err(ExactFrictionError::InvalidStructure {
+            arcs: arcs.len(),
+            augmented_states: guess.augmented_states(),
+        });
     }
     let problems: Vec<Problem<ArcPlant>> = arcs
         .iter()

@@ -89,6 +89,7 @@
 //! ```
 
 use crate::cases::flexible_link::{self, FlexibleLink, Friction};
+use crate::continuation::StepFailure;
 use crate::error::{Error, ProblemError};
 use crate::integrate::IntegratorOptions;
 use crate::nonlinear::NonlinearOptions;
@@ -343,7 +344,7 @@ pub enum SmoothedError {
         /// The step in `ln ε` that failed.
         step: f64,
         /// Why the last attempt failed.
-        last_failure: String,
+        last_failure: StepFailure,
         /// The last converged plan.
         last_good: Box<SmoothedPlan>,
         /// The plans at the targets already reached.
@@ -491,8 +492,8 @@ fn solve_at(
     eps: f64,
     guess: &Guess,
     options: &SmoothedOptions,
-) -> Result<(Problem<FlexibleLink>, Vec<f64>, Solution), String> {
-    let problem = chain_problem(robust, model.friction(eps), options).map_err(|e| e.to_string())?;
+) -> Result<(Problem<FlexibleLink>, Vec<f64>, Solution), Error> {
+    let problem = chain_problem(robust, model.friction(eps), options)?;
     let nodes = adaptive_nodes(
         &problem,
         guess,
@@ -500,8 +501,8 @@ fn solve_at(
         options.interval_budget,
         options.max_intervals,
     );
-    let solver = solver_on(&nodes, robust, options).map_err(|e| e.to_string())?;
-    let solution = solver.solve(&problem, guess).map_err(|e| e.to_string())?;
+    let solver = solver_on(&nodes, robust, options)?;
+    let solution = solver.solve(&problem, guess)?;
     Ok((problem, nodes, solution))
 }
 
@@ -675,17 +676,21 @@ pub fn eps_continuation(
                         }
                         continue;
                     }
-                    format!(
-                        "{:?} with residual {:e} after {} iterations on {} intervals at ε = {next}",
-                        solution.termination,
-                        solution.residual_norm,
-                        solution.counters.newton_iterations,
-                        nodes.len() - 1
-                    )
+                    StepFailure::NotConverged {
+                        parameter: "ε",
+                        value: next,
+                        termination: solution.termination,
+                        residual_norm: solution.residual_norm,
+                        iterations: solution.counters.newton_iterations,
+                    }
                 }
-                Err(message) => {
+                Err(source) => {
                     counters.continuation_steps += 1;
-                    format!("{message} (at ε = {next})")
+                    StepFailure::Solve {
+                        parameter: "ε",
+                        value: next,
+                        source: Box::new(source),
+                    }
                 }
             };
             step *= options.shrink;
