@@ -10,9 +10,7 @@
 mod common;
 
 use desens::cases::cart_friction::{CartFriction, FINAL_TIME, RESIDUAL_WINDOW, TARGET};
-use desens::friction::plan::{
-    FreeDirection, FrictionPlan, FrictionTask, PlanOptions, plan_nominal, plan_robust,
-};
+use desens::friction::plan::{FrictionPlan, FrictionTask, PlanOptions, plan_nominal, plan_robust};
 use desens::friction::{self, FrictionPlant};
 use desens::hybrid::HybridOptions;
 use serde_json::json;
@@ -109,19 +107,9 @@ fn main() -> Result<(), Box<dyn Error>> {
     let cart = CartFriction::default();
     let options = PlanOptions::default();
     let nominal = plan_nominal(&cart, &task(), &options)?;
-    // The centre of mass does not depend on k (M S_xc + m S_xp ≡ 0), so one of the three
-    // generated after-stick conditions S_xc = S_xp = S_vp = 0 is redundant: the robust plan
-    // leaves the common translation free, which keeps S_xc - S_xp = 0 and S_vp = 0.
-    let robust_options = PlanOptions {
-        free_directions: vec![FreeDirection {
-            direction: vec![1.0, 0.0, 1.0, 0.0],
-            reason: "the centre of mass (M x_c + m x_p)/(M + m) does not depend on k, so \
-                     M S_xc + m S_xp = 0 identically and S_xc = S_xp = 0 would be one \
-                     condition twice"
-                .into(),
-        }],
-        ..PlanOptions::default()
-    };
+    // No free direction is requested: the planner restricts the generated after-stick
+    // conditions to the sensitivities the arc structure can reach (see below).
+    let robust_options = PlanOptions::default();
     let robust = plan_robust(&cart, &task(), &robust_options);
     let nominal_ms = median_ms(|| {
         plan_nominal(&cart, &task(), &options)?;
@@ -164,6 +152,14 @@ fn main() -> Result<(), Box<dyn Error>> {
             println!(
                 "robust plan leaves S(tf) free along {:?}: {}",
                 f.direction, f.reason
+            );
+        }
+        for c in &after.invariants {
+            println!(
+                "c·S(tf) ≡ 0 for c = {c:?} on every plan of this structure: while the cart \
+                 slides, the friction ±Fc does not depend on k, so neither does the centre of \
+                 mass ((M + m) X'' = u − Fc); the generated condition along it is redundant and \
+                 dropped"
             );
         }
     }

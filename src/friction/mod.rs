@@ -29,6 +29,58 @@
 //! output, the mode history and the friction work, [`sensitivities()`] gives `∂x/∂η` through
 //! the sticks, breakaways and reversals, and [`apply_plan`] / [`feed_forward`] evaluate an
 //! open-loop plan on it (`u = 0` after `tf`).
+//!
+//! # A custom friction plant
+//!
+//! A block on a rail (mass 1, Coulomb friction 0.4) pulls a payload (mass 0.5) through a spring
+//! of stiffness `k`; the friction force `f` enters the dynamics once, with its sign. The
+//! library plans with exact friction and replays the plan on the event-driven plant (the same
+//! block is in the README; the built-in version is [`crate::cases::cart_friction`]):
+//!
+//! ```
+//! use desens::friction::{self, FrictionPlant};
+//! use desens::friction::plan::{ArcMode, FrictionTask, PlanOptions, plan_nominal};
+//! use desens::hybrid::HybridOptions;
+//! use desens::plant::Scalar;
+//!
+//! #[derive(Clone)]
+//! struct Sled; // a block on a rail pulling a payload through a spring of stiffness k
+//!
+//! impl FrictionPlant for Sled {
+//!     fn state_names(&self) -> Vec<String> { ["x", "v", "y", "w"].map(String::from).to_vec() }
+//!     fn control_names(&self) -> Vec<String> { vec!["u".into()] }
+//!     fn parameter_names(&self) -> Vec<String> { vec!["k".into()] }
+//!     fn nominal_parameters(&self) -> Vec<f64> { vec![2.0] }
+//!     fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], f: T, dx: &mut [T]) {
+//!         let spring = p[0] * (x[0] - x[2]);
+//!         dx[0] = x[1];
+//!         dx[1] = u[0] - spring - f; // the friction force enters once, with its sign
+//!         dx[2] = x[3];
+//!         dx[3] = spring * 2.0;
+//!     }
+//!     fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T { u[0] * u[0] * 0.5 }
+//!     fn control_affine(&self) -> bool { true }
+//!     fn cost_quadratic_in_control(&self) -> bool { true }
+//!     fn slip_velocity(&self) -> usize { 1 }
+//!     fn coulomb<T: Scalar>(&self, _p: &[T]) -> T { T::from(0.4) }
+//! }
+//!
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let task = FrictionTask { x0: vec![0.0; 4], xf: vec![1.0, 0.0, 1.0, 0.0], tf: 3.0,
+//!                           desensitize: vec!["k".into()] };
+//! let plan = plan_nominal(&Sled, &task, &PlanOptions::default())?;
+//! // One forward arc over the whole horizon, then the stick at tf.
+//! assert_eq!(plan.structure()[0].mode, ArcMode::Forward);
+//! assert!((plan.cost - 0.9192676450).abs() < 1e-6);
+//! // Replayed on the event-driven plant (stick–slip, stiction), it ends at rest.
+//! let options = HybridOptions { breakpoints: plan.breakpoints(), ..HybridOptions::default() };
+//! let sim = friction::apply_plan(&Sled, &[2.0], &[0.0; 4], 0.0, 3.0, 5.0,
+//!                                |t, u| u.copy_from_slice(plan.control(t).as_slice()), &options)?;
+//! let end = sim.trajectory.state(5.0);
+//! assert!((end[0] - 1.0).abs() < 1e-5 && (end[2] - 1.0).abs() < 1e-5);
+//! # Ok(())
+//! # }
+//! ```
 
 use num_dual::Dual;
 

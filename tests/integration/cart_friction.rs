@@ -123,3 +123,65 @@ fn bad_tasks_are_typed_errors() {
     bad.desensitize.clear();
     assert!(plan_robust(&cart, &bad, &PlanOptions::default()).is_err());
 }
+
+/// The sensitivities the cart can reach: while it slides the friction force does not depend on
+/// k, so the centre of mass does not either (`M S_xc + m S_xp ≡ 0`, `M S_vc + m S_vp ≡ 0`), and
+/// of the three generated after-stick conditions `S_xc = S_xp = S_vp = 0` only two act; a rest
+/// breaks the invariants and all three act.
+#[test]
+fn cart_after_stick_conditions_act_on_the_reachable_sensitivities_only() {
+    use desens::friction::plan::conditions::{SampledArc, reachable_sensitivities};
+    let cart = CartFriction::default();
+    let samples: Vec<(Vec<f64>, Vec<f64>)> = (0..=20)
+        .map(|i| {
+            let s = i as f64 / 20.0;
+            (vec![s, 0.5, 0.8 * s, 0.4], vec![1.0])
+        })
+        .collect();
+    let sliding = [SampledArc {
+        mode: ArcMode::Forward,
+        samples: samples.clone(),
+    }];
+    let basis = reachable_sensitivities(&cart, 0, &sliding).expect("subspace");
+    assert_eq!(basis.ncols(), 2, "sliding: a 2-dimensional subspace");
+    let (big, small) = (cart.cart_mass, cart.payload_mass);
+    for c in [[big, 0.0, small, 0.0], [0.0, big, 0.0, small]] {
+        let c = DVector::from_vec(c.to_vec());
+        assert!(
+            (basis.transpose() * &c).amax() < 1e-12,
+            "{c:?} is not an invariant"
+        );
+    }
+    let raw = after_stick_conditions(&cart, &TARGET, &[0.0], 1.0, &[]).expect("conditions");
+    assert_eq!(raw.matrix().nrows(), 3);
+    let restricted = raw.restricted_to(&basis).expect("restricted");
+    assert_eq!(restricted.matrix().nrows(), 2);
+    assert_eq!(restricted.invariants.len(), 2);
+    // The restricted conditions have full rank on the subspace, and every S in the subspace
+    // that satisfies them satisfies all three generated ones.
+    let on = restricted.matrix() * &basis;
+    assert!(on.clone().svd(false, false).singular_values.min() > 1e-6);
+    // With a rest in between (stop, stuck, breakaway) the invariants are gone.
+    let rest = [
+        SampledArc {
+            mode: ArcMode::Forward,
+            samples: samples.clone(),
+        },
+        SampledArc {
+            mode: ArcMode::Stuck,
+            samples: samples
+                .iter()
+                .map(|(x, u)| (vec![x[0], 0.0, x[2], x[3]], u.clone()))
+                .collect(),
+        },
+        SampledArc {
+            mode: ArcMode::Forward,
+            samples,
+        },
+    ];
+    let basis = reachable_sensitivities(&cart, 0, &rest).expect("subspace");
+    assert_eq!(basis.ncols(), 4);
+    let restricted = raw.restricted_to(&basis).expect("restricted");
+    assert_eq!(restricted.matrix().nrows(), 3);
+    assert!(restricted.invariants.is_empty());
+}

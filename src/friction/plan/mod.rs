@@ -4,7 +4,7 @@
 //! With the exact `sign(w)` of the slip velocity `w` the Hamiltonian system is smooth only
 //! between the switching surfaces `w = 0`. An extremal is a sequence of arcs, each sliding forward
 //! or backward ([`FrictionModel::Sliding`]) or stuck ([`FrictionModel::Stuck`], the holding force
-//! of [`crate::friction::holding_force`]); each arc is a [`FreeTime`] problem of
+//! of [`crate::friction::holding_force`]); each arc is a [`TimedArc`] problem of
 //! [`WithFriction`] whose duration is an unknown, and the arcs are joined by the junction
 //! conditions of [`crate::multi_arc`]:
 //!
@@ -12,7 +12,10 @@
 //!   stop (an interior-point constraint, [`Junction::Interior`]);
 //! * **costates** are continuous except `λ_w`, which jumps by a free multiplier
 //!   (`λ⁺ = λ⁻ - ν ∇g` for `g = w`); `ν` is fixed by `H⁺ = H⁻`, which the free durations give
-//!   (`H ≡ 0` on every arc, [`Junction::Restart`]);
+//!   ([`Junction::Restart`] with the real time `e` continuous, [`TimedArc`]: `H = -λ_e` on every
+//!   arc, zero when the end time is free, a shared unknown when the plan ends at `tf`);
+//! * **at a stop** (a sliding arc that sticks) of a plant whose friction acts on the slip velocity
+//!   alone, the sensitivities cross the stick's saltation matrix, `S_w⁺ = 0` ([`stop_rules`]);
 //! * **sensitivities** (robust plans): at every reversal also `S_w(τ⁻) = 0`. The switching time
 //!   then does not move with the parameter (`∂τ/∂η = -S_w/w' = 0`), so the saltation term
 //!   `(f⁺ - f⁻) ∂τ/∂η` vanishes and `S` is continuous; a breakaway from a rest happens at a time
@@ -42,6 +45,7 @@
 //! polish at the tolerances of [`PlanOptions::shooting`] with Jacobians at 1e-6. That is what
 //! makes the link's robust plan take 40 ms instead of 400 ms.
 
+mod arc;
 pub mod conditions;
 mod single;
 pub mod structure;
@@ -50,7 +54,6 @@ use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ProblemError, ShootingError};
-use crate::free_time::FreeTime;
 use crate::friction::{FrictionModel, FrictionPlant, WithFriction, holding_force};
 use crate::hybrid::saltation::SaltationError;
 use crate::multi_arc::Junction;
@@ -59,6 +62,7 @@ use crate::robust::RobustOptions;
 use crate::shooting::{Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
 
+pub use arc::{TimedArc, timed_arc_problem};
 pub use conditions::{AfterStick, FreeDirection};
 pub use single::{plan_nominal, plan_robust};
 pub use structure::structure_of;
@@ -114,8 +118,9 @@ pub struct ArcSpan {
     pub t_end: f64,
 }
 
-/// The plant of one arc: the friction plant in one mode, on scaled time.
-pub type ModePlant<P> = FreeTime<WithFriction<P>>;
+/// The plant of one arc: the friction plant in one mode, on scaled time, with the arc's duration
+/// and the real time as states ([`TimedArc`]).
+pub type ModePlant<P> = TimedArc<WithFriction<P>>;
 
 /// The rest-to-rest task of a friction plan.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -440,17 +445,28 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
     }
 }
 
-/// Junction rules at a reversal or a stop (`w⁻ = 0`, `λ_w` jumps, `T` restarts; robust plans
-/// also `S_w⁻ = 0` for every desensitized parameter), for `n` plant states and `q`
-/// desensitized parameters (augmented state `[x, T, S₁ (n + 1), …]`).
+/// Junction rules at a reversal or a stop (`w⁻ = 0`, `λ_w` jumps, `T` restarts, the time `e`
+/// continues; robust plans also `S_w⁻ = 0` for every desensitized parameter), for `n` plant
+/// states and `q` desensitized parameters (augmented state `[x, T, e, S₁ (n + 2), …]`).
 pub fn switching_rules(n: usize, w: usize, q: usize) -> Vec<Junction> {
-    let nz = (n + 1) * (1 + q);
-    let mut rules = vec![Junction::Continuous; nz];
+    let mut rules = breakaway_rules(n, q);
     rules[w] = Junction::Interior(0.0);
-    rules[n] = Junction::Restart;
     for j in 1..=q {
-        rules[j * (n + 1) + w] = Junction::Interior(0.0);
-        rules[j * (n + 1) + n] = Junction::Reset(0.0);
+        rules[j * (n + 2) + w] = Junction::Interior(0.0);
+    }
+    rules
+}
+
+/// Junction rules where a sliding arc stops and a rest begins, for a plant whose friction acts
+/// on the slip velocity alone (`∂f/∂F ∥ e_w`, as for the cart): `w⁻ = 0`, and in robust plans
+/// the saltation of the stick, `S⁺ = (I − e_w e_wᵀ) S⁻`, i.e. `S_w⁺ = 0` with `λ_{S_w}⁻ = 0`
+/// ([`Junction::Reset`]), everything else continuous. The stop time moves with the parameter;
+/// the stick absorbs it (see [`conditions`]).
+pub fn stop_rules(n: usize, w: usize, q: usize) -> Vec<Junction> {
+    let mut rules = breakaway_rules(n, q);
+    rules[w] = Junction::Interior(0.0);
+    for j in 1..=q {
+        rules[j * (n + 2) + w] = Junction::Reset(0.0);
     }
     rules
 }
@@ -458,11 +474,11 @@ pub fn switching_rules(n: usize, w: usize, q: usize) -> Vec<Junction> {
 /// Junction rules where a rest ends (a breakaway at a time the control chooses): everything
 /// continuous except the new arc's duration.
 pub fn breakaway_rules(n: usize, q: usize) -> Vec<Junction> {
-    let nz = (n + 1) * (1 + q);
+    let nz = (n + 2) * (1 + q);
     let mut rules = vec![Junction::Continuous; nz];
     rules[n] = Junction::Restart;
     for j in 1..=q {
-        rules[j * (n + 1) + n] = Junction::Reset(0.0);
+        rules[j * (n + 2) + n] = Junction::Reset(0.0);
     }
     rules
 }

@@ -3,16 +3,17 @@
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::free_time::{Duration, free_time_problem};
-use crate::friction::{FrictionPlant, WithFriction};
+use crate::free_time::Duration;
+use crate::friction::{FrictionModel, FrictionPlant, WithFriction};
 use crate::integrate::IntegratorOptions;
 use crate::problem::Problem;
 use crate::robust::{BvpSolver, ShootingWithJacobianIntegrator, ramp_from_nominal_with};
 use crate::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
 
-use super::conditions::after_stick_conditions;
-use super::structure::{refine_structure, velocity_zeros};
+use super::arc::timed_arc_problem;
+use super::conditions::{SampledArc, after_stick_conditions};
+use super::structure::{conditions_for, refine_structure, velocity_zeros};
 use super::{
     AfterStick, ArcMode, FrictionPlan, FrictionPlanError, FrictionTask, ModePlant, PlanOptions,
     PlannedArc,
@@ -49,19 +50,50 @@ fn validate<P: FrictionPlant>(plant: &P, task: &FrictionTask) -> Result<(), Fric
     Ok(())
 }
 
-/// The problem of one arc of `plant` in `mode`, from `x0` to `xf` (robust: desensitized w.r.t.
-/// the task's parameters with the after-stick conditions `after`).
+/// The problem of one arc of `plant` in `mode`, from `x0` at `t_start` to `xf` (at the time
+/// `end` when given), robust: desensitized w.r.t. the task's parameters with the after-stick
+/// conditions `after`.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn arc_problem<P: FrictionPlant + Clone>(
     plant: &P,
     mode: ArcMode,
     duration: Duration,
+    t_start: f64,
+    end: Option<f64>,
     x0: &[f64],
     xf: &[f64],
     desensitize: &[&str],
     after: Option<&AfterStick>,
 ) -> Result<Problem<ModePlant<P>>, FrictionPlanError> {
-    let wrapped = WithFriction::new(plant.clone(), mode.model())?;
-    let mut problem = free_time_problem(wrapped, 0.0, duration, x0, xf, desensitize)?;
+    arc_problem_with(
+        plant,
+        mode.model(),
+        duration,
+        t_start,
+        end,
+        x0,
+        xf,
+        desensitize,
+        after,
+    )
+}
+
+/// [`arc_problem`] with any friction model (a scaled sliding sign, for the homotopy between the
+/// modes of [`super::structure::refine_structure`]).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn arc_problem_with<P: FrictionPlant + Clone>(
+    plant: &P,
+    model: FrictionModel,
+    duration: Duration,
+    t_start: f64,
+    end: Option<f64>,
+    x0: &[f64],
+    xf: &[f64],
+    desensitize: &[&str],
+    after: Option<&AfterStick>,
+) -> Result<Problem<ModePlant<P>>, FrictionPlanError> {
+    let wrapped = WithFriction::new(plant.clone(), model)?;
+    let mut problem = timed_arc_problem(wrapped, t_start, duration, end, x0, xf, desensitize)?;
     if let Some(after) = after {
         let n = x0.len();
         let a = after.matrix();
@@ -71,7 +103,7 @@ pub(crate) fn arc_problem<P: FrictionPlant + Clone>(
         let mut matrix = DMatrix::zeros(r * q, m);
         for j in 0..q {
             for i in 0..n {
-                components.push(j * (n + 1) + i);
+                components.push(j * (n + 2) + i);
             }
             matrix.view_mut((j * r, j * n), (r, n)).copy_from(&a);
         }
@@ -88,6 +120,7 @@ fn straight_line(x0: &[f64], xf: &[f64], duration: f64, d: usize) -> impl Fn(f64
             y[i] = x0[i] + s * (xf[i] - x0[i]);
         }
         y[x0.len()] = duration;
+        y[x0.len() + 1] = s * duration;
         y
     }
 }
@@ -140,6 +173,8 @@ fn moving_arc<P: FrictionPlant + Clone>(
         plant,
         mode,
         Duration::Fixed(task.tf),
+        0.0,
+        None,
         &task.x0,
         &task.xf,
         &[],
@@ -169,12 +204,24 @@ fn free_arc<P: FrictionPlant + Clone>(
     counters: &mut SolveCounters,
 ) -> Result<Option<(Problem<ModePlant<P>>, Solution)>, FrictionPlanError> {
     let solver = MultipleShooting::new(options.shooting.clone())?;
-    let problem = arc_problem(plant, mode, Duration::Free, &task.x0, &task.xf, &[], None)?;
+    let problem = arc_problem(
+        plant,
+        mode,
+        Duration::Free,
+        0.0,
+        None,
+        &task.x0,
+        &task.xf,
+        &[],
+        None,
+    )?;
     let t_guess = 0.5 * task.tf;
     let fixed = arc_problem(
         plant,
         mode,
         Duration::Fixed(t_guess),
+        0.0,
+        None,
         &task.x0,
         &task.xf,
         &[],
@@ -320,6 +367,25 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
         last.mode.sign(),
         &options.free_directions,
     )?;
+    // Only the conditions that act on the sensitivities this structure can reach.
+    let n = plant.states();
+    let arcs: Vec<SampledArc> = nominal
+        .arcs
+        .iter()
+        .map(|a| SampledArc {
+            mode: a.mode,
+            samples: (0..=40)
+                .map(|i| {
+                    let y = a.solution.state(i as f64 / 40.0);
+                    (
+                        y.rows(0, n).iter().copied().collect(),
+                        u_end.as_slice().to_vec(),
+                    )
+                })
+                .collect(),
+        })
+        .collect();
+    let after = conditions_for(plant, task, &after, &arcs)?;
     if nominal.arcs.len() > 1 {
         let plan = refine_structure(
             plant,
@@ -345,6 +411,8 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
         plant,
         mode,
         duration,
+        0.0,
+        None,
         &task.x0,
         &task.xf,
         &names,
@@ -362,6 +430,8 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
             plant,
             mode,
             Duration::Fixed(task.tf),
+            0.0,
+            None,
             &task.x0,
             &task.xf,
             &names,

@@ -9,24 +9,33 @@
 //! sign any more. The junctions are [`super::switching_rules`] (`w⁻ = 0`, and `S_w⁻ = 0` in
 //! robust plans) and, where a rest ends, [`super::breakaway_rules`].
 //!
-//! Limits: the durations of a multi-arc plan are free (`H ≡ 0` on every arc), so its motion must
-//! end before `tf` (a plan whose free optimum is longer than the horizon can only be a one-arc
-//! plan); [`super::FrictionPlanError::InvalidTask`] says so otherwise.
+//! A plan that uses the whole horizon keeps its end time: the arcs are [`super::TimedArc`]s with
+//! the real time as a state, continuous across the junctions, so that with `e(1) = tf` they share
+//! one Hamiltonian and their durations add up to `tf`; a plan that rests before `tf` has a free
+//! end (`H ≡ 0` on every arc). Where the split reverses the parent's mode, the structure is
+//! reached by a homotopy from the split parent plan (the friction sign of the reversed arcs and
+//! the interior conditions `S_w⁻` ramped together, [`refine_structure`]).
+//!
+//! Limits: at a reversal the robust plans impose `S_w⁻ = 0` (continuous sensitivities) instead
+//! of the exact jump `S_w⁺ = (w'⁺/w'⁻) S_w⁻`, a restriction; for the cart's robust plan, with four
+//! reversals, the restricted problem degenerates (`docs/cart_friction.md`).
 
-use nalgebra::DVector;
+use nalgebra::{DMatrix, DVector};
 
 use crate::free_time::Duration;
-use crate::friction::FrictionPlant;
+use crate::friction::{FrictionModel, FrictionPlant};
 use crate::multi_arc::{Junction, MultiArc};
 use crate::problem::Problem;
 use crate::shooting::Guess;
 use crate::solution::Solution;
 
-use super::single::arc_problem;
+use super::conditions::{AfterStick, SampledArc, acts_on_slip_only, reachable_sensitivities};
+use super::single::{arc_problem, arc_problem_with};
 use super::{
     ArcMode, ArcSpan, FrictionPlan, FrictionPlanError, FrictionTask, ModePlant, PlanOptions,
-    PlannedArc, breakaway_rules, switching_rules,
+    PlannedArc, breakaway_rules, stop_rules, switching_rules,
 };
+use crate::friction::holding_force;
 
 /// Zeros of the slip velocity `x[w]` strictly inside `(0, 1)` of a scaled-time arc solution, by
 /// sampling (2000 points) and bisection.
@@ -107,43 +116,150 @@ pub fn structure_of(plan: &Solution, w: usize, threshold: f64, min_duration: f64
     merged
 }
 
-/// One arc of the structure being solved, with its guess: the part `range` of `solution`.
+/// One arc of the structure being solved, with its guess: the part `range` of `solution`,
+/// whose mode was `from`.
 struct Piece {
     mode: ArcMode,
+    from: ArcMode,
     solution: Solution,
     range: (f64, f64),
 }
 
 /// The guess on `[0, 1]` for the part `[sa, sb]` of a scaled-time arc solution with `n` plant
-/// states and `q` desensitized parameters.
+/// states and `q` desensitized parameters (layout `[x, T, e, S₁ …]` and costates), as an arc in
+/// `mode`; `fixed_end`: the plan ends at the horizon, so the arcs share `H = -λ_e`.
 fn sub_arc_guess(
     parent: &Solution,
     (sa, sb): (f64, f64),
     n: usize,
     q: usize,
+    mode: ArcMode,
+    fixed_end: bool,
+    w: usize,
 ) -> impl Fn(f64) -> DVector<f64> + '_ {
     let scale = sb - sa;
     let duration = parent.state(0.0)[n] * scale;
     let base = parent.evaluate(sa);
+    let (first, last) = (parent.evaluate(0.0), parent.evaluate(1.0));
+    let nz = base.len() / 2;
+    // λ_T' = -(H + λ_e) on the parent: g = H + λ_e there.
+    let g = first[nz + n] - last[nz + n];
+    let lambda_e = base[nz + n + 1] - g;
+    let frozen = base[w];
     move |s: f64| {
         let mut y = parent.evaluate(sa + s * scale);
-        let nz = y.len() / 2;
         y[n] = duration;
-        // The costates of the duration and of its sensitivities restart at 0 on every arc.
-        y[nz + n] = (y[nz + n] - base[nz + n]) / scale;
+        if fixed_end {
+            // The arcs share one Hamiltonian H = -λ_e, and λ_T ≡ 0 on each.
+            y[nz + n] = 0.0;
+            y[nz + n + 1] = lambda_e;
+        } else {
+            // The costate of the duration restarts at 0 on every arc.
+            y[nz + n] = (y[nz + n] - base[nz + n]) / scale;
+        }
+        if mode == ArcMode::Stuck {
+            y[w] = frozen;
+        }
         for j in 1..=q {
-            let i = j * (n + 1) + n;
-            y[i] = 0.0;
-            y[nz + i] = (y[nz + i] - base[nz + i]) / scale;
+            let b = j * (n + 2);
+            y[b + n] = 0.0;
+            y[b + n + 1] = 0.0;
+            y[nz + b + n] = (y[nz + b + n] - base[nz + b + n]) / scale;
+            if mode == ArcMode::Stuck {
+                y[b + w] = 0.0;
+            }
         }
         y
     }
 }
 
+/// The mode of the part of a sliding arc that starts at a zero of its slip velocity, at `s`:
+/// stuck when the drive there (the holding force) is inside the stiction band, otherwise
+/// sliding in the direction the slip velocity takes.
+fn mode_after_zero<P: FrictionPlant + Clone>(
+    plant: &P,
+    problem: &Problem<ModePlant<P>>,
+    solution: &Solution,
+    s: f64,
+    s_mid: f64,
+) -> ArcMode {
+    let n = plant.states();
+    let w = plant.slip_velocity();
+    let p = plant.nominal_parameters();
+    let fs = plant.stiction(&p);
+    let x = solution.state(s).rows(0, n).into_owned();
+    if let Ok(u) = solution.control(problem, s) {
+        let fh: f64 = holding_force(plant, 0.0, x.as_slice(), u.as_slice(), &p);
+        if fh.abs() <= fs {
+            return ArcMode::Stuck;
+        }
+    }
+    ArcMode::sliding(solution.state(s_mid)[w])
+}
+
+/// The samples of every piece for [`reachable_sensitivities`].
+fn sampled(pieces: &[Piece], n: usize, m: usize) -> Vec<SampledArc> {
+    pieces
+        .iter()
+        .map(|p| SampledArc {
+            mode: p.mode,
+            samples: (0..=40)
+                .map(|i| {
+                    let s = p.range.0 + (p.range.1 - p.range.0) * i as f64 / 40.0;
+                    let y = p.solution.state(s);
+                    // The control enters A and g only through the drive; a guess will do.
+                    (y.rows(0, n).iter().copied().collect(), vec![0.0; m])
+                })
+                .collect(),
+        })
+        .collect()
+}
+
+/// The after-stick conditions of `raw` restricted to the sensitivities reachable with the
+/// structure of `pieces` (one reachable subspace per desensitized parameter: their union).
+pub(crate) fn conditions_for<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
+    raw: &AfterStick,
+    arcs: &[SampledArc],
+) -> Result<AfterStick, FrictionPlanError> {
+    let names = plant.parameter_names();
+    let n = plant.states();
+    let mut columns: Vec<DVector<f64>> = Vec::new();
+    for d in &task.desensitize {
+        let Some(j) = names.iter().position(|x| x == d) else {
+            return Err(FrictionPlanError::InvalidTask {
+                what: "a desensitized parameter is not a parameter of the plant",
+            });
+        };
+        let b = reachable_sensitivities(plant, j, arcs)?;
+        columns.extend(b.column_iter().map(|c| c.into_owned()));
+    }
+    let all = DMatrix::from_fn(n, columns.len(), |i, j| columns[j][i]);
+    let basis = if all.ncols() == 0 {
+        all
+    } else {
+        let svd = all.clone().svd(true, false);
+        let smax = svd.singular_values.iter().copied().fold(0.0, f64::max);
+        let d = svd
+            .singular_values
+            .iter()
+            .filter(|&&v| v > 1e-9 * smax)
+            .count();
+        svd.u
+            .map_or(DMatrix::zeros(n, 0), |u| u.columns(0, d).into_owned())
+    };
+    raw.restricted_to(&basis)
+}
+
 /// Splits the arcs of `plan` where their slip velocity changes sign and re-solves the structure
 /// by multi-arc shooting, until no arc changes sign (at most
-/// [`PlanOptions::max_structure_passes`] re-solves). The plan's after-stick conditions (robust
-/// plans) are kept.
+/// [`PlanOptions::max_structure_passes`] re-solves). Where the slip velocity reaches zero with
+/// the drive inside the stiction band, the part up to its next zero becomes a rest
+/// ([`ArcMode::Stuck`]); otherwise the plant reverses. A plan that uses the whole horizon keeps
+/// its end time `tf` (the arcs share one Hamiltonian, [`super::TimedArc`]); one that ends before
+/// it keeps a free end (`H ≡ 0`). The robust after-stick conditions of the plan are restricted to
+/// the sensitivities reachable with the new structure ([`reachable_sensitivities`]).
 pub fn refine_structure<P: FrictionPlant + Clone>(
     plant: &P,
     task: &FrictionTask,
@@ -158,18 +274,23 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
         Vec::new()
     };
     let q = names.len();
+    let fixed_end = (plan.motion_end() - task.tf).abs() <= 1e-9 * task.tf;
+    let end = fixed_end.then_some(task.tf);
+    let raw = plan.after_stick.clone();
+    let slip_only = acts_on_slip_only(plant, &task.xf, &vec![0.0; plant.controls()]);
     let mut pieces: Vec<Piece> = plan
         .arcs
         .into_iter()
         .map(|a| Piece {
             mode: a.mode,
+            from: a.mode,
             solution: a.solution,
             range: (0.0, 1.0),
         })
         .collect();
     // An embedded nominal arc has no sensitivity block: the robust multi-arc needs one.
     if let Some(p) = pieces.first()
-        && p.solution.augmented_states() != (n + 1) * (1 + q)
+        && p.solution.augmented_states() != (n + 2) * (1 + q)
     {
         return Err(FrictionPlanError::InvalidTask {
             what: "a multi-arc robust plan must start from a robust arc solution",
@@ -178,6 +299,7 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
     let solver = MultiArc::new(options.multi_arc.clone())?;
     let mut counters = plan.counters;
     let mut residual = plan.residual_norm;
+    let mut after = raw.clone();
     for _pass in 0..=options.max_structure_passes {
         // Split.
         let mut split = Vec::with_capacity(pieces.len());
@@ -191,41 +313,72 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
                 split.push(p);
                 continue;
             }
+            let own = arc_problem(
+                plant,
+                p.mode,
+                Duration::Free,
+                0.0,
+                None,
+                &task.x0,
+                &task.xf,
+                &names,
+                raw.as_ref(),
+            )?;
             let mut bounds = vec![p.range.0];
             let width = p.range.1 - p.range.0;
             bounds.extend(zeros.iter().map(|z| p.range.0 + z * width));
             bounds.push(p.range.1);
             for k in 0..bounds.len() - 1 {
                 let (sa, sb) = (bounds[k], bounds[k + 1]);
-                let mode = ArcMode::sliding(p.solution.state(0.5 * (sa + sb))[w]);
+                let mid = 0.5 * (sa + sb);
+                let mode = if k == 0 {
+                    ArcMode::sliding(p.solution.state(mid)[w])
+                } else {
+                    mode_after_zero(plant, &own, &p.solution, sa, mid)
+                };
                 split.push(Piece {
                     mode,
+                    from: p.mode,
                     solution: p.solution.clone(),
                     range: (sa, sb),
                 });
             }
         }
         pieces = split;
+        if let Some(raw) = &raw {
+            after = Some(conditions_for(
+                plant,
+                task,
+                raw,
+                &sampled(&pieces, n, plant.controls()),
+            )?);
+        }
+        let last = pieces.len().saturating_sub(1);
+        let problem_of = |i: usize, mode: ArcMode| {
+            arc_problem(
+                plant,
+                mode,
+                Duration::Free,
+                0.0,
+                if i == last { end } else { None },
+                &task.x0,
+                &task.xf,
+                &names,
+                after.as_ref(),
+            )
+        };
         if pieces.iter().all(|p| p.range == (0.0, 1.0)) {
             let mut arcs = Vec::with_capacity(pieces.len());
             let mut t = 0.0;
             let mut cost = 0.0;
-            for p in pieces {
+            for (i, p) in pieces.into_iter().enumerate() {
                 let duration = p.solution.state(0.0)[n];
                 cost += p.solution.cost;
                 arcs.push(PlannedArc {
                     mode: p.mode,
                     t_start: t,
                     duration,
-                    problem: arc_problem(
-                        plant,
-                        p.mode,
-                        Duration::Free,
-                        &task.x0,
-                        &task.xf,
-                        &names,
-                        plan.after_stick.as_ref(),
-                    )?,
+                    problem: problem_of(i, p.mode)?,
                     solution: p.solution,
                 });
                 t += duration;
@@ -242,39 +395,54 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
                 cost,
                 residual_norm: residual,
                 counters,
-                after_stick: plan.after_stick,
+                after_stick: after,
             });
         }
-        let problems: Vec<Problem<ModePlant<P>>> = pieces
+        let mut junctions: Vec<Vec<Junction>> = pieces
+            .windows(2)
+            .map(|pair| match (pair[0].mode, pair[1].mode) {
+                (ArcMode::Stuck, _) => breakaway_rules(n, q),
+                (_, ArcMode::Stuck) if slip_only => stop_rules(n, w, q),
+                _ => switching_rules(n, w, q),
+            })
+            .collect();
+        // The slip-velocity sensitivities of the guess at each junction (S_w⁻ = 0 is ramped in).
+        let mut s_w: Vec<Vec<f64>> = pieces
             .iter()
             .map(|p| {
-                arc_problem(
-                    plant,
-                    p.mode,
-                    Duration::Free,
-                    &task.x0,
-                    &task.xf,
-                    &names,
-                    plan.after_stick.as_ref(),
-                )
-            })
-            .collect::<Result<_, _>>()?;
-        let junctions: Vec<Vec<Junction>> = pieces
-            .windows(2)
-            .map(|pair| {
-                if pair[0].mode == ArcMode::Stuck {
-                    breakaway_rules(n, q)
-                } else {
-                    switching_rules(n, w, q)
-                }
+                let y = p.solution.evaluate(p.range.1);
+                (1..=q).map(|j| y[j * (n + 2) + w]).collect()
             })
             .collect();
         let guess_fns: Vec<_> = pieces
             .iter()
-            .map(|p| sub_arc_guess(&p.solution, p.range, n, q))
+            .map(|p| sub_arc_guess(&p.solution, p.range, n, q, p.mode, fixed_end, w))
             .collect();
         let guesses: Vec<Guess> = guess_fns.iter().map(|g| Guess::Function(g)).collect();
-        let s = solver.solve(&problems, &junctions, &guesses)?;
+        let mut modes: Vec<(ArcMode, ArcMode)> = pieces.iter().map(|p| (p.from, p.mode)).collect();
+        let problems_at = |h: f64,
+                           modes: &[(ArcMode, ArcMode)],
+                           junctions: &[Vec<Junction>],
+                           s_w: &[Vec<f64>]|
+         -> Result<
+            (Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>),
+            FrictionPlanError,
+        > {
+            homotopy_problems(
+                plant,
+                task,
+                &names,
+                after.as_ref(),
+                end,
+                (n, w, q),
+                h,
+                modes,
+                junctions,
+                s_w,
+            )
+        };
+        let (problems, rules) = problems_at(0.0, &modes, &junctions, &s_w)?;
+        let mut s = solver.solve(&problems, &rules, &guesses)?;
         drop(guesses);
         drop(guess_fns);
         counters.add(&s.counters);
@@ -284,13 +452,132 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
                 residual: s.residual_norm,
             });
         }
-        residual = s.residual_norm;
-        for (p, sol) in pieces.iter_mut().zip(s.arcs) {
-            p.solution = sol;
-            p.range = (0.0, 1.0);
+        let homotopy = modes
+            .iter()
+            .any(|&(from, to)| from != to && to != ArcMode::Stuck)
+            || s_w.iter().flatten().any(|v| *v != 0.0);
+        if homotopy {
+            let (mut h, mut step) = (0.0_f64, 0.25_f64);
+            while h < 1.0 {
+                let next = (h + step).min(1.0);
+                let (problems, rules) = problems_at(next, &modes, &junctions, &s_w)?;
+                let guesses: Vec<Guess> = s.arcs.iter().map(Guess::Solution).collect();
+                let trial = solver.solve(&problems, &rules, &guesses);
+                match trial {
+                    Ok(t) if t.converged() => {
+                        counters.add(&t.counters);
+                        s = t;
+                        h = next;
+                        step = (step * 1.5).min(0.5);
+                        // An end arc whose duration collapses leaves the structure: the plan
+                        // starts (or ends) in the next arc's mode.
+                        let short = 1e-3 * task.tf;
+                        while s.arcs.len() > 1 && s.arcs[0].state(0.0)[n] < short {
+                            s.arcs.remove(0);
+                            modes.remove(0);
+                            junctions.remove(0);
+                            s_w.remove(0);
+                        }
+                        while s.arcs.len() > 1 && s.arcs[s.arcs.len() - 1].state(0.0)[n] < short {
+                            s.arcs.pop();
+                            modes.pop();
+                            junctions.pop();
+                            s_w.pop();
+                        }
+                    }
+                    other => {
+                        if let Ok(t) = &other {
+                            counters.add(&t.counters);
+                        }
+                        step *= 0.5;
+                        if step < 1e-2 {
+                            return Err(FrictionPlanError::NotConverged {
+                                stage: "mode homotopy of the split structure",
+                                residual: other.map_or(f64::INFINITY, |t| t.residual_norm),
+                            });
+                        }
+                    }
+                }
+            }
+            // Solve the final structure once more (the end arcs may have been removed at h < 1).
+            let (problems, rules) = problems_at(1.0, &modes, &junctions, &s_w)?;
+            let guesses: Vec<Guess> = s.arcs.iter().map(Guess::Solution).collect();
+            let t = solver.solve(&problems, &rules, &guesses)?;
+            counters.add(&t.counters);
+            if !t.converged() {
+                return Err(FrictionPlanError::NotConverged {
+                    stage: "mode homotopy of the split structure",
+                    residual: t.residual_norm,
+                });
+            }
+            s = t;
         }
+        pieces = modes
+            .iter()
+            .zip(s.arcs.iter())
+            .map(|(&(_, mode), sol)| Piece {
+                mode,
+                from: mode,
+                solution: sol.clone(),
+                range: (0.0, 1.0),
+            })
+            .collect();
+        residual = s.residual_norm;
     }
     Err(FrictionPlanError::StructureUnsettled {
         passes: options.max_structure_passes,
     })
+}
+
+/// The arc problems and junction rules of the mode homotopy at `h ∈ [0, 1]`: an arc that
+/// reverses the mode of its parent slides with the friction sign `s_from + h (s_to − s_from)`,
+/// and the interior conditions are `S_w⁻ = (1 − h) S_w,guess` (`h = 0`: the split parent plan
+/// itself, an exact solution; `h = 1`: the structure).
+#[allow(clippy::too_many_arguments)]
+fn homotopy_problems<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
+    names: &[&str],
+    after: Option<&AfterStick>,
+    end: Option<f64>,
+    (n, w, q): (usize, usize, usize),
+    h: f64,
+    modes: &[(ArcMode, ArcMode)],
+    junctions: &[Vec<Junction>],
+    s_w: &[Vec<f64>],
+) -> Result<(Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>), FrictionPlanError> {
+    let last = modes.len().saturating_sub(1);
+    let problems = modes
+        .iter()
+        .enumerate()
+        .map(|(i, &(from, to))| {
+            let model = if to != ArcMode::Stuck && from != ArcMode::Stuck {
+                FrictionModel::Sliding {
+                    sign: from.sign() + h * (to.sign() - from.sign()),
+                }
+            } else {
+                to.model()
+            };
+            arc_problem_with(
+                plant,
+                model,
+                Duration::Free,
+                0.0,
+                if i == last { end } else { None },
+                &task.x0,
+                &task.xf,
+                names,
+                after,
+            )
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut rules = junctions.to_vec();
+    for (i, r) in rules.iter_mut().enumerate() {
+        for j in 1..=q {
+            if let Junction::Interior(_) = r[j * (n + 2) + w] {
+                r[j * (n + 2) + w] = Junction::Interior((1.0 - h) * s_w[i][j - 1]);
+            }
+        }
+    }
+    Ok((problems, rules))
 }
