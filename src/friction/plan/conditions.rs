@@ -124,6 +124,9 @@ fn left_null_space(basis: &DMatrix<f64>, n: usize) -> DMatrix<f64> {
     };
     // `u` is n × min(n, d): complete it to n columns through the projector.
     let d = full.singular_values.iter().filter(|&&s| s > 1e-10).count();
+    if d >= n {
+        return DMatrix::zeros(0, n);
+    }
     let ud = u.columns(0, d).into_owned();
     let proj = DMatrix::identity(n, n) - &ud * ud.transpose();
     independent_rows(&proj, 1e-8)
