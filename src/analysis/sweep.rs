@@ -116,6 +116,37 @@ where
     evaluate_all(evaluator, &points, progress, &metric)
 }
 
+/// Evaluates `metric(evaluator, p)` in parallel at each parameter vector `p` of `points` (each
+/// of the evaluator's length). Results are in the order of `points`, whatever the number of
+/// threads: the building block of [`sweep`] and [`monte_carlo`], public so that a distributed
+/// run can evaluate its share of the samples of [`monte_carlo_points`] exactly as the serial
+/// run does.
+///
+/// # Errors
+/// [`AnalysisError::DimensionMismatch`] for a point of the wrong length, or the first failed
+/// evaluation as [`AnalysisError::Sample`].
+pub fn evaluate_points<E, R, F>(
+    evaluator: &E,
+    points: &[Vec<f64>],
+    progress: Option<&Progress>,
+    metric: F,
+) -> Result<Vec<R>, AnalysisError>
+where
+    E: Evaluator + Clone + Send,
+    R: Send,
+    F: Fn(&E, &[f64]) -> Result<R, AnalysisError> + Sync,
+{
+    let parameters = evaluator.nominal_parameters().len();
+    if let Some(p) = points.iter().find(|p| p.len() != parameters) {
+        return Err(AnalysisError::DimensionMismatch {
+            what: "parameter vector",
+            expected: parameters,
+            found: p.len(),
+        });
+    }
+    evaluate_all(evaluator, points, progress, &metric)
+}
+
 /// Evaluates `metric` at each parameter vector of `points`, in parallel, in order.
 fn evaluate_all<E, R, F>(
     evaluator: &E,
@@ -328,6 +359,40 @@ pub(crate) fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[lo] + (rank - lo as f64) * (sorted[hi] - sorted[lo])
 }
 
+/// The parameter vectors that [`monte_carlo`] evaluates, in draw order: `nominal` with each
+/// `(index, distribution)` of `distributions` drawn, sample by sample and parameter by parameter
+/// in the order given, from one ChaCha8 stream seeded with `options.seed`.
+///
+/// # Errors
+/// [`AnalysisError::InvalidOption`] for no samples or a bad distribution,
+/// [`AnalysisError::ParameterIndex`] for an index outside `nominal`.
+pub fn monte_carlo_points(
+    nominal: &[f64],
+    distributions: &[(usize, Distribution)],
+    options: &MonteCarloOptions,
+) -> Result<Vec<Vec<f64>>, AnalysisError> {
+    if options.samples == 0 {
+        return Err(AnalysisError::InvalidOption {
+            name: "samples",
+            value: "0".into(),
+        });
+    }
+    for (index, d) in distributions {
+        check_index(nominal.len(), *index)?;
+        d.validate()?;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
+    Ok((0..options.samples)
+        .map(|_| {
+            let mut p = nominal.to_vec();
+            for (index, d) in distributions {
+                p[*index] = d.sample(&mut rng);
+            }
+            p
+        })
+        .collect())
+}
+
 /// Monte Carlo over parameter distributions: the nominal parameters with each `(index,
 /// distribution)` of `distributions` drawn independently, `metric` evaluated for every sample in
 /// parallel. Samples are drawn in order (sample by sample, parameter by parameter in the order
@@ -347,12 +412,6 @@ where
     E: Evaluator + Clone + Send,
     F: Fn(&E, &[f64]) -> Result<f64, AnalysisError> + Sync,
 {
-    if options.samples == 0 {
-        return Err(AnalysisError::InvalidOption {
-            name: "samples",
-            value: "0".into(),
-        });
-    }
     if let Some(&p) = options
         .percentiles
         .iter()
@@ -363,21 +422,7 @@ where
             value: p.to_string(),
         });
     }
-    let nominal = evaluator.nominal_parameters();
-    for (index, d) in distributions {
-        check_index(nominal.len(), *index)?;
-        d.validate()?;
-    }
-    let mut rng = ChaCha8Rng::seed_from_u64(options.seed);
-    let points: Vec<Vec<f64>> = (0..options.samples)
-        .map(|_| {
-            let mut p = nominal.clone();
-            for (index, d) in distributions {
-                p[*index] = d.sample(&mut rng);
-            }
-            p
-        })
-        .collect();
+    let points = monte_carlo_points(&evaluator.nominal_parameters(), distributions, options)?;
     let values = evaluate_all(evaluator, &points, progress, &metric)?;
     let n = values.len() as f64;
     let mean = values.iter().sum::<f64>() / n;
