@@ -255,6 +255,25 @@ impl PyProblem {
         Self::checked(ProblemFile::from_json(text, origin).map_err(file_error)?)
     }
 
+    /// A problem from a dict of the problem-file schema (`json.dumps` of it, read strictly:
+    /// unknown fields, wrong types and NaN are `ValueError`s naming the field).
+    #[staticmethod]
+    fn from_dict(d: &Bound<'_, PyAny>) -> PyResult<Self> {
+        let json = d.py().import("json")?;
+        let kwargs = PyDict::new(d.py());
+        kwargs.set_item("allow_nan", false)?;
+        let text: String = json
+            .call_method("dumps", (d,), Some(&kwargs))
+            .map_err(|e| value_error(format!("the problem is not JSON data: {e}")))?
+            .extract()?;
+        Self::from_json(&text, "<dict>")
+    }
+
+    /// The problem as a dict of the problem-file schema.
+    fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        py.import("json")?.call_method1("loads", (self.spec.to_json(),))
+    }
+
     /// Reads a problem file.
     #[staticmethod]
     fn from_file(path: std::path::PathBuf) -> PyResult<Self> {
@@ -912,18 +931,41 @@ fn sweep_rows<'py>(
     horizon: Option<f64>,
     threads: Option<usize>,
 ) -> PyResult<Vec<(f64, f64, Option<String>)>> {
-    let values = values.as_slice()?.to_vec();
-    let index = parameter_index(plan, name)?;
-    let mut points = Vec::with_capacity(values.len());
-    for &v in &values {
-        let mut perturb = BTreeMap::new();
-        perturb.insert(name.to_string(), v);
-        let p = plan.perturbed(&perturb)?;
-        debug_assert_eq!(p[index], v);
-        points.push(p);
-    }
+    let points = points_of_sweep(plan, name, values.as_slice()?)?;
     let window = plan.window(horizon)?;
     py.detach(|| plan.evaluate(&points, &window, threads))
+}
+
+/// The parameter vectors of a sweep: the plan's parameters with `name` set to each value, each
+/// checked as a parameter value.
+fn points_of_sweep(plan: &PyPlan, name: &str, values: &[f64]) -> PyResult<Vec<Vec<f64>>> {
+    parameter_index(plan, name)?;
+    values
+        .iter()
+        .map(|&v| {
+            let mut perturb = BTreeMap::new();
+            perturb.insert(name.to_string(), v);
+            plan.perturbed(&perturb)
+        })
+        .collect()
+}
+
+/// The parameter vectors (rows) that `sweep(plan, name, values)` evaluates, checked.
+#[pyfunction]
+fn sweep_points<'py>(
+    py: Python<'py>,
+    plan: &PyPlan,
+    name: &str,
+    values: PyArrayLike1<'py, f64, AllowTypeChange>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let points = points_of_sweep(plan, name, values.as_slice()?)?;
+    let cols = plan.state.problem.parameter_names().len();
+    Ok(PyPlan::rows(
+        py,
+        &(0..points.len()).map(|i| i as f64).collect::<Vec<_>>(),
+        cols,
+        |i| points[i as usize].clone(),
+    ))
 }
 
 /// Residual vibration rows `(peak, rms, error)` at each parameter vector (row) of `points`.
@@ -1013,6 +1055,7 @@ fn _desens(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(sweep, m)?)?;
     m.add_function(wrap_pyfunction!(sweep_rows, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate_rows, m)?)?;
+    m.add_function(wrap_pyfunction!(sweep_points, m)?)?;
     m.add_function(wrap_pyfunction!(monte_carlo_samples, m)?)?;
     m.add_function(wrap_pyfunction!(_plan_from_json, m)?)?;
     m.add_function(wrap_pyfunction!(case_names, m)?)?;
