@@ -271,7 +271,8 @@ impl PyProblem {
 
     /// The problem as a dict of the problem-file schema.
     fn to_dict<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        py.import("json")?.call_method1("loads", (self.spec.to_json(),))
+        py.import("json")?
+            .call_method1("loads", (self.spec.to_json(),))
     }
 
     /// Reads a problem file.
@@ -324,7 +325,12 @@ impl PyProblem {
     #[getter]
     fn parameters(&self) -> PyResult<BTreeMap<String, f64>> {
         let values = self.spec.parameter_values().map_err(problem_error)?;
-        Ok(self.spec.parameter_names().into_iter().zip(values).collect())
+        Ok(self
+            .spec
+            .parameter_names()
+            .into_iter()
+            .zip(values)
+            .collect())
     }
 
     /// The parameters desensitized by the problem as given.
@@ -429,8 +435,7 @@ impl PyProblem {
                 .clone()
                 .unwrap_or_else(|| "the solve did not converge".into());
             let err = SolveError::new_err(message);
-            err.value(py)
-                .setattr("last_iterate", Py::new(py, plan)?)?;
+            err.value(py).setattr("last_iterate", Py::new(py, plan)?)?;
             return Err(err);
         }
         Ok(plan)
@@ -484,7 +489,7 @@ impl PyPlan {
             .collect()
     }
 
-    /// `rows × cols` from `f(t)` at each time.
+    /// `rows × cols` from `f(t)`, called once per time, in order.
     fn rows<'py>(
         py: Python<'py>,
         times: &[f64],
@@ -676,7 +681,9 @@ impl PyPlan {
     #[getter]
     fn x<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray2<f64>> {
         let s = &self.state.solution;
-        Self::rows(py, &self.grid(), s.states, |t| s.state(t).as_slice().to_vec())
+        Self::rows(py, &self.grid(), s.states, |t| {
+            s.state(t).as_slice().to_vec()
+        })
     }
 
     /// Controls `u*(t)` on the grid, shape `(401, m)`.
@@ -684,10 +691,9 @@ impl PyPlan {
     #[allow(non_snake_case)]
     fn u<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let times = self.grid();
-        let u = self.controls_at(&times)?;
-        Ok(Self::rows(py, &times, self.state.solution.controls, |t| {
-            let i = times.partition_point(|&s| s < t);
-            u[i].clone()
+        let mut u = self.controls_at(&times)?.into_iter();
+        Ok(Self::rows(py, &times, self.state.solution.controls, |_| {
+            u.next().unwrap_or_default()
         }))
     }
 
@@ -698,7 +704,9 @@ impl PyPlan {
     fn S<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let s = &self.state.solution;
         let (n, q) = (s.states, s.desensitized.len());
-        let flat = Self::rows(py, &self.grid(), n * q, |t| s.sensitivity(t).as_slice().to_vec());
+        let flat = Self::rows(py, &self.grid(), n * q, |t| {
+            s.sensitivity(t).as_slice().to_vec()
+        });
         flat.reshape([GRID, q, n])
             .map(Bound::into_any)
             .map_err(|e| value_error(e))
@@ -735,7 +743,9 @@ impl PyPlan {
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let times = t.as_slice()?.to_vec();
         let s = &self.state.solution;
-        Ok(Self::rows(py, &times, s.states, |t| s.state(t).as_slice().to_vec()))
+        Ok(Self::rows(py, &times, s.states, |t| {
+            s.state(t).as_slice().to_vec()
+        }))
     }
 
     /// `u*(t)` at the given times, computed from the dense `y(t)` by the minimum principle,
@@ -810,9 +820,12 @@ impl PyPlan {
         let window = self.window(horizon)?;
         let (r, trajectory) = py.detach(|| self.residual(&parameters, &window))?;
         let n = self.state.solution.states;
-        let x = Self::rows(py, &trajectory.times, n, |t| {
-            let i = trajectory.times.partition_point(|&s| s < t);
-            trajectory.states[i].as_slice().to_vec()
+        let mut states = trajectory.states.iter();
+        let x = Self::rows(py, &trajectory.times, n, |_| {
+            states
+                .next()
+                .map(|x| x.as_slice().to_vec())
+                .unwrap_or_default()
         });
         let d = PyDict::new(py);
         d.set_item("t", PyArray1::from_vec(py, trajectory.times.clone()))?;

@@ -87,7 +87,7 @@ def test_dense_arrays(robust):
     assert t.shape == (401,) and t[0] == 0.0 and t[-1] == 2.0
     assert x.shape == (401, 2) and u.shape == (401, 1)
     assert S.shape == (401, 1, 2) and lam.shape == (401, 4)
-    assert robust.state_names == ["v", "q"] and robust.control_names == ["u"]
+    assert robust.state_names == ["q'", "q"] and robust.control_names == ["u"]
     # Rest to rest: v(0) = 0, q(0) = 1, x(tf) = 0; S(t0) = S(tf) = 0.
     np.testing.assert_allclose(x[0], [0.0, 1.0], atol=1e-9)
     np.testing.assert_allclose(x[-1], [0.0, 0.0], atol=1e-8)

@@ -55,8 +55,8 @@ pub use residual::{Output, ResidualVibration, ResidualWindow, control_effort, re
 pub use shaper::{ShapedReference, Shaper};
 pub use spectrum::{Spectrum, Window, amplitude_spectrum, residual_spectrum};
 pub use sweep::{
-    Distribution, Grid, MonteCarlo, MonteCarloOptions, Progress, evaluate_points, insensitivity_band,
-    monte_carlo, monte_carlo_points, sweep, sweep_grid, with_parameter,
+    Distribution, Grid, MonteCarlo, MonteCarloOptions, Progress, evaluate_points,
+    insensitivity_band, monte_carlo, monte_carlo_points, sweep, sweep_grid, with_parameter,
 };
 
 use crate::integrate::IntegrationError;
