@@ -124,11 +124,7 @@ fn power<T: Scalar>(a: T, b: T) -> T {
         // A huge integer exponent: |a|^n with the sign of (-1)^n (every such f64 above 2^53 is
         // even), as `f64::powf` evaluates it.
         let magnitude = (-a).powf(n);
-        return if n % 2.0 == 0.0 {
-            magnitude
-        } else {
-            -magnitude
-        };
+        return if n % 2.0 == 0.0 { magnitude } else { -magnitude };
     }
     a.powd(b)
 }
