@@ -31,7 +31,8 @@ for plan in (nominal, robust):
     r = plan.report
     print(
         f"  {plan}: J = {plan.cost:.8f}, u*(0) = {r['u0'][0]:.7f}, "
-        f"{r['newton_iterations']} Newton iterations, |S(tf)| = {np.abs(plan.S[-1]).max():.1e}"
+        f"{r['newton_iterations']} Newton iterations"
+        + (f", |S(tf)| = {np.abs(plan.S[-1]).max():.1e}" if plan.desensitized else "")
     )
 
 # %% The plans are numpy arrays on a dense grid; u*(t) anywhere.

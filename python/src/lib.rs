@@ -739,9 +739,9 @@ impl PyPlan {
     fn state<'py>(
         &self,
         py: Python<'py>,
-        t: PyArrayLike1<'py, f64, AllowTypeChange>,
+        t: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let times = t.as_slice()?.to_vec();
+        let times = times_of(t)?;
         let s = &self.state.solution;
         Ok(Self::rows(py, &times, s.states, |t| {
             s.state(t).as_slice().to_vec()
@@ -753,9 +753,9 @@ impl PyPlan {
     fn control<'py>(
         &self,
         py: Python<'py>,
-        t: PyArrayLike1<'py, f64, AllowTypeChange>,
+        t: &Bound<'py, PyAny>,
     ) -> PyResult<Bound<'py, PyArray2<f64>>> {
-        let times = t.as_slice()?.to_vec();
+        let times = times_of(t)?;
         let u = py.detach(|| self.controls_at(&times))?;
         let mut it = u.into_iter();
         Ok(Self::rows(py, &times, self.state.solution.controls, |_| {
@@ -885,6 +885,15 @@ fn _plan_from_json(text: &str) -> PyResult<PyPlan> {
         ));
     }
     Ok(PyPlan { state })
+}
+
+/// Times given as a number or as a 1-D array-like of numbers.
+fn times_of(t: &Bound<'_, PyAny>) -> PyResult<Vec<f64>> {
+    if let Ok(v) = t.extract::<f64>() {
+        return Ok(vec![v]);
+    }
+    let array: PyArrayLike1<'_, f64, AllowTypeChange> = t.extract()?;
+    Ok(array.as_slice()?.to_vec())
 }
 
 /// A `serde_json::Value` as Python objects (through the `json` module).

@@ -247,7 +247,7 @@ def test_bad_arguments_raise(robust, mass_spring, tmp_path):
     garbage.write_text("{ not json")
     with pytest.raises(ValueError, match="garbage.json"):
         desens.Problem.from_file(garbage)
-    with pytest.raises(TypeError):
+    with pytest.raises(ValueError, match="abc"):
         desens.sweep(robust, "k", "abc")
 
 
