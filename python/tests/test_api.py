@@ -191,7 +191,7 @@ def test_replan_gives_plans_and_failure_records(mass_spring):
     [
         ({"plant": {"case": "mass-spring"}, "tf": 2.0, "tff": 1}, "tff"),
         ({"plant": {"case": "mass-spring"}, "tf": "two"}, "tf"),
-        ({"plant": {"case": "mass-spring"}, "tf": -2.0}, ""),
+        ({"plant": {"case": "mass-spring"}, "tf": -2.0}, "tf must be greater than t0"),
         ({"plant": {"case": "mass-spring", "parameters": {"k": 1.0, "q": 2.0}}, "tf": 2}, "q"),
         ({"plant": {"case": "mass-spring", "parameters": {"m": 0.0}}, "tf": 2}, "positive"),
         ({"plant": {"case": "mass-spring"}, "tf": float("nan")}, "JSON"),
@@ -212,7 +212,7 @@ def test_replan_gives_plans_and_failure_records(mass_spring):
             'unknown name "uu"',
         ),
         ({"plant": {"case": "mass-spring"}, "tf": 2, "desensitize": ["zz"]}, "zz"),
-        ("not a dict", ""),
+        ("not a dict", "expected struct ProblemFile"),
     ],
 )
 def test_bad_problems_raise_value_error(bad, fragment):
