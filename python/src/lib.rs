@@ -709,7 +709,7 @@ impl PyPlan {
         });
         flat.reshape([GRID, q, n])
             .map(Bound::into_any)
-            .map_err(|e| value_error(e))
+            .map_err(value_error)
     }
 
     /// Costates `λ` on the grid, shape `(401, n(1+q))`.
