@@ -525,6 +525,39 @@ mod tests {
     }
 
     #[test]
+    fn monte_carlo_points_are_the_seeded_draws() {
+        let d = [(
+            1,
+            Distribution::Uniform {
+                low: 0.5,
+                high: 1.5,
+            },
+        )];
+        let options = MonteCarloOptions {
+            samples: 5,
+            seed: 3,
+            ..Default::default()
+        };
+        let points = monte_carlo_points(&[2.0, 1.0], &d, &options).expect("valid");
+        // The same stream, drawn by hand: entry 0 keeps its nominal value.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for p in &points {
+            assert_eq!(p[0], 2.0);
+            assert_eq!(p[1], d[0].1.sample(&mut rng));
+        }
+        assert_eq!(
+            points,
+            monte_carlo_points(&[2.0, 1.0], &d, &options).unwrap()
+        );
+        let none = MonteCarloOptions {
+            samples: 0,
+            ..options.clone()
+        };
+        assert!(monte_carlo_points(&[2.0, 1.0], &d, &none).is_err());
+        assert!(monte_carlo_points(&[2.0], &d, &options).is_err());
+    }
+
+    #[test]
     fn uniform_and_normal_moments() {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let u = Distribution::Uniform {
