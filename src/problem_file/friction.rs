@@ -23,10 +23,10 @@ use super::{ProblemFile, ShootingSpec, SolverMethod};
 use crate::analysis::{AnalysisError, ResidualVibration, ResidualWindow, residual_vibration};
 use crate::error::{Error, NonlinearError, ProblemError, ShootingError};
 use crate::expr::{ExprError, ExprFrictionPlant};
-use crate::free_time::{Duration, free_time_problem};
+use crate::free_time::Duration;
 use crate::friction::plan::{
     AfterStick, ArcMode, FrictionPlan, FrictionPlanError, FrictionTask, PlanOptions, PlannedArc,
-    plan_nominal, plan_robust,
+    plan_nominal, plan_robust, timed_arc_problem,
 };
 use crate::friction::{self, FrictionPlant, Mode, WithFriction};
 use crate::hybrid::{HybridError, HybridOptions, HybridSimulation};
@@ -309,10 +309,11 @@ impl FrictionProblem {
             for desensitize in [&names[..], &[]] {
                 let wrapped =
                     WithFriction::new(self.plant.clone(), arc.mode.model()).map_err(Error::from)?;
-                let p = free_time_problem(
+                let p = timed_arc_problem(
                     wrapped,
-                    0.0,
+                    arc.t_start,
                     Duration::Fixed(arc.duration),
+                    None,
                     &self.task.x0,
                     &self.task.xf,
                     desensitize,
