@@ -1011,3 +1011,29 @@ fn progress_lines_name_the_stage_live_and_quiet_turns_them_off() {
         stderr(&o)
     );
 }
+
+#[test]
+fn the_time_limit_also_bounds_the_exact_friction_planner() {
+    // The robust exact-friction chain of test case II (several multi-arc homotopy steps) with a
+    // limit far below its run time: every Newton iteration of every arc sees the deadline.
+    let out = scratch("time-limit-exact");
+    let start = std::time::Instant::now();
+    let o = desens(&[
+        "solve",
+        "--case",
+        "flexible-link",
+        "--friction",
+        "exact",
+        "--robust",
+        "--time-limit",
+        "0.001",
+        "--out",
+        s(&out),
+    ]);
+    let wall = start.elapsed().as_secs_f64();
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(wall < 15.0, "{wall} s");
+    // Nothing but the failure report is written.
+    assert!(!out.join("solution.json").exists());
+    assert!(out.join("failed/report.json").exists(), "{}", stderr(&o));
+}

@@ -84,7 +84,10 @@ pub fn options(args: &ProblemArgs) -> Result<ExactOptions, Failure> {
     if let Some(n) = args.nodes {
         options.shooting.nodes = Nodes::Uniform(n);
     }
+    // `--time-limit` ends every Newton iteration of every arc and homotopy step.
+    let deadline = crate::commands::deadline(args, None)?;
     let tune = |s: &mut ShootingOptions| {
+        s.nonlinear.deadline = deadline;
         if let Some(i) = args.integrator {
             s.integrator.method = match i {
                 crate::args::IntegratorArg::Tsit45 => Method::Tsit45,
