@@ -931,11 +931,13 @@ mod prop {
 }
 
 /// `r(x) = x − 1` with a Jacobian 1000 times too large: every Newton step is a thousandth of
-/// the right one, so the residual falls by 0.999 per iteration (thousands of iterations).
+/// the right one, so the residual falls by 0.999 per iteration (thousands of iterations). Each
+/// evaluation sleeps 5 ms, so that a 100 ms limit ends the run after a few dozen iterations at
+/// most, long before LM's damping could grow to its stagnation bound (about 60 doublings).
 fn crawling() -> Sys<impl Fn(&DVector<f64>) -> Res, impl Fn(&DVector<f64>) -> Jac> {
     Sys::new(
         |x: &DVector<f64>| {
-            std::thread::sleep(std::time::Duration::from_millis(1));
+            std::thread::sleep(std::time::Duration::from_millis(5));
             Ok(dvector![x[0] - 1.0])
         },
         |_: &DVector<f64>| Ok(DMatrix::from_element(1, 1, 1000.0)),
@@ -951,7 +953,7 @@ fn a_deadline_ends_newton_and_lm_with_the_last_iterate() {
             method,
             globalization: Globalization::Armijo,
             max_iterations: 1_000_000,
-            deadline: Some(start + std::time::Duration::from_millis(60)),
+            deadline: Some(start + std::time::Duration::from_millis(100)),
             ..Default::default()
         };
         let out = solve(&problem, dvector![3.0], &options).expect("no error");
