@@ -114,7 +114,10 @@ def sweep(
     _desens.evaluate_rows(plan, points[:0], horizon, 1)
     with _client(client) as c:
         ranges = _batches(len(points), batch_size, _workers(c))
-        shared = c.scatter(plan, broadcast=True)
+        # hash=False: a fresh key per call. With the content-hashed default, scattering the same
+        # plan again races with the release of the previous call's key, and the new tasks come
+        # back cancelled (FutureCancelledError) about half the time.
+        shared = c.scatter(plan, broadcast=True, hash=False)
         futures = [c.submit(_rows_task, shared, points[a:b], horizon, pure=False) for a, b in ranges]
         rows = _gather_rows(futures, ranges, len(points))
     pick = 0 if metric == "peak" else 1
@@ -138,7 +141,10 @@ def monte_carlo(
     _desens.evaluate_rows(plan, samples[:0], horizon, 1)
     with _client(client) as c:
         ranges = _batches(len(samples), batch_size, _workers(c))
-        shared = c.scatter(plan, broadcast=True)
+        # hash=False: a fresh key per call. With the content-hashed default, scattering the same
+        # plan again races with the release of the previous call's key, and the new tasks come
+        # back cancelled (FutureCancelledError) about half the time.
+        shared = c.scatter(plan, broadcast=True, hash=False)
         futures = [
             c.submit(_rows_task, shared, samples[a:b], horizon, pure=False) for a, b in ranges
         ]
