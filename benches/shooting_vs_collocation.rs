@@ -60,10 +60,10 @@ fn matched<F: Fn(f64) -> Option<Solution>>(
     solve: F,
 ) -> f64 {
     for &tol in ladder {
-        if let Some(s) = solve(tol) {
-            if describe(&format!("{name} tol {tol:.0e}"), &s, j_ref) <= TARGET {
-                return tol;
-            }
+        if let Some(s) = solve(tol)
+            && describe(&format!("{name} tol {tol:.0e}"), &s, j_ref) <= TARGET
+        {
+            return tol;
         }
     }
     *ladder.last().expect("non-empty ladder")

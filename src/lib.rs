@@ -75,6 +75,9 @@
 //! ```
 
 #![warn(missing_docs)]
+// `!(x <= tol)` is the NaN-safe form of the tolerance checks: a NaN fails every check instead
+// of passing it, which `x > tol` would do. Clippy's suggestion (`partial_cmp`) obscures that.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod analysis;
 pub mod bvp;

@@ -157,16 +157,15 @@ struct MultiArcSystem<'a, P: Plant> {
     failure: std::cell::RefCell<Option<ShootingError>>,
 }
 
+/// A residual evaluation: `(r, the Jacobian if asked, the largest junction residual)`.
+type Evaluation = (DVector<f64>, Option<DMatrix<f64>>, f64);
+
 impl<P: Plant> MultiArcSystem<'_, P> {
     fn size(&self) -> usize {
         self.arcs.len() * self.intervals * self.d
     }
 
-    fn evaluate(
-        &self,
-        x: &DVector<f64>,
-        with_jacobian: bool,
-    ) -> Result<(DVector<f64>, Option<DMatrix<f64>>, f64), ShootingError> {
+    fn evaluate(&self, x: &DVector<f64>, with_jacobian: bool) -> Result<Evaluation, ShootingError> {
         let d = self.d;
         let half = d / 2;
         let kk = self.intervals;

@@ -162,7 +162,7 @@ impl<P: Plant, C: Command> VectorField for SensitivityField<'_, P, C> {
         jv.fill(0.0);
         self.passes.set(self.passes.get() + self.wrt.len().max(1));
         if self.wrt.is_empty() {
-            jacobian_vector(plant, t, &z[..n], &u, &self.parameters, v, jv);
+            jacobian_vector(plant, t, &z[..n], &u, self.parameters, v, jv);
             return;
         }
         let uh: Buf<HyperDual<f64>> = u.iter().map(|&a| HyperDual::from_re(a)).collect();

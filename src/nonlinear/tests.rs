@@ -893,7 +893,7 @@ mod prop {
     use proptest::prelude::*;
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 200, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_200), ..ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig { cases: 200, rng_seed: proptest::test_runner::RngSeed::Fixed(0x05EE_D200), ..ProptestConfig::default() })]
         #[test]
         fn circle_line_never_panics(
             x in -5.0f64..5.0,

@@ -780,8 +780,8 @@ fn run_shooting_check<P: Plant>(
     let d = problem.dimension();
     // A point near, not at, the solution.
     let mut s = DVector::zeros(d * kk);
-    for k in 0..kk {
-        s.rows_mut(k * d, d).copy_from(&sol.evaluate(nodes[k]));
+    for (k, &tk) in nodes.iter().enumerate().take(kk) {
+        s.rows_mut(k * d, d).copy_from(&sol.evaluate(tk));
     }
     for (i, v) in s.iter_mut().enumerate() {
         *v += 1e-2 * ((i as f64) * 0.37).cos();

@@ -177,6 +177,7 @@ pub(crate) fn plan_and_sweep(
 }
 
 /// Solves the nominal and the robust plan of `spec` and sweeps both.
+#[allow(clippy::too_many_arguments)] // the sweep command's options, passed through as parsed
 pub(crate) fn study(
     spec: &ProblemFile,
     parameter: Option<&str>,
