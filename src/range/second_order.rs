@@ -10,7 +10,12 @@
 //! dual numbers `x + ε S`, `p + ε e_η` (generic over the outer scalar, so the library nests its
 //! own dual numbers on top for the costates and the shooting Jacobian). Desensitizing the
 //! wrapper with respect to `η` adds `∂z/∂η = [S, ∂²x/∂η²]` and the condition
-//! `∂²x/∂η²(tf) = 0`; `S(tf) = 0` is a terminal condition on the wrapper's state. The plan
+//! `∂²x/∂η²(tf) = 0`; `S(tf) = 0` is a terminal condition on the wrapper's state. The first
+//! half of `∂z/∂η` is `S` itself (same initial value, same dynamics), so asking it to vanish
+//! at `tf` as well would repeat `S(tf) = 0`: the conditions would be identically dependent and
+//! the shooting Jacobian singular (the costates of the two copies of `S` could trade any amount).
+//! [`second_order_problem`] therefore leaves that half free at `tf` (zero costate there), which
+//! is exactly the independent set [`crate::range::reduce_redundant`] finds. The plan
 //! then has a residual that starts at third order in `Δη`: the analogue of a ZVD shaper (zero
 //! vibration and zero derivative), which flattens the insensitivity curve around the nominal
 //! value at the price of effort.
@@ -134,7 +139,8 @@ impl<P: Plant> Plant for SecondOrder<P> {
 /// The second-order problem of `base` (whose plant, horizon, boundary conditions and parameter
 /// values it takes; its own desensitization is ignored): the [`SecondOrder`] plant with
 /// `S(t0) = S(tf) = 0` as state conditions, desensitized with respect to `parameter`, so that
-/// `∂²x/∂η²(t0) = ∂²x/∂η²(tf) = 0` too.
+/// `∂²x/∂η²(t0) = ∂²x/∂η²(tf) = 0` too. The duplicate `∂x/∂η` block of the sensitivities is
+/// free at `tf` (see the module docs).
 pub fn second_order_problem<P: Plant + Clone>(
     base: &Problem<P>,
     parameter: &str,
@@ -146,13 +152,18 @@ pub fn second_order_problem<P: Plant + Clone>(
         v.extend(std::iter::repeat_n(Boundary::Fixed(0.0), n));
         v
     };
-    Ok(ProblemBuilder::new(wrapper)
+    let mut problem = ProblemBuilder::new(wrapper)
         .horizon(base.t0(), base.tf())
         .initial(extend(base.initial_conditions()))
         .terminal(extend(base.terminal_conditions()))
         .parameters(base.system().parameters())
         .desensitize(&[parameter])
-        .build()?)
+        .build()?;
+    // `∂z/∂η = [∂x/∂η, ∂S/∂η]` and `∂x/∂η ≡ S`: only `∂S/∂η = ∂²x/∂η²` gets conditions.
+    let mut conditions = vec![Boundary::Free; n];
+    conditions.extend(std::iter::repeat_n(Boundary::Fixed(0.0), n));
+    problem.set_sensitivity_conditions(&conditions)?;
+    Ok(problem)
 }
 
 /// The nominal, first-order and second-order plans of one chain.

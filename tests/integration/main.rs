@@ -12,5 +12,6 @@ mod event_sensitivity;
 mod expression_plant;
 mod mathematics;
 mod no_panic;
+mod range;
 mod test_case_one;
 mod test_case_two;
