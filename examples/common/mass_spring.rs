@@ -271,6 +271,15 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
     if let (Some(map), serde_json::Value::Object(extra)) = (summary.as_object_mut(), extra) {
         map.extend(extra);
     }
+    // Robust over a range, not only at a point (`desens::range`).
+    summary["range"] = super::mass_spring_range::run(
+        out,
+        &nominal_problem,
+        &nominal,
+        &robust_problem,
+        &robust,
+        &solver,
+    )?;
     std::fs::write(
         out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,

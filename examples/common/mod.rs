@@ -3,6 +3,7 @@
 
 pub mod flexible_link;
 pub mod mass_spring;
+pub mod mass_spring_range;
 
 use plotters::prelude::*;
 use std::error::Error;
