@@ -754,6 +754,10 @@ pub struct ProblemFile {
     /// Solver settings.
     #[serde(default)]
     pub solver: SolverSpec,
+    /// A plan robust over an interval of one parameter (`desens solve` plans it after the
+    /// first-order plan; see [`crate::range::RangeRequest`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub range: Option<crate::range::RangeRequest>,
 }
 
 /// A built problem: one of the [`Case`]s or a plant given as equations.
@@ -893,6 +897,7 @@ impl ProblemFile {
                 },
                 ..Default::default()
             },
+            range: None,
         }
     }
 

@@ -13,6 +13,7 @@
 //! | [`Ensemble`] | `N` copies of the plant at sampled values of `η` driven by one control: every copy at rest (hard), or a weighted penalty on their terminal residual energy, mean or `p`-norm (smooth minimax) |
 //! | [`vibration_limited`], [`cost_limited`], [`pareto_front`] | the least-cost penalty plan whose worst-case residual over a dense grid is `≤ V`; the most robust one within an effort budget; the front cost against worst-case residual |
 //! | [`reduce_redundant`], [`solve_robust_reduced`] | structurally dependent terminal conditions found by a rank-revealing selection of their Jacobian, dropped, and reported |
+//! | [`RangeRequest`], [`plan_over_range`] | one range plan from a declarative request (the `desens` tool's `--range` and problem files' `range`), evaluated next to the first-order plan |
 //! | [`RangeResiduals`], [`range_residuals`] | the residual as the user measures it (peak of an output after `tf`) on a grid over the interval |
 //!
 //! # Sample points
@@ -32,6 +33,7 @@
 mod design;
 mod ensemble;
 mod redundant;
+mod request;
 mod second_order;
 
 pub use design::{
@@ -44,6 +46,7 @@ pub use ensemble::{
 pub use redundant::{
     DroppedCondition, ReducedRobustPlan, RedundancyReport, reduce_redundant, solve_robust_reduced,
 };
+pub use request::{RangeOutcome, RangePlanKind, RangeRequest, plan_over_range};
 pub use second_order::{SecondOrder, SecondOrderPlan, second_order_problem, solve_second_order};
 
 use crate::analysis::{AnalysisError, Evaluator, ResidualWindow, residual_vibration, sweep};

@@ -1037,3 +1037,62 @@ fn the_time_limit_also_bounds_the_exact_friction_planner() {
     assert!(!out.join("solution.json").exists());
     assert!(out.join("failed/report.json").exists(), "{}", stderr(&o));
 }
+
+#[test]
+fn solve_with_a_range_plans_minimax_within_the_first_order_effort_and_reports_the_grid() {
+    let out = scratch("range");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--range",
+        "k=0.6:1.4",
+        "--points",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(stdout(&o).contains("range plan (minimax over k in [0.6, 1.4])"));
+    let report = json(&out.join("report.json"));
+    // `--range` alone desensitizes k: the first-order plan is the paper's robust plan.
+    assert!((report["cost"].as_f64().unwrap() - 69.982408).abs() < 1e-5);
+    let range = &report["range"];
+    assert_eq!(range["kind"], "minimax");
+    assert_eq!(range["request"]["points"], 3);
+    let grid = range["grid"].as_array().unwrap();
+    assert_eq!(grid.len(), 81);
+    assert_eq!(
+        (grid[0].as_f64(), grid[80].as_f64()),
+        (Some(0.6), Some(1.4))
+    );
+    let (cost, first) = (
+        range["cost"].as_f64().unwrap(),
+        range["first_order_cost"].as_f64().unwrap(),
+    );
+    assert!(cost <= first + 1e-9, "{cost} vs {first}");
+    let ratio = range["worst_case_ratio"].as_f64().unwrap();
+    // The first-order plan's worst case over [0.6, 1.4] is 0.046 (at k = 0.6); the range plan's
+    // is about 0.73 of it (docs/robustness.md).
+    let first_worst = range["first_order_worst_case_residual"].as_f64().unwrap();
+    assert!((first_worst - 4.6249e-2).abs() < 1e-4, "{first_worst}");
+    assert!(ratio < 0.8, "worst-case ratio {ratio}");
+    let control = std::fs::read_to_string(out.join("range_control.csv")).unwrap();
+    assert_eq!(control.lines().next(), Some("t,u"));
+    assert_eq!(control.lines().count(), 402);
+    // A range whose interval misses the nominal value is an input error, before any work.
+    let bad = scratch("range-bad");
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--range",
+        "k=1.2:1.4",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_input_error(&o, "nominal value must lie in the interval");
+    assert!(!bad.exists());
+    let o = desens(&["solve", "--case", "mass-spring", "--points", "3"]);
+    assert_input_error(&o, "need a range");
+}

@@ -213,6 +213,32 @@ pub struct SolveArgs {
     /// printed.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
+    /// Also a plan robust over an interval of one parameter, e.g. `--range k=0.6:1.4`, planned
+    /// after the first-order plan of that parameter (desensitized when nothing else is).
+    /// Overrides the file's `range`.
+    #[arg(long, value_name = "NAME=LO:HI", value_parser = parse_range)]
+    pub range: Option<(String, f64, f64)>,
+    /// Sample points (copies) of the range plan, 1 to 16 (default 5).
+    #[arg(long, value_name = "N")]
+    pub points: Option<usize>,
+    /// The kind of range plan (default minimax).
+    #[arg(long, value_enum)]
+    pub range_kind: Option<RangeKindArg>,
+    /// A tolerable worst-case residual over the range: the least-effort range plan meeting it
+    /// on the grid (instead of the most robust one within the first-order plan's effort).
+    #[arg(long, value_name = "V", allow_negative_numbers = true)]
+    pub limit: Option<f64>,
+}
+
+/// Kinds of range plan.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum RangeKindArg {
+    /// Smooth maximum (p = 8) of the residual energy of copies at the Chebyshev points.
+    Minimax,
+    /// Mean residual energy of copies at the Gauss–Legendre points.
+    MultiModel,
+    /// Second-order desensitization, S(tf) = d²x/dη²(tf) = 0.
+    SecondOrder,
 }
 
 /// Options of `sweep`.
@@ -283,6 +309,25 @@ pub struct ReproduceArgs {
 }
 
 /// Parses `NAME=VALUE` with a number as the value.
+fn parse_range(s: &str) -> Result<(String, f64, f64), String> {
+    let (name, interval) = s
+        .split_once('=')
+        .ok_or_else(|| format!("expected NAME=LO:HI, found {s:?}"))?;
+    let name = name.trim();
+    if name.is_empty() {
+        return Err(format!("missing parameter name in {s:?}"));
+    }
+    let (lo, hi) = interval
+        .split_once(':')
+        .ok_or_else(|| format!("expected NAME=LO:HI, found {s:?}"))?;
+    let number = |v: &str| {
+        v.trim()
+            .parse::<f64>()
+            .map_err(|_| format!("{:?} is not a number", v.trim()))
+    };
+    Ok((name.to_string(), number(lo)?, number(hi)?))
+}
+
 fn parse_assignment(s: &str) -> Result<(String, f64), String> {
     let (name, value) = s
         .split_once('=')

@@ -1,17 +1,19 @@
 //! `desens solve`: the nominal or robust plan of one problem.
 
 use crate::Failure;
-use crate::args::SolveArgs;
+use crate::args::{RangeKindArg, SolveArgs};
 use crate::commands::{
     Progress, check_out, deadline, expired, load_plan, on_case, prepare_out, problem_file,
 };
 use crate::exact;
 use crate::output::Target;
+use desens::analysis::ResidualWindow;
 use desens::continuation::ContinuationRecord;
 use desens::error::Error;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::problem_file::{BuiltProblem, ProblemFile, Solver};
+use desens::range::{RangeOutcome, RangePlanKind, RangeRequest, plan_over_range};
 use desens::robust::{RobustOptions, solve_robust};
 use desens::shooting::Guess;
 use desens::solution::Solution;
@@ -339,8 +341,15 @@ pub(crate) fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
     if exact::requested(&args.problem) {
         return exact::solve(args);
     }
-    let spec = problem_file(&args.problem, None)?;
+    let mut spec = problem_file(&args.problem, None)?;
+    apply_range_args(&mut spec, args)?;
     if let Some(friction) = spec.friction_problem()? {
+        if spec.range.is_some() {
+            return Err(Failure::Input(
+                "range: range plans of exact-friction plants are not available from the tool"
+                    .into(),
+            ));
+        }
         return crate::friction_file::solve(args, &spec, &friction);
     }
     let built = spec.build()?;
@@ -392,8 +401,143 @@ pub(crate) fn solve_command(args: &SolveArgs) -> Result<(), Failure> {
             &planned,
             &u0,
         );
-        stage_solve(target.as_ref(), &spec, p, case, &planned)
+        let range = match (&spec.range, planned.converged) {
+            (Some(request), true) => Some(range_plan(p, &planned, request, &spec, solver, progress)),
+            _ => None,
+        };
+        stage_solve(target.as_ref(), &spec, p, case, &planned, range.as_ref())
     })
+}
+
+/// Applies `--range`, `--points`, `--range-kind` and `--limit` to `spec`, desensitizes the range
+/// parameter when nothing is, and checks the request before any work is done.
+fn apply_range_args(spec: &mut ProblemFile, args: &SolveArgs) -> Result<(), Failure> {
+    if let Some((name, lo, hi)) = &args.range {
+        spec.range = Some(RangeRequest::new(name, *lo, *hi));
+    }
+    let Some(range) = spec.range.as_mut() else {
+        if args.points.is_some() || args.range_kind.is_some() || args.limit.is_some() {
+            return Err(Failure::Input(
+                "--points, --range-kind and --limit need a range (--range NAME=LO:HI or the file's range)".into(),
+            ));
+        }
+        return Ok(());
+    };
+    if let Some(n) = args.points {
+        range.points = n;
+    }
+    if let Some(kind) = args.range_kind {
+        range.kind = match kind {
+            RangeKindArg::Minimax => RangePlanKind::Minimax,
+            RangeKindArg::MultiModel => RangePlanKind::MultiModel,
+            RangeKindArg::SecondOrder => RangePlanKind::SecondOrder,
+        };
+    }
+    if let Some(v) = args.limit {
+        range.limit = Some(v);
+    }
+    let range = range.clone();
+    if spec.desensitize.is_empty() {
+        spec.desensitize = vec![range.parameter.clone()];
+    } else if spec.desensitize != [range.parameter.clone()] {
+        return Err(Failure::Input(format!(
+            "range: the range plan starts from the first-order plan of {0}, so desensitize must be [\"{0}\"], not {1:?}",
+            range.parameter, spec.desensitize
+        )));
+    }
+    let values = spec.parameter_values()?;
+    range
+        .validate(&spec.parameter_names(), &values)
+        .map_err(|e| Failure::Input(format!("range: {e}")))?;
+    Ok(())
+}
+
+/// The range plan of `request` from a converged first-order chain (`planned`); an error is
+/// reported as text, beside the first-order plan, which is written either way.
+fn range_plan<P: Plant + Clone + Send + Sync>(
+    p: &Problem<P>,
+    planned: &Planned,
+    request: &RangeRequest,
+    spec: &ProblemFile,
+    solver: &Solver,
+    progress: Progress,
+) -> Result<RangeOutcome, String> {
+    let start = Instant::now();
+    progress.line(format_args!(
+        "range plan ({}) over {} in [{}, {}]",
+        request.kind.name(),
+        request.parameter,
+        request.interval[0],
+        request.interval[1]
+    ));
+    let nominal = match &planned.nominal {
+        Some(n) => n.clone(),
+        None => direct_solve(&p.nominal(), solver, &Guess::Default).map_err(|e| e.to_string())?,
+    };
+    let window = ResidualWindow {
+        output: spec.response_output().map_err(|e| e.to_string())?,
+        duration: spec.residual_window(),
+    };
+    let outcome = match solver {
+        Solver::Shooting(s) => plan_over_range(p, &nominal, &planned.plan, request, &window, s),
+        Solver::Collocation(c) => plan_over_range(p, &nominal, &planned.plan, request, &window, c),
+    }
+    .map_err(|e| e.to_string())?;
+    let (worst, at) = outcome.residuals.worst_case();
+    println!(
+        "range plan ({} over {} in [{}, {}]): J = {:.6} (first order {:.6}), worst-case residual {worst:.4e} at {at} (first order {:.4e}; ratio {:.3}), {:.3} s",
+        request.kind.name(),
+        request.parameter,
+        request.interval[0],
+        request.interval[1],
+        outcome.cost,
+        outcome.first_order_cost,
+        outcome.first_order.worst_case().0,
+        outcome.worst_case_ratio(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(outcome)
+}
+
+/// The `range` object of report.json.
+fn range_report(range: &Result<RangeOutcome, String>) -> Value {
+    match range {
+        Ok(r) => {
+            let (worst, at) = r.residuals.worst_case();
+            let (first_worst, first_at) = r.first_order.worst_case();
+            json!({
+                "request": r.request,
+                "kind": r.request.kind.name(),
+                "cost": r.cost,
+                "weight": r.weight,
+                "worst_case_residual": worst,
+                "worst_case_at": at,
+                "first_order_cost": r.first_order_cost,
+                "first_order_worst_case_residual": first_worst,
+                "first_order_worst_case_at": first_at,
+                "worst_case_ratio": r.worst_case_ratio(),
+                "grid": r.residuals.grid,
+                "residuals": r.residuals.residuals,
+                "first_order_residuals": r.first_order.residuals,
+            })
+        }
+        Err(e) => json!({ "error": e }),
+    }
+}
+
+/// The range plan's control as CSV (`t,u…`).
+fn range_control_csv<P: Plant>(p: &Problem<P>, r: &RangeOutcome) -> String {
+    let mut text = String::from("t");
+    for name in p.plant().control_names() {
+        let _ = write!(text, ",{name}");
+    }
+    text.push('\n');
+    for row in &r.control {
+        let cells: Vec<String> = row.iter().map(|v| format!("{v:e}")).collect();
+        text.push_str(&cells.join(","));
+        text.push('\n');
+    }
+    text
 }
 
 /// Writes a solve's results: into `DIR` when converged, into `DIR/failed/` (with the plan as
@@ -404,6 +548,7 @@ fn stage_solve<P: Plant + Clone>(
     p: &Problem<P>,
     case: &str,
     planned: &Planned,
+    range: Option<&Result<RangeOutcome, String>>,
 ) -> Result<(), Failure> {
     let mut files = vec![("problem.json", spec.to_json().into_bytes())];
     let plan_name = if planned.converged {
@@ -415,15 +560,32 @@ fn stage_solve<P: Plant + Clone>(
     if let Some(n) = &planned.nominal {
         files.push(("nominal.json", solution_bytes(n)?));
     }
-    files.push(("report.json", json_bytes(&report(p, case, planned))));
+    let mut solve_report = report(p, case, planned);
+    if let Some(r) = range {
+        solve_report["range"] = range_report(r);
+        if let Ok(outcome) = r {
+            files.push((
+                "range_control.csv",
+                range_control_csv(p, outcome).into_bytes(),
+            ));
+        }
+    }
+    files.push(("report.json", json_bytes(&solve_report)));
     files.push((
         "trajectory.csv",
         trajectory_csv(p, &planned.plan).into_bytes(),
     ));
-    if !planned.converged {
+    // A failed range plan fails the run like a failed solve (status 1, `DIR/failed/`, with the
+    // converged first-order plan in it as solution.json).
+    let range_failure = match range {
+        Some(Err(e)) => Some(format!("the range plan failed: {e}")),
+        _ => None,
+    };
+    if !planned.converged || range_failure.is_some() {
         let f = planned
             .failure
             .clone()
+            .or(range_failure)
             .unwrap_or_else(|| "the solve did not converge".into());
         return Err(match target {
             Some(t) => write_failed(t, "solve", &files, f),
