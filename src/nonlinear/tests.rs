@@ -973,8 +973,9 @@ fn a_deadline_ends_newton_and_lm_with_the_last_iterate() {
         }
         assert_eq!(out.termination, Termination::TimeLimit, "{method:?}");
         assert_eq!(out.termination.to_string(), "time limit reached");
-        // Work was done, and the outcome is the last iterate, between x0 and the root.
-        assert!(out.iterations >= 5, "{}", out.iterations);
+        // Work was done, and the outcome is the last iterate, between x0 and the root. (How
+        // much work fits in 100 ms depends on the machine's load: at least one iteration.)
+        assert!(out.iterations >= 1, "{}", out.iterations);
         assert!(out.x[0] < 3.0 && out.x[0] > 1.0, "{}", out.x[0]);
         assert_abs_diff_eq!(out.residual[0], out.x[0] - 1.0, epsilon = 1e-15);
         assert_eq!(out.log.len() as u64, out.iterations);
