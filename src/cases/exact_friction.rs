@@ -45,6 +45,7 @@
 
 use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink, Friction};
 use crate::cases::stick_slip::{self, Mode, StickSlipSimulation};
+use crate::continuation::{Attempt, Driver, DriverSettings, Homotopy, Predictor, StepRule};
 use crate::error::{ProblemError, ShootingError};
 use crate::free_time::{Duration, FreeTime, free_time_problem};
 use crate::multi_arc::{Junction, MultiArc};
@@ -54,7 +55,7 @@ use crate::robust::{
     ramp_from_nominal_with,
 };
 use crate::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
-use crate::solution::{Solution, SolveCounters};
+use crate::solution::{Solution, SolveCounters, Termination};
 use nalgebra::{DMatrix, DVector};
 use serde::{Deserialize, Serialize};
 
@@ -862,69 +863,106 @@ fn split_pieces(
 }
 
 /// The exact-friction robust plan, by the structure-adaptive friction homotopy described in the
-/// module docs. On failure, [`ExactFrictionError::Stalled`] carries the last converged plan.
+/// module docs, on the [`crate::continuation::Driver`]. On failure,
+/// [`ExactFrictionError::Stalled`] carries the last converged plan.
 pub fn robust(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
     let start = robust_one_mode(options)?;
-    let mut counters = start.counters;
     let solver = MultiArc::new(options.multi_arc.clone())?;
-    let mut pieces = vec![Piece {
-        mode: Mode::SlidingForward,
-        sign_start: 1.0,
-        lambda_start: 0.0,
-        solution: start.arcs[0].solution.clone(),
-        range: (0.0, 1.0),
-    }];
-    let mut reversals: Vec<Reversal> = Vec::new();
-    let mut lambda = 0.0_f64;
-    let mut step = options.initial_step;
-    let mut residual = start.residual_norm;
-    let mut steps = 0;
-    let mut inserted_rest = false;
-    loop {
-        let (p, r) = split_pieces(pieces, reversals, lambda);
-        pieces = p;
-        reversals = r;
-        if lambda >= 1.0 && pieces.iter().all(|p| p.range == (0.0, 1.0)) {
-            break;
-        }
-        steps += 1;
-        if step < options.rest_insertion_step && !inserted_rest {
-            // The homotopy stalls where a reversal degenerates: the motor should stop and be
-            // held instead. Turn the shortest interior sliding piece into a rest arc.
-            let interior = (1..pieces.len().saturating_sub(1))
-                .filter(|&i| pieces[i].mode != Mode::Stuck)
-                .min_by(|&a, &b| {
-                    let da = pieces[a].solution.state(0.0)[4];
-                    let db = pieces[b].solution.state(0.0)[4];
-                    da.total_cmp(&db)
-                });
-            if let Some(i) = interior {
-                pieces[i].mode = Mode::Stuck;
-                pieces[i].lambda_start = lambda;
-                inserted_rest = true;
-                step = options.initial_step;
-            }
-        }
-        if steps > options.max_steps || step < options.min_step {
-            return Err(ExactFrictionError::Stalled {
+    let first = Structure {
+        pieces: vec![Piece {
+            mode: Mode::SlidingForward,
+            sign_start: 1.0,
+            lambda_start: 0.0,
+            solution: start.arcs[0].solution.clone(),
+            range: (0.0, 1.0),
+        }],
+        reversals: Vec::new(),
+        residual: start.residual_norm,
+        attempt: None,
+    };
+    let homotopy = FrictionHomotopy {
+        solver: &solver,
+        counters: start.counters,
+        initial_step: options.initial_step,
+        rest_insertion_step: options.rest_insertion_step,
+        inserted_rest: false,
+    };
+    let rule = StepRule {
+        initial: options.initial_step,
+        min: options.min_step,
+        max: 0.25,
+        growth: 1.5,
+        shrink: 0.5,
+        easy_iterations: None,
+        max_steps: options.max_steps,
+    };
+    let mut driver = Driver::new(homotopy, 0.0, first, rule, DriverSettings::default());
+    let stopped = driver.advance_to(1.0);
+    let (lambda, step) = (driver.value(), driver.step());
+    let (homotopy, last) = driver.into_parts();
+    let counters = homotopy.counters;
+    match stopped {
+        Ok(()) => assemble(&last.pieces, 1.0, options.tf, last.residual, counters),
+        Err(_) => Err(ExactFrictionError::Stalled {
+            lambda,
+            step,
+            last_good: Box::new(assemble(
+                &last.pieces,
                 lambda,
-                step,
-                last_good: Box::new(assemble(&pieces, lambda, options.tf, residual, counters)?),
-            });
-        }
-        let next = if pieces.iter().all(|p| p.range == (0.0, 1.0)) {
-            (lambda + step).min(1.0)
-        } else {
-            // Re-solve at the same λ after a split.
-            lambda
-        };
+                options.tf,
+                last.residual,
+                counters,
+            )?),
+        }),
+    }
+}
+
+/// A point of the friction homotopy: the arc structure with its solutions.
+#[derive(Clone, Debug)]
+struct Structure {
+    pieces: Vec<Piece>,
+    reversals: Vec<Reversal>,
+    residual: f64,
+    /// How the solve that produced it ended (`None` for the start).
+    attempt: Option<Attempt>,
+}
+
+/// The friction homotopy of [`robust`]: the friction of every reversed piece from its parent's
+/// sign to its own, the reversal sensitivities to zero; the structure split wherever a new sign
+/// change of `θm'` appears ([`Homotopy::restructure`]) and, once, the shortest interior sliding
+/// piece turned into a rest when the step has shrunk below
+/// [`ExactOptions::rest_insertion_step`] ([`Homotopy::rescue`]).
+struct FrictionHomotopy<'a> {
+    solver: &'a MultiArc,
+    counters: SolveCounters,
+    initial_step: f64,
+    rest_insertion_step: f64,
+    inserted_rest: bool,
+}
+
+impl Homotopy for FrictionHomotopy<'_> {
+    type Point = Structure;
+    type Error = crate::friction::plan::FrictionPlanError;
+
+    fn parameter(&self) -> &'static str {
+        "λ"
+    }
+
+    fn solve(
+        &mut self,
+        next: f64,
+        predictor: Predictor<'_, Structure>,
+    ) -> Result<Structure, crate::friction::plan::FrictionPlanError> {
+        let current = predictor.current();
+        let pieces = &current.pieces;
         let arcs: Vec<Problem<ArcPlant>> = pieces
             .iter()
             .map(|p| mode_problem(p.friction(next), Duration::Free, true))
             .collect::<Result<_, _>>()?;
-        let junctions: Vec<Vec<Junction>> = reversals
+        let junctions: Vec<Vec<Junction>> = current
+            .reversals
             .iter()
-            .zip(&pieces)
+            .zip(pieces)
             .map(|(r, p)| {
                 if p.mode == Mode::Stuck {
                     exit_rules()
@@ -938,31 +976,61 @@ pub fn robust(options: &ExactOptions) -> Result<ExactPlan, ExactFrictionError> {
             .map(|p| sub_arc_guess(&p.solution, p.range))
             .collect();
         let guesses: Vec<Guess> = guess_fns.iter().map(|g| Guess::Function(g)).collect();
-        let result = solver.solve(&arcs, &junctions, &guesses);
-        drop(guesses);
-        drop(guess_fns);
-        match result {
-            Ok(s) if s.converged() => {
-                counters.add(&s.counters);
-                counters.continuation_steps += 1;
-                for (p, sol) in pieces.iter_mut().zip(s.arcs) {
-                    p.solution = sol;
-                    p.range = (0.0, 1.0);
-                }
-                residual = s.residual_norm;
-                if next > lambda {
-                    step = (step * 1.5).min(0.25);
-                }
-                lambda = next;
+        let s = self.solver.solve(&arcs, &junctions, &guesses)?;
+        self.counters.add(&s.counters);
+        let mut out = current.clone();
+        out.attempt = Some(Attempt {
+            converged: s.converged(),
+            iterations: s.counters.newton_iterations,
+            residual_norm: s.residual_norm,
+            termination: s.termination,
+        });
+        if s.converged() {
+            out.residual = s.residual_norm;
+            self.counters.continuation_steps += 1;
+            for (p, sol) in out.pieces.iter_mut().zip(s.arcs) {
+                p.solution = sol;
+                p.range = (0.0, 1.0);
             }
-            Ok(s) => {
-                counters.add(&s.counters);
-                step *= 0.5;
-            }
-            Err(_) => step *= 0.5,
         }
+        Ok(out)
     }
-    assemble(&pieces, 1.0, options.tf, residual, counters)
+
+    fn assess(&self, point: &Structure) -> Attempt {
+        point.attempt.unwrap_or(Attempt {
+            converged: true,
+            iterations: 0,
+            residual_norm: point.residual,
+            termination: Termination::Converged,
+        })
+    }
+
+    fn restructure(&mut self, lambda: f64, point: &mut Structure) -> bool {
+        let pieces = std::mem::take(&mut point.pieces);
+        let reversals = std::mem::take(&mut point.reversals);
+        (point.pieces, point.reversals) = split_pieces(pieces, reversals, lambda);
+        !point.pieces.iter().all(|p| p.range == (0.0, 1.0))
+    }
+
+    fn rescue(&mut self, lambda: f64, step: f64, point: &mut Structure) -> Option<f64> {
+        if step >= self.rest_insertion_step || self.inserted_rest {
+            return None;
+        }
+        // The homotopy stalls where a reversal degenerates: the motor should stop and be
+        // held instead. Turn the shortest interior sliding piece into a rest arc.
+        let pieces = &mut point.pieces;
+        let interior = (1..pieces.len().saturating_sub(1))
+            .filter(|&i| pieces[i].mode != Mode::Stuck)
+            .min_by(|&a, &b| {
+                let da = pieces[a].solution.state(0.0)[4];
+                let db = pieces[b].solution.state(0.0)[4];
+                da.total_cmp(&db)
+            })?;
+        pieces[interior].mode = Mode::Stuck;
+        pieces[interior].lambda_start = lambda;
+        self.inserted_rest = true;
+        Some(self.initial_step)
+    }
 }
 
 /// The arc structure of a smoothed-friction plan (real time, state `[θm, θm', Γ, Γ', …]`): where

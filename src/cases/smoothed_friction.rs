@@ -9,7 +9,7 @@
 //!    [`crate::robust::ramp_from_nominal`];
 //! 2. decrease `ε` geometrically, with an adaptive step in `ln ε` (grown after easy solves,
 //!    shrunk after failures), warm starting every solve from the secant predictor through the last
-//!    two plans (linear in `ln ε`);
+//!    two plans (linear in `ln ε`): the [`crate::continuation::Driver`] in the chart `ln ε`;
 //! 3. before every solve, place the shooting nodes for the new `ε` from the predictor
 //!    ([`adaptive_nodes`]), and solve by undamped Newton with tight integration tolerances.
 //!
@@ -89,7 +89,9 @@
 //! ```
 
 use crate::cases::flexible_link::{self, FlexibleLink, Friction};
-use crate::continuation::StepFailure;
+use crate::continuation::{
+    Attempt, Driver, DriverSettings, Homotopy, Predictor, StepFailure, StepRule, Stop, secant,
+};
 use crate::error::{Error, ProblemError};
 use crate::integrate::IntegratorOptions;
 use crate::nonlinear::NonlinearOptions;
@@ -604,112 +606,143 @@ pub fn eps_continuation(
         }
         last = t;
     }
-    let mut current = start(robust, model, options)?;
-    let mut counters = current.counters;
-    let mut previous: Option<(f64, Solution)> = None;
+    let current = start(robust, model, options)?;
+    let chain = EpsChain {
+        robust,
+        model,
+        options,
+        counters: current.counters,
+        path: Vec::new(),
+    };
+    let rule = StepRule {
+        initial: options.initial_log_step,
+        min: options.min_log_step,
+        max: options.max_log_step,
+        growth: options.growth,
+        shrink: options.shrink,
+        easy_iterations: Some(options.easy_iterations),
+        max_steps: options.max_steps,
+    };
+    let settings = DriverSettings {
+        secant: true,
+        ..Default::default()
+    };
+    let mut driver = Driver::new(chain, current.eps, current, rule, settings);
     let mut reached = Vec::with_capacity(targets.len());
-    let mut path = Vec::new();
-    let mut step = options.initial_log_step;
-    let mut attempts = 0;
     for &target in targets {
-        let log_target = target.ln();
-        while current.eps > target {
-            if attempts >= options.max_steps {
-                return Err(SmoothedError::TooManySteps {
-                    max_steps: options.max_steps,
-                    last_good: Box::new(current),
-                    reached,
-                });
+        match driver.advance_to(target) {
+            Ok(()) => {
+                let mut plan = driver.current().clone();
+                plan.path = std::mem::take(&mut driver.homotopy.path);
+                reached.push(plan);
             }
-            attempts += 1;
-            let log_eps = current.eps.ln();
-            let next = if log_eps - step <= log_target {
-                target
-            } else {
-                (log_eps - step).exp()
-            };
-            let result = match &previous {
-                Some((log_prev, prev)) => {
-                    // secant predictor, linear in ln ε
-                    let ratio = (next.ln() - log_eps) / (log_eps - log_prev);
-                    let predictor = |t: f64| {
-                        let yk = current.solution.evaluate(t);
-                        let yp = prev.evaluate(t);
-                        &yk + (&yk - yp) * ratio
-                    };
-                    solve_at(robust, model, next, &Guess::Function(&predictor), options)
-                }
-                None => solve_at(
-                    robust,
-                    model,
-                    next,
-                    &Guess::Solution(&current.solution),
-                    options,
-                ),
-            };
-            let failure = match result {
-                Ok((problem, nodes, solution)) => {
-                    counters.add(&solution.counters);
-                    counters.continuation_steps += 1;
-                    if solution.converged() {
-                        let iterations = solution.counters.newton_iterations;
-                        path.push(EpsStep {
-                            eps: next,
-                            iterations,
-                            intervals: nodes.len() - 1,
-                            residual_norm: solution.residual_norm,
-                        });
-                        let plan = SmoothedPlan {
-                            eps: next,
-                            friction: model.friction(next),
-                            solution,
-                            problem,
-                            nodes,
-                            iterations,
-                            path: Vec::new(),
-                            counters,
-                        };
-                        let old = std::mem::replace(&mut current, plan);
-                        previous = Some((old.eps.ln(), old.solution));
-                        if iterations <= options.easy_iterations {
-                            step = (step * options.growth).min(options.max_log_step);
-                        }
-                        continue;
-                    }
-                    StepFailure::NotConverged {
-                        parameter: "ε",
-                        value: next,
-                        termination: solution.termination,
-                        residual_norm: solution.residual_norm,
-                        iterations: solution.counters.newton_iterations,
-                    }
-                }
-                Err(source) => {
-                    counters.continuation_steps += 1;
-                    StepFailure::Solve {
-                        parameter: "ε",
-                        value: next,
-                        source: Box::new(source),
-                    }
-                }
-            };
-            step *= options.shrink;
-            if step < options.min_log_step {
-                current.path = std::mem::take(&mut path);
+            Err(Stop::StepTooSmall {
+                step, last_failure, ..
+            }) => {
+                let (chain, mut last_good) = driver.into_parts();
+                last_good.path = chain.path;
                 return Err(SmoothedError::Stalled {
                     target,
                     step,
-                    last_failure: failure,
-                    last_good: Box::new(current),
+                    last_failure,
+                    last_good: Box::new(last_good),
+                    reached,
+                });
+            }
+            // No deadline is set: the step budget is the only other way to stop.
+            Err(_) => {
+                return Err(SmoothedError::TooManySteps {
+                    max_steps: options.max_steps,
+                    last_good: Box::new(driver.into_current()),
                     reached,
                 });
             }
         }
-        let mut plan = current.clone();
-        plan.path = std::mem::take(&mut path);
-        reached.push(plan);
     }
     Ok(reached)
+}
+
+/// The `ε` chain as a [`Homotopy`] in the chart `ln ε`: every solve on nodes adapted to its
+/// predictor, the work of the whole chain counted.
+struct EpsChain<'a> {
+    robust: bool,
+    model: SmoothingModel,
+    options: &'a SmoothedOptions,
+    counters: SolveCounters,
+    /// The accepted steps since the last target reached.
+    path: Vec<EpsStep>,
+}
+
+impl Homotopy for EpsChain<'_> {
+    type Point = SmoothedPlan;
+    type Error = Error;
+
+    fn parameter(&self) -> &'static str {
+        "ε"
+    }
+
+    fn coordinate(&self, eps: f64) -> f64 {
+        eps.ln()
+    }
+
+    fn value(&self, log_eps: f64) -> f64 {
+        log_eps.exp()
+    }
+
+    fn solve(
+        &mut self,
+        eps: f64,
+        predictor: Predictor<'_, SmoothedPlan>,
+    ) -> Result<SmoothedPlan, Error> {
+        self.counters.continuation_steps += 1;
+        let (robust, model, options) = (self.robust, self.model, self.options);
+        let (problem, nodes, solution) = match predictor {
+            Predictor::Secant {
+                current,
+                previous,
+                ratio,
+            } => {
+                let guess = secant(&current.solution, &previous.solution, ratio);
+                solve_at(robust, model, eps, &Guess::Function(&guess), options)?
+            }
+            Predictor::Last(current) => solve_at(
+                robust,
+                model,
+                eps,
+                &Guess::Solution(&current.solution),
+                options,
+            )?,
+        };
+        self.counters.add(&solution.counters);
+        let iterations = solution.counters.newton_iterations;
+        if solution.converged() {
+            self.path.push(EpsStep {
+                eps,
+                iterations,
+                intervals: nodes.len() - 1,
+                residual_norm: solution.residual_norm,
+            });
+        }
+        Ok(SmoothedPlan {
+            eps,
+            friction: model.friction(eps),
+            solution,
+            problem,
+            nodes,
+            iterations,
+            path: Vec::new(),
+            counters: self.counters,
+        })
+    }
+
+    fn assess(&self, plan: &SmoothedPlan) -> Attempt {
+        Attempt {
+            converged: plan.solution.converged(),
+            iterations: plan.iterations,
+            residual_norm: plan.solution.residual_norm,
+            termination: plan.solution.termination,
+        }
+    }
 }
 
 #[cfg(test)]

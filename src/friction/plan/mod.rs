@@ -64,8 +64,8 @@ use crate::solution::{Solution, SolveCounters};
 
 pub use arc::{TimedArc, timed_arc_problem};
 pub use conditions::{AfterStick, FreeDirection};
-pub use single::{plan_nominal, plan_robust};
-pub use structure::structure_of;
+pub use single::{arc_problem_with, plan_nominal, plan_over_horizon, plan_robust};
+pub use structure::{plan_from_structure, structure_of};
 
 /// The friction mode of one arc of a plan.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]

@@ -78,10 +78,13 @@ pub(crate) fn arc_problem<P: FrictionPlant + Clone>(
     )
 }
 
-/// [`arc_problem`] with any friction model (a scaled sliding sign, for the homotopy between the
-/// modes of [`super::structure::refine_structure`]).
+/// The problem of one arc of `plant` with any friction model (a scaled sliding sign, for the
+/// homotopy between the modes of [`super::structure::refine_structure`]; the stuck mode; a
+/// smoothed model), from `x0` at `t_start` to `xf` (at the time `end` when given), desensitized
+/// w.r.t. `desensitize` with the after-stick conditions `after` when given (otherwise `S_x = 0`
+/// at the end).
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn arc_problem_with<P: FrictionPlant + Clone>(
+pub fn arc_problem_with<P: FrictionPlant + Clone>(
     plant: &P,
     model: FrictionModel,
     duration: Duration,
@@ -306,6 +309,28 @@ pub fn plan_nominal<P: FrictionPlant + Clone>(
     };
     let plan = one_arc(mode, problem, solution, task, counters, None);
     finish(plant, task, options, plan)
+}
+
+/// The nominal plan of `plant` for `task` that slides in the first direction
+/// ([`PlanOptions::first_direction`], forward by default) over the whole horizon: the arc of
+/// duration `tf` from a straight-line guess, by Newton with Jacobians integrated at the fine
+/// tolerance of the recipe. When the free optimum rests before `tf` this is only a local
+/// extremal (kept for comparison); it is not checked against the mode rules.
+pub fn plan_over_horizon<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
+    options: &PlanOptions,
+) -> Result<FrictionPlan<P>, FrictionPlanError> {
+    validate(plant, task)?;
+    let mode = options.first_direction.unwrap_or(ArcMode::Forward);
+    if mode == ArcMode::Stuck {
+        return Err(FrictionPlanError::InvalidTask {
+            what: "the first arc must slide",
+        });
+    }
+    let mut counters = SolveCounters::default();
+    let (problem, solution) = moving_arc(plant, mode, task, options, &mut counters)?;
+    Ok(one_arc(mode, problem, solution, task, counters, None))
 }
 
 /// Re-solves the structure when the one-arc plan is not a plan for the exact plant, then checks.

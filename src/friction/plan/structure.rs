@@ -22,12 +22,15 @@
 
 use nalgebra::{DMatrix, DVector};
 
+use crate::continuation::{
+    Attempt, Driver, DriverSettings, Homotopy, Predictor, StepFailure, StepRule, Stop,
+};
 use crate::free_time::Duration;
 use crate::friction::{FrictionModel, FrictionPlant};
-use crate::multi_arc::{Junction, MultiArc};
+use crate::multi_arc::{Junction, MultiArc, MultiArcSolution};
 use crate::problem::Problem;
 use crate::shooting::Guess;
-use crate::solution::Solution;
+use crate::solution::{Solution, SolveCounters};
 
 use super::conditions::{AfterStick, SampledArc, acts_on_slip_only, reachable_sensitivities};
 use super::single::{arc_problem, arc_problem_with};
@@ -128,7 +131,7 @@ struct Piece {
 /// The guess on `[0, 1]` for the part `[sa, sb]` of a scaled-time arc solution with `n` plant
 /// states and `q` desensitized parameters (layout `[x, T, e, S₁ …]` and costates), as an arc in
 /// `mode`; `fixed_end`: the plan ends at the horizon, so the arcs share `H = -λ_e`.
-fn sub_arc_guess(
+pub(crate) fn sub_arc_guess(
     parent: &Solution,
     (sa, sb): (f64, f64),
     n: usize,
@@ -250,6 +253,120 @@ pub(crate) fn conditions_for<P: FrictionPlant + Clone>(
             .map_or(DMatrix::zeros(n, 0), |u| u.columns(0, d).into_owned())
     };
     raw.restricted_to(&basis)
+}
+
+/// The plan with the arc structure `spans` (for example [`structure_of`] a smoothed plan), solved
+/// by multi-arc shooting from the real-time solution `guess` of the same task on the plant's own
+/// state (a smoothed plan: `[x, S₁, …, S_q]` and its costates, `q` the task's desensitized
+/// parameters, or `q = 0` for a nominal guess). The final arc ends with a free end time (the
+/// plan rests after it); reversals and stops get `w⁻ = 0` (and `S_w⁻ = 0`,
+/// [`super::switching_rules`]), breakaways from a rest are continuous
+/// ([`super::breakaway_rules`]); robust arcs end with the after-stick conditions `after`.
+pub fn plan_from_structure<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
+    options: &PlanOptions,
+    spans: &[ArcSpan],
+    guess: &Solution,
+    after: Option<&AfterStick>,
+) -> Result<FrictionPlan<P>, FrictionPlanError> {
+    let n = plant.states();
+    let w = plant.slip_velocity();
+    let names: Vec<&str> = if after.is_some() {
+        task.desensitize.iter().map(String::as_str).collect()
+    } else {
+        Vec::new()
+    };
+    let q = names.len();
+    if spans.is_empty() || guess.augmented_states() != n * (1 + q) {
+        return Err(FrictionPlanError::InvalidTask {
+            what: "a plan from a structure needs at least one arc and a guess with one \
+                   sensitivity block per desensitized parameter",
+        });
+    }
+    let problems: Vec<Problem<ModePlant<P>>> = spans
+        .iter()
+        .map(|a| {
+            arc_problem(
+                plant,
+                a.mode,
+                Duration::Free,
+                0.0,
+                None,
+                &task.x0,
+                &task.xf,
+                &names,
+                after,
+            )
+        })
+        .collect::<Result<_, _>>()?;
+    let junctions: Vec<Vec<Junction>> = spans
+        .windows(2)
+        .map(|pair| {
+            if pair[0].mode == ArcMode::Stuck {
+                breakaway_rules(n, q)
+            } else {
+                switching_rules(n, w, q)
+            }
+        })
+        .collect();
+    let (nz, ny) = ((n + 2) * (1 + q), n * (1 + q));
+    let guess_fns: Vec<_> = spans
+        .iter()
+        .map(|a| {
+            let (ta, duration) = (a.t_start, a.t_end - a.t_start);
+            let stuck = a.mode == ArcMode::Stuck;
+            move |s: f64| {
+                let y = guess.evaluate(ta + s * duration);
+                let mut z = DVector::zeros(2 * nz);
+                for j in 0..=q {
+                    for i in 0..n {
+                        z[j * (n + 2) + i] = y[j * n + i];
+                        z[nz + j * (n + 2) + i] = y[ny + j * n + i];
+                    }
+                    if stuck {
+                        z[j * (n + 2) + w] = 0.0;
+                    }
+                }
+                z[n] = duration;
+                z[n + 1] = ta + s * duration;
+                z
+            }
+        })
+        .collect();
+    let guesses: Vec<Guess> = guess_fns.iter().map(|g| Guess::Function(g)).collect();
+    let solver = MultiArc::new(options.multi_arc.clone())?;
+    let s = solver.solve(&problems, &junctions, &guesses)?;
+    if !s.converged() {
+        return Err(FrictionPlanError::NotConverged {
+            stage: "multi-arc plan of the given structure",
+            residual: s.residual_norm,
+        });
+    }
+    let mut arcs = Vec::with_capacity(spans.len());
+    let mut t = 0.0;
+    let mut cost = 0.0;
+    for ((a, problem), solution) in spans.iter().zip(problems).zip(s.arcs) {
+        let duration = solution.state(0.0)[n];
+        cost += solution.cost;
+        arcs.push(PlannedArc {
+            mode: a.mode,
+            t_start: t,
+            duration,
+            problem,
+            solution,
+        });
+        t += duration;
+    }
+    Ok(FrictionPlan {
+        arcs,
+        tf: task.tf,
+        xf: task.xf.clone(),
+        cost,
+        residual_norm: s.residual_norm,
+        counters: s.counters,
+        after_stick: after.cloned(),
+    })
 }
 
 /// Splits the arcs of `plan` where their slip velocity changes sign and re-solves the structure
@@ -457,48 +574,38 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
             .any(|&(from, to)| from != to && to != ArcMode::Stuck)
             || s_w.iter().flatten().any(|v| *v != 0.0);
         if homotopy {
-            let (mut h, mut step) = (0.0_f64, 0.25_f64);
-            while h < 1.0 {
-                let next = (h + step).min(1.0);
-                let (problems, rules) = problems_at(next, &modes, &junctions, &s_w)?;
-                let guesses: Vec<Guess> = s.arcs.iter().map(Guess::Solution).collect();
-                let trial = solver.solve(&problems, &rules, &guesses);
-                match trial {
-                    Ok(t) if t.converged() => {
-                        counters.add(&t.counters);
-                        s = t;
-                        h = next;
-                        step = (step * 1.5).min(0.5);
-                        // An end arc whose duration collapses leaves the structure: the plan
-                        // starts (or ends) in the next arc's mode.
-                        let short = 1e-3 * task.tf;
-                        while s.arcs.len() > 1 && s.arcs[0].state(0.0)[n] < short {
-                            s.arcs.remove(0);
-                            modes.remove(0);
-                            junctions.remove(0);
-                            s_w.remove(0);
-                        }
-                        while s.arcs.len() > 1 && s.arcs[s.arcs.len() - 1].state(0.0)[n] < short {
-                            s.arcs.pop();
-                            modes.pop();
-                            junctions.pop();
-                            s_w.pop();
-                        }
-                    }
-                    other => {
-                        if let Ok(t) = &other {
-                            counters.add(&t.counters);
-                        }
-                        step *= 0.5;
-                        if step < 1e-2 {
-                            return Err(FrictionPlanError::NotConverged {
-                                stage: "mode homotopy of the split structure",
-                                residual: other.map_or(f64::INFINITY, |t| t.residual_norm),
-                            });
-                        }
-                    }
-                }
+            let modes_homotopy = ModeHomotopy {
+                problems_at: &problems_at,
+                solver: &solver,
+                modes,
+                junctions,
+                s_w,
+                n,
+                short: 1e-3 * task.tf,
+                counters: &mut counters,
+            };
+            let mut driver = Driver::new(
+                modes_homotopy,
+                0.0,
+                s,
+                MODE_HOMOTOPY_STEPS,
+                DriverSettings::default(),
+            );
+            if let Err(stop) = driver.advance_to(1.0) {
+                let residual = match stop {
+                    Stop::StepTooSmall {
+                        last_failure: StepFailure::NotConverged { residual_norm, .. },
+                        ..
+                    } => residual_norm,
+                    _ => f64::INFINITY,
+                };
+                return Err(FrictionPlanError::NotConverged {
+                    stage: "mode homotopy of the split structure",
+                    residual,
+                });
             }
+            let (h, last) = driver.into_parts();
+            (modes, junctions, s_w, s) = (h.modes, h.junctions, h.s_w, last);
             // Solve the final structure once more (the end arcs may have been removed at h < 1).
             let (problems, rules) = problems_at(1.0, &modes, &junctions, &s_w)?;
             let guesses: Vec<Guess> = s.arcs.iter().map(Guess::Solution).collect();
@@ -580,4 +687,92 @@ fn homotopy_problems<P: FrictionPlant + Clone>(
         }
     }
     Ok((problems, rules))
+}
+
+/// Steps of the mode homotopy: from `h = 0` (the split parent plan) by a quarter, growing by
+/// half after every accepted step up to a half, halved after a failure, down to `1e-2`.
+const MODE_HOMOTOPY_STEPS: StepRule = StepRule {
+    initial: 0.25,
+    min: 1e-2,
+    max: 0.5,
+    growth: 1.5,
+    shrink: 0.5,
+    easy_iterations: None,
+    max_steps: crate::continuation::MAX_CONTINUATION_STEPS,
+};
+
+/// The arc problems and junction rules of the mode homotopy at `h` (see [`homotopy_problems`]).
+type ProblemsAt<'a, P> = dyn Fn(
+        f64,
+        &[(ArcMode, ArcMode)],
+        &[Vec<Junction>],
+        &[Vec<f64>],
+    ) -> Result<(Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>), FrictionPlanError>
+    + 'a;
+
+/// The mode homotopy of a split structure as a [`Homotopy`]: every step a multi-arc solve from
+/// the last plan; an end arc whose duration collapses leaves the structure.
+struct ModeHomotopy<'a, 'c, P: FrictionPlant + Clone> {
+    problems_at: &'a ProblemsAt<'a, P>,
+    solver: &'a MultiArc,
+    modes: Vec<(ArcMode, ArcMode)>,
+    junctions: Vec<Vec<Junction>>,
+    s_w: Vec<Vec<f64>>,
+    /// Plant states (the duration's index in the arc state).
+    n: usize,
+    /// Durations below this remove an end arc.
+    short: f64,
+    counters: &'c mut SolveCounters,
+}
+
+impl<P: FrictionPlant + Clone> Homotopy for ModeHomotopy<'_, '_, P> {
+    type Point = MultiArcSolution;
+    type Error = FrictionPlanError;
+
+    fn parameter(&self) -> &'static str {
+        "h"
+    }
+
+    fn solve(
+        &mut self,
+        h: f64,
+        predictor: Predictor<'_, MultiArcSolution>,
+    ) -> Result<MultiArcSolution, FrictionPlanError> {
+        let (problems, rules) = (self.problems_at)(h, &self.modes, &self.junctions, &self.s_w)?;
+        let guesses: Vec<Guess> = predictor
+            .current()
+            .arcs
+            .iter()
+            .map(Guess::Solution)
+            .collect();
+        let mut s = self.solver.solve(&problems, &rules, &guesses)?;
+        self.counters.add(&s.counters);
+        if s.converged() {
+            // An end arc whose duration collapses leaves the structure: the plan starts (or
+            // ends) in the next arc's mode.
+            let n = self.n;
+            while s.arcs.len() > 1 && s.arcs[0].state(0.0)[n] < self.short {
+                s.arcs.remove(0);
+                self.modes.remove(0);
+                self.junctions.remove(0);
+                self.s_w.remove(0);
+            }
+            while s.arcs.len() > 1 && s.arcs[s.arcs.len() - 1].state(0.0)[n] < self.short {
+                s.arcs.pop();
+                self.modes.pop();
+                self.junctions.pop();
+                self.s_w.pop();
+            }
+        }
+        Ok(s)
+    }
+
+    fn assess(&self, s: &MultiArcSolution) -> Attempt {
+        Attempt {
+            converged: s.converged(),
+            iterations: s.counters.newton_iterations,
+            residual_norm: s.residual_norm,
+            termination: s.termination,
+        }
+    }
 }

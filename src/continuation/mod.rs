@@ -1,16 +1,39 @@
-//! A reusable homotopy driver over a parameter `σ ∈ [0, 1]`.
+//! Continuation: one driver behind every homotopy of the library.
+//!
+//! A homotopy follows a family of problems `R(y; λ) = 0` from a solved one to the one wanted,
+//! warm starting every solve from the last. The mechanism is written once:
+//!
+//! * [`Homotopy`] (in `driver`): the parameter map (the chart `c = χ(λ)` in which steps are
+//!   taken), the corrector (a solve at `λ` from a guess), and optional structure changes;
+//! * [`predictor`]: the warm start, or the secant through the last two points, linear in `c`;
+//! * [`step`]: the adaptive step rule (grow after easy steps, shrink after failures, give up
+//!   below a minimum);
+//! * [`Driver`]: the loop, with the deadline, the progress events and the last good point.
+//!
+//! Every ramp of the library runs on it:
+//!
+//! * the sensitivity ramp of the robust problem, `S(tf) = (1 - σ) S_nominal(tf)`, `σ: 0 → 1`
+//!   ([`continuation`], used by [`crate::robust`] and [`crate::range`]);
+//! * the smoothing chain of the flexible link, `ε` decreasing, in the chart `ln ε`
+//!   ([`crate::cases::smoothed_friction`]);
+//! * the friction homotopies of the exact-friction planners: the sliding sign of reversed arcs
+//!   and the reversal conditions ramped together ([`crate::friction::plan::structure`],
+//!   [`crate::cases::exact_friction::robust`]).
 //!
 //! [`continuation`] advances `σ` from 0 to 1 with an adaptive step: the step shrinks after a
-//! failed solve and grows after an easy success (few Newton iterations). Every solve is warm
-//! started from the previous converged solution. When the step falls below its minimum, the
-//! driver stops with [`ContinuationError::StepTooSmall`], which carries the last good solution
-//! and its `σ`, so no work is lost.
-//!
-//! The first use is the sensitivity ramp of the robust problem,
-//! `S(tf) = (1 - σ) S_nominal(tf)` ([`crate::robust`]); any other homotopy (for example a friction
-//! smoothing parameter) uses the same driver with its own step closure.
+//! failed solve and grows after an easy success (few Newton iterations). When the step falls
+//! below its minimum, it stops with [`ContinuationError::StepTooSmall`], which carries the last
+//! good solution and its `σ`, so no work is lost.
 
-use crate::nonlinear::{ProgressEvent, ProgressHook, emit};
+mod driver;
+pub mod predictor;
+pub mod step;
+
+pub use driver::{Attempt, Driver, DriverSettings, Homotopy, Step, Stop};
+pub use predictor::{Predictor, secant};
+pub use step::StepRule;
+
+use crate::nonlinear::ProgressHook;
 use crate::shooting::Guess;
 use crate::solution::{Solution, SolveCounters, Termination};
 use serde::{Deserialize, Serialize};
@@ -219,7 +242,79 @@ pub struct ContinuationOutcome {
     pub counters: SolveCounters,
 }
 
-/// Runs the homotopy from `start` (the converged solution at σ = 0) to σ = 1.
+/// The σ-ramp as a [`Homotopy`]: `solve_at(σ, guess)` with the work of every solve counted.
+struct SigmaRamp<F> {
+    solve_at: F,
+    counters: SolveCounters,
+}
+
+impl<F, E> Homotopy for SigmaRamp<F>
+where
+    F: FnMut(f64, &Guess) -> Result<Solution, E>,
+    E: Into<Box<dyn std::error::Error + Send + Sync>>,
+{
+    type Point = Solution;
+    type Error = E;
+
+    fn parameter(&self) -> &'static str {
+        "σ"
+    }
+
+    fn solve(&mut self, sigma: f64, predictor: Predictor<'_, Solution>) -> Result<Solution, E> {
+        self.counters.continuation_steps += 1;
+        let result = match predictor {
+            Predictor::Secant {
+                current,
+                previous,
+                ratio,
+            } => {
+                let guess = secant(current, previous, ratio);
+                (self.solve_at)(sigma, &Guess::Function(&guess))
+            }
+            Predictor::Last(current) => (self.solve_at)(sigma, &Guess::Solution(current)),
+        };
+        if let Ok(sol) = &result {
+            self.counters.add(&sol.counters);
+        }
+        result
+    }
+
+    fn assess(&self, sol: &Solution) -> Attempt {
+        Attempt {
+            converged: sol.converged(),
+            iterations: sol.counters.newton_iterations,
+            residual_norm: sol.residual_norm,
+            termination: sol.termination,
+        }
+    }
+}
+
+impl ContinuationOptions {
+    /// The step rule of these options.
+    pub fn step_rule(&self) -> StepRule {
+        StepRule {
+            initial: self.initial_step,
+            min: self.min_step,
+            max: self.max_step,
+            growth: self.growth,
+            shrink: self.shrink,
+            easy_iterations: Some(self.easy_iterations),
+            max_steps: self.max_steps,
+        }
+    }
+
+    /// The driver settings of these options.
+    pub fn driver_settings(&self) -> DriverSettings {
+        DriverSettings {
+            secant: self.secant_predictor,
+            deadline: self.deadline,
+            progress: self.progress.clone(),
+        }
+    }
+}
+
+/// Runs the homotopy from `start` (the converged solution at σ = 0) to σ = 1 on the
+/// [`Driver`].
 ///
 /// `solve_at(σ, guess)` solves the problem at `σ` from the guess. It returns a solution
 /// (accepted if [`Solution::converged`]) or an error (treated as a failed step and kept as the
@@ -230,115 +325,66 @@ pub struct ContinuationOutcome {
 pub fn continuation<F, E>(
     options: &ContinuationOptions,
     start: Solution,
-    mut solve_at: F,
+    solve_at: F,
 ) -> Result<ContinuationOutcome, ContinuationError>
 where
     F: FnMut(f64, &Guess) -> Result<Solution, E>,
     E: Into<Box<dyn std::error::Error + Send + Sync>>,
 {
     options.validate()?;
-    let mut sigma = 0.0;
-    let mut step = options.initial_step;
-    let mut current = start;
-    let mut previous: Option<(f64, Solution)> = None;
-    let mut path = Vec::new();
-    let mut counters = SolveCounters::default();
-    let mut rejected = 0;
-    let mut attempts = 0;
-    while sigma < 1.0 {
-        if attempts >= options.max_steps {
-            return Err(ContinuationError::TooManySteps {
-                sigma,
-                max_steps: options.max_steps,
-                last_good: Box::new(current),
-            });
-        }
-        if options
-            .deadline
-            .is_some_and(|d| std::time::Instant::now() >= d)
-        {
-            return Err(ContinuationError::TimeLimit {
-                sigma,
-                steps: attempts,
-                last_good: Box::new(current),
-            });
-        }
-        attempts += 1;
-        let target = (sigma + step).min(1.0);
-        let attempt = match &previous {
-            Some((sigma_prev, prev)) if options.secant_predictor => {
-                let ratio = (target - sigma) / (sigma - sigma_prev);
-                let predictor = |t: f64| {
-                    let yk = current.evaluate(t);
-                    let yp = prev.evaluate(t);
-                    &yk + (&yk - yp) * ratio
-                };
-                solve_at(target, &Guess::Function(&predictor))
-            }
-            _ => solve_at(target, &Guess::Solution(&current)),
-        };
-        let failure = match attempt {
-            Ok(sol) => {
-                counters.add(&sol.counters);
-                counters.continuation_steps += 1;
-                emit(
-                    options.progress.as_ref(),
-                    ProgressEvent::Continuation {
-                        parameter: "σ",
-                        value: target,
-                        accepted: sol.converged(),
-                        iterations: sol.counters.newton_iterations,
-                        residual_norm: sol.residual_norm,
-                    },
-                );
-                if sol.converged() {
-                    let iterations = sol.counters.newton_iterations;
-                    path.push(ContinuationRecord {
-                        sigma: target,
-                        iterations,
-                        residual_norm: sol.residual_norm,
-                    });
-                    previous = Some((sigma, std::mem::replace(&mut current, sol)));
-                    sigma = target;
-                    if iterations <= options.easy_iterations {
-                        step = (step * options.growth).min(options.max_step);
-                    }
-                    continue;
-                }
-                StepFailure::NotConverged {
-                    parameter: "σ",
-                    value: target,
-                    termination: sol.termination,
-                    residual_norm: sol.residual_norm,
-                    iterations: sol.counters.newton_iterations,
-                }
-            }
-            Err(source) => {
-                counters.continuation_steps += 1;
-                StepFailure::Solve {
-                    parameter: "σ",
-                    value: target,
-                    source: source.into(),
-                }
-            }
-        };
-        rejected += 1;
-        step *= options.shrink;
-        if step < options.min_step {
-            return Err(ContinuationError::StepTooSmall {
-                sigma,
+    let ramp = SigmaRamp {
+        solve_at,
+        counters: SolveCounters::default(),
+    };
+    let mut driver = Driver::new(
+        ramp,
+        0.0,
+        start,
+        options.step_rule(),
+        options.driver_settings(),
+    );
+    let stopped = driver.advance_to(1.0);
+    let path = driver
+        .path()
+        .iter()
+        .map(|s| ContinuationRecord {
+            sigma: s.value,
+            iterations: s.iterations,
+            residual_norm: s.residual_norm,
+        })
+        .collect();
+    let rejected_steps = driver.rejected();
+    let (ramp, mut current) = driver.into_parts();
+    if let Err(stop) = stopped {
+        return Err(match stop {
+            Stop::StepTooSmall {
+                value,
                 step,
-                last_failure: failure,
+                last_failure,
+            } => ContinuationError::StepTooSmall {
+                sigma: value,
+                step,
+                last_failure,
                 last_good: Box::new(current),
-            });
-        }
+            },
+            Stop::TimeLimit { value, steps } => ContinuationError::TimeLimit {
+                sigma: value,
+                steps,
+                last_good: Box::new(current),
+            },
+            Stop::TooManySteps { value, max_steps } => ContinuationError::TooManySteps {
+                sigma: value,
+                max_steps,
+                last_good: Box::new(current),
+            },
+        });
     }
-    current.counters = counters;
+    current.counters = ramp.counters;
     Ok(ContinuationOutcome {
         solution: current,
         path,
-        rejected_steps: rejected,
-        counters,
+        rejected_steps,
+        counters: ramp.counters,
     })
 }
 
