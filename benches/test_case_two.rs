@@ -34,7 +34,7 @@ use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
 use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};
 use desens::free_time::Duration;
 use desens::integrate::IntegratorOptions;
-use desens::problem::{Boundary, Problem};
+use desens::problem::Problem;
 use desens::robust::{
     BvpSolver, RobustOptions, ShootingWithJacobianIntegrator, ramp_from_nominal,
     ramp_from_nominal_with,
@@ -84,19 +84,9 @@ fn coarse(options: &ExactOptions) -> Solution {
 }
 
 /// The problem of `exact_friction::robust_vibration`: the free-duration forward arc,
-/// desensitized w.r.t. `c`, with `S_θm(T)` free.
+/// desensitized w.r.t. `c`, with `S_θm(T)` free (`exact_friction::vibration_problem`).
 fn vibration_problem() -> Problem<ArcPlant> {
-    let mut robust = arc_problem(1.0, Duration::Free, true).expect("valid problem");
-    robust
-        .set_sensitivity_conditions(&[
-            Boundary::Free,
-            Boundary::Free,
-            Boundary::Fixed(0.0),
-            Boundary::Free,
-            Boundary::Free,
-        ])
-        .expect("valid conditions");
-    robust
+    exact_friction::vibration_problem().expect("valid problem")
 }
 
 /// The coarse part of `exact_friction::robust_vibration`: the nominal plan embedded on 4
