@@ -2,8 +2,9 @@
 //! and as equations (`examples/problems/mass_spring_equations.json`, an
 //! [`desens::expr::ExprPlant`]), in the same run:
 //!
-//! * `dynamics_f64/{rust,expr}` and `dynamics_dual3/{rust,expr}`: one evaluation of `f` at
-//!   `f64` and at `Dual<Dual<Dual<f64>>>` (the deepest scalar the shooting Jacobian uses);
+//! * `dynamics_{f64,dual1,dual2,dual3}/{rust,expr}`: one evaluation of `f` at `f64`, `Dual<f64>`,
+//!   `Dual<Dual<f64>>` and `Dual<Dual<Dual<f64>>>` (the deepest scalar the shooting Jacobian
+//!   uses), with `x`, `u` and `p` behind `black_box` (no constant propagation into either plant);
 //! * `nominal/{rust,expr}`: the nominal plan by multiple shooting from the default guess;
 //! * `robust/{rust,expr}`: the robust plan (nominal solve and σ-ramp).
 
@@ -45,41 +46,62 @@ fn bench(c: &mut Criterion) {
     group.bench_function("dynamics_f64/rust", |b| {
         b.iter(|| {
             let mut dx = [0.0; 2];
-            rust_plant.dynamics(0.0, black_box(&x), &u, &p, &mut dx);
+            rust_plant.dynamics(0.0, black_box(&x), black_box(&u), black_box(&p), &mut dx);
             black_box(dx)
         })
     });
     group.bench_function("dynamics_f64/expr", |b| {
         b.iter(|| {
             let mut dx = [0.0; 2];
-            expr_plant.dynamics(0.0, black_box(&x), &u, &p, &mut dx);
+            expr_plant.dynamics(0.0, black_box(&x), black_box(&u), black_box(&p), &mut dx);
             black_box(dx)
         })
     });
-    type D3 = Dual<Dual<Dual<f64>>>;
-    let lift = |v: f64, d: f64| {
-        D3::new(
-            Dual::new(Dual::new(v, d), Dual::new(d, 0.5)),
-            Dual::new(Dual::new(0.1, d), Dual::new(0.2, 0.3)),
-        )
-    };
-    let xd = [lift(0.3, 1.0), lift(-0.7, 0.0)];
-    let ud = [lift(0.2, 0.0)];
-    let pd = [lift(1.0, 0.0), lift(1.0, 0.0)];
-    group.bench_function("dynamics_dual3/rust", |b| {
-        b.iter(|| {
-            let mut dx = [D3::from(0.0); 2];
-            rust_plant.dynamics(0.0, black_box(&xd), &ud, &pd, &mut dx);
-            black_box(dx)
-        })
-    });
-    group.bench_function("dynamics_dual3/expr", |b| {
-        b.iter(|| {
-            let mut dx = [D3::from(0.0); 2];
-            expr_plant.dynamics(0.0, black_box(&xd), &ud, &pd, &mut dx);
-            black_box(dx)
-        })
-    });
+    // The nested dual levels the solver evaluates the plant at: `Dual<f64>` (sensitivities,
+    // Jacobian–vector products), `Dual<Dual<f64>>` (∂H/∂z of a desensitized problem) and
+    // `Dual<Dual<Dual<f64>>>` (its Hessian, in the shooting Jacobian).
+    type D1 = Dual<f64>;
+    type D2 = Dual<D1>;
+    type D3 = Dual<D2>;
+    let lift1 = |v: f64, d: f64| D1::new(v, d);
+    let lift2 = |v: f64, d: f64| D2::new(D1::new(v, d), D1::new(d, 0.5));
+    let lift3 = |v: f64, d: f64| D3::new(lift2(v, d), D2::new(D1::new(0.1, d), D1::new(0.2, 0.3)));
+    macro_rules! at_level {
+        ($name:literal, $t:ty, $lift:expr) => {{
+            let xd = [$lift(0.3, 1.0), $lift(-0.7, 0.0)];
+            let ud = [$lift(0.2, 0.0)];
+            let pd = [$lift(1.0, 0.0), $lift(1.0, 0.0)];
+            group.bench_function(concat!($name, "/rust"), |b| {
+                b.iter(|| {
+                    let mut dx = [<$t>::from(0.0); 2];
+                    rust_plant.dynamics(
+                        0.0,
+                        black_box(&xd),
+                        black_box(&ud),
+                        black_box(&pd),
+                        &mut dx,
+                    );
+                    black_box(dx)
+                })
+            });
+            group.bench_function(concat!($name, "/expr"), |b| {
+                b.iter(|| {
+                    let mut dx = [<$t>::from(0.0); 2];
+                    expr_plant.dynamics(
+                        0.0,
+                        black_box(&xd),
+                        black_box(&ud),
+                        black_box(&pd),
+                        &mut dx,
+                    );
+                    black_box(dx)
+                })
+            });
+        }};
+    }
+    at_level!("dynamics_dual1", D1, lift1);
+    at_level!("dynamics_dual2", D2, lift2);
+    at_level!("dynamics_dual3", D3, lift3);
     group.bench_function("nominal/rust", |b| {
         b.iter(|| {
             black_box(

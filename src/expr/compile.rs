@@ -1,76 +1,11 @@
-//! Constant folding, control-degree analysis and compilation of a [`Node`] tree to postfix code
-//! for a fixed-size stack machine, evaluated generically over the AD scalar.
+//! Constant folding and control-degree analysis of a [`Node`] tree, and the functions of the
+//! language over any AD scalar (the evaluator itself is [`super::tape`]).
 
 use super::parse::{BinOp, Node};
-use super::{ExprErrorKind, Func, Var};
+use super::{Func, Var};
 use crate::plant::Scalar;
 
-/// Largest evaluation stack an expression may need.
-pub const MAX_STACK: usize = 64;
-
-/// One instruction of the stack machine.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Op {
-    Const(f64),
-    State(usize),
-    Control(usize),
-    Param(usize),
-    Time,
-    Friction,
-    Neg,
-    Add,
-    Sub,
-    Mul,
-    Div,
-    Pow,
-    /// `a + c`
-    AddC(f64),
-    /// `a * c`
-    MulC(f64),
-    /// `a / c`
-    DivC(f64),
-    /// `c - a`
-    RSubC(f64),
-    /// `a * a`
-    Square,
-    /// `a op v` with `v` a state, control or parameter read in place (one instruction instead
-    /// of a push and a binary operator).
-    AddX(usize),
-    AddU(usize),
-    AddP(usize),
-    SubX(usize),
-    SubU(usize),
-    SubP(usize),
-    MulX(usize),
-    MulU(usize),
-    MulP(usize),
-    DivX(usize),
-    DivU(usize),
-    DivP(usize),
-    PowI(i32),
-    PowF(f64),
-    Call1(Func),
-    Call2(Func),
-}
-
-/// A compiled expression: postfix code and the stack depth it needs.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Program {
-    ops: Vec<Op>,
-    depth: usize,
-}
-
-/// The values an expression reads.
-pub(crate) struct Env<'a, T> {
-    pub t: f64,
-    pub x: &'a [T],
-    pub u: &'a [T],
-    pub p: &'a [T],
-    /// The friction force (read only by plants with exact friction).
-    pub f: T,
-}
-
-fn unary<T: Scalar>(f: Func, a: T) -> T {
+pub(super) fn unary<T: Scalar>(f: Func, a: T) -> T {
     match f {
         Func::Sin => a.sin(),
         Func::Cos => a.cos(),
@@ -118,7 +53,7 @@ fn unary<T: Scalar>(f: Func, a: T) -> T {
     }
 }
 
-fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
+pub(super) fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
     match f {
         Func::Atan2 => a.atan2(b),
         Func::Min => {
@@ -144,7 +79,7 @@ fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
 /// with an integer exponent is `a^n` (as `f64::powf` gives it), so that the AD value equals the
 /// plain value; its derivative in the exponent is taken as 0 there (the power is not real
 /// for the neighbouring non-integer exponents).
-fn power<T: Scalar>(a: T, b: T) -> T {
+pub(super) fn power<T: Scalar>(a: T, b: T) -> T {
     let n = b.re();
     if a.re() < 0.0 && n.is_finite() && n == n.round() {
         if n.abs() <= f64::from(i32::MAX) {
@@ -240,258 +175,9 @@ fn power_degree(base: u32, exponent: u32, exponent_node: &Node) -> Option<u32> {
     }
 }
 
-/// A constant exponent as an `i32` power when it is a small integer.
-fn integer_power(n: f64) -> Option<i32> {
-    (n.fract() == 0.0 && n.abs() <= 64.0).then_some(n as i32)
-}
-
-/// The fused instruction `a op v` for a state, control or parameter `v`.
-fn fused(op: BinOp, v: Var) -> Option<Op> {
-    Some(match (op, v) {
-        (BinOp::Add, Var::State(i)) => Op::AddX(i),
-        (BinOp::Add, Var::Control(i)) => Op::AddU(i),
-        (BinOp::Add, Var::Param(i)) => Op::AddP(i),
-        (BinOp::Sub, Var::State(i)) => Op::SubX(i),
-        (BinOp::Sub, Var::Control(i)) => Op::SubU(i),
-        (BinOp::Sub, Var::Param(i)) => Op::SubP(i),
-        (BinOp::Mul, Var::State(i)) => Op::MulX(i),
-        (BinOp::Mul, Var::Control(i)) => Op::MulU(i),
-        (BinOp::Mul, Var::Param(i)) => Op::MulP(i),
-        (BinOp::Div, Var::State(i)) => Op::DivX(i),
-        (BinOp::Div, Var::Control(i)) => Op::DivU(i),
-        (BinOp::Div, Var::Param(i)) => Op::DivP(i),
-        _ => return None,
-    })
-}
-
-struct Emitter {
-    ops: Vec<Op>,
-    depth: usize,
-    max: usize,
-}
-
-impl Emitter {
-    fn push(&mut self, op: Op) {
-        self.ops.push(op);
-        self.depth += 1;
-        self.max = self.max.max(self.depth);
-    }
-    /// An instruction that pops `pops` operands and pushes one result.
-    fn reduce(&mut self, op: Op, pops: usize) {
-        self.ops.push(op);
-        self.depth = self.depth + 1 - pops;
-    }
-
-    fn emit(&mut self, node: &Node) {
-        match node {
-            Node::Num(v) => self.push(Op::Const(*v)),
-            Node::Var(Var::State(i)) => self.push(Op::State(*i)),
-            Node::Var(Var::Control(i)) => self.push(Op::Control(*i)),
-            Node::Var(Var::Param(i)) => self.push(Op::Param(*i)),
-            Node::Var(Var::Time) => self.push(Op::Time),
-            Node::Var(Var::Friction) => self.push(Op::Friction),
-            Node::Neg(a) => {
-                self.emit(a);
-                self.reduce(Op::Neg, 1);
-            }
-            Node::Bin(op, a, b) => match (op, &**a, &**b) {
-                (BinOp::Add, x, Node::Num(c)) | (BinOp::Add, Node::Num(c), x) => {
-                    self.emit(x);
-                    self.reduce(Op::AddC(*c), 1);
-                }
-                (BinOp::Sub, x, Node::Num(c)) => {
-                    self.emit(x);
-                    self.reduce(Op::AddC(-*c), 1);
-                }
-                (BinOp::Sub, Node::Num(c), x) => {
-                    self.emit(x);
-                    self.reduce(Op::RSubC(*c), 1);
-                }
-                (BinOp::Mul, x, Node::Num(c)) | (BinOp::Mul, Node::Num(c), x) => {
-                    self.emit(x);
-                    self.reduce(Op::MulC(*c), 1);
-                }
-                (BinOp::Div, x, Node::Num(c)) => {
-                    self.emit(x);
-                    self.reduce(Op::DivC(*c), 1);
-                }
-                (BinOp::Pow, x, Node::Num(n)) => {
-                    self.emit(x);
-                    let op = match integer_power(*n) {
-                        Some(2) => Op::Square,
-                        Some(k) => Op::PowI(k),
-                        None => Op::PowF(*n),
-                    };
-                    self.reduce(op, 1);
-                }
-                // `a op v` reads the variable in place; `v + b` and `v * b` are `b + v` and
-                // `b * v` (bitwise the same: IEEE sums and products commute, and so do the
-                // dual numbers' componentwise sums and product rule).
-                (op @ (BinOp::Add | BinOp::Sub | BinOp::Mul | BinOp::Div), a, Node::Var(v))
-                    if fused(*op, *v).is_some() =>
-                {
-                    self.emit(a);
-                    self.reduce(fused(*op, *v).unwrap_or(Op::Add), 1);
-                }
-                (op @ (BinOp::Add | BinOp::Mul), Node::Var(v), b) if fused(*op, *v).is_some() => {
-                    self.emit(b);
-                    self.reduce(fused(*op, *v).unwrap_or(Op::Add), 1);
-                }
-                (op, a, b) => {
-                    self.emit(a);
-                    self.emit(b);
-                    let op = match op {
-                        BinOp::Add => Op::Add,
-                        BinOp::Sub => Op::Sub,
-                        BinOp::Mul => Op::Mul,
-                        BinOp::Div => Op::Div,
-                        BinOp::Pow => Op::Pow,
-                    };
-                    self.reduce(op, 2);
-                }
-            },
-            Node::Call(Func::Pow, args) if matches!(args.get(1), Some(Node::Num(_))) => {
-                // pow(a, n) is a ^ n.
-                self.emit(&Node::Bin(
-                    BinOp::Pow,
-                    Box::new(args[0].clone()),
-                    Box::new(args[1].clone()),
-                ));
-            }
-            Node::Call(f, args) => {
-                for a in args {
-                    self.emit(a);
-                }
-                if args.len() == 2 {
-                    self.reduce(Op::Call2(*f), 2);
-                } else {
-                    self.reduce(Op::Call1(*f), 1);
-                }
-            }
-        }
-    }
-}
-
-impl Program {
-    /// Compiles a (folded) tree; [`ExprErrorKind::TooDeep`] when it needs more than
-    /// [`MAX_STACK`] stack entries.
-    pub(crate) fn compile(node: &Node) -> Result<Self, ExprErrorKind> {
-        let mut e = Emitter {
-            ops: Vec::new(),
-            depth: 0,
-            max: 0,
-        };
-        e.emit(node);
-        if e.max > MAX_STACK {
-            return Err(ExprErrorKind::TooDeep { limit: MAX_STACK });
-        }
-        Ok(Self {
-            ops: e.ops,
-            depth: e.max,
-        })
-    }
-
-    /// Number of instructions.
-    pub fn len(&self) -> usize {
-        self.ops.len()
-    }
-
-    /// Whether the program is empty (never, for a compiled expression).
-    pub fn is_empty(&self) -> bool {
-        self.ops.is_empty()
-    }
-
-    /// The stack depth the program needs.
-    pub fn stack_depth(&self) -> usize {
-        self.depth
-    }
-
-    /// Evaluates the program; a name whose index lies outside its slice reads NaN.
-    pub(crate) fn eval<T: Scalar>(&self, env: &Env<'_, T>) -> T {
-        match self.depth {
-            0..=4 => self.run::<T, 4>(env),
-            5..=8 => self.run::<T, 8>(env),
-            9..=16 => self.run::<T, 16>(env),
-            _ => self.run::<T, MAX_STACK>(env),
-        }
-    }
-
-    #[inline(always)]
-    fn run<T: Scalar, const N: usize>(&self, env: &Env<'_, T>) -> T {
-        let nan = || T::from(f64::NAN);
-        let read = |s: &[T], i: usize| s.get(i).copied().unwrap_or_else(nan);
-        let mut stack = [T::from(0.0); N];
-        // `top` is the number of live entries; the compiler guaranteed `top <= N` and that
-        // every operator finds its operands.
-        let mut top = 0usize;
-        for op in &self.ops {
-            match *op {
-                Op::Const(c) => {
-                    stack[top] = T::from(c);
-                    top += 1;
-                }
-                Op::State(i) => {
-                    stack[top] = read(env.x, i);
-                    top += 1;
-                }
-                Op::Control(i) => {
-                    stack[top] = read(env.u, i);
-                    top += 1;
-                }
-                Op::Param(i) => {
-                    stack[top] = read(env.p, i);
-                    top += 1;
-                }
-                Op::Time => {
-                    stack[top] = T::from(env.t);
-                    top += 1;
-                }
-                Op::Friction => {
-                    stack[top] = env.f;
-                    top += 1;
-                }
-                Op::Neg => stack[top - 1] = -stack[top - 1],
-                Op::AddC(c) => stack[top - 1] += c,
-                Op::MulC(c) => stack[top - 1] *= c,
-                Op::DivC(c) => stack[top - 1] /= c,
-                Op::RSubC(c) => stack[top - 1] = T::from(c) - stack[top - 1],
-                Op::Square => stack[top - 1] = stack[top - 1] * stack[top - 1],
-                Op::AddX(i) => stack[top - 1] = stack[top - 1] + read(env.x, i),
-                Op::AddU(i) => stack[top - 1] = stack[top - 1] + read(env.u, i),
-                Op::AddP(i) => stack[top - 1] = stack[top - 1] + read(env.p, i),
-                Op::SubX(i) => stack[top - 1] = stack[top - 1] - read(env.x, i),
-                Op::SubU(i) => stack[top - 1] = stack[top - 1] - read(env.u, i),
-                Op::SubP(i) => stack[top - 1] = stack[top - 1] - read(env.p, i),
-                Op::MulX(i) => stack[top - 1] = stack[top - 1] * read(env.x, i),
-                Op::MulU(i) => stack[top - 1] = stack[top - 1] * read(env.u, i),
-                Op::MulP(i) => stack[top - 1] = stack[top - 1] * read(env.p, i),
-                Op::DivX(i) => stack[top - 1] = stack[top - 1] / read(env.x, i),
-                Op::DivU(i) => stack[top - 1] = stack[top - 1] / read(env.u, i),
-                Op::DivP(i) => stack[top - 1] = stack[top - 1] / read(env.p, i),
-                Op::PowI(k) => stack[top - 1] = stack[top - 1].powi(k),
-                Op::PowF(n) => stack[top - 1] = stack[top - 1].powf(n),
-                Op::Call1(f) => stack[top - 1] = unary(f, stack[top - 1]),
-                Op::Add | Op::Sub | Op::Mul | Op::Div | Op::Pow | Op::Call2(_) => {
-                    top -= 1;
-                    let (a, b) = (stack[top - 1], stack[top]);
-                    stack[top - 1] = match *op {
-                        Op::Add => a + b,
-                        Op::Sub => a - b,
-                        Op::Mul => a * b,
-                        Op::Div => a / b,
-                        Op::Pow => power(a, b),
-                        Op::Call2(f) => binary(f, a, b),
-                        _ => a,
-                    };
-                }
-            }
-        }
-        stack[0]
-    }
-}
-
 #[cfg(test)]
 mod tests {
+    use super::super::ExprErrorKind;
     use super::super::parse::parse;
     use super::*;
 
@@ -508,59 +194,6 @@ mod tests {
         }
     }
 
-    fn value(text: &str, x: f64, u: f64) -> f64 {
-        let node = fold(parse(text, &vars).expect("parses"));
-        let env = Env {
-            t: 0.5,
-            x: &[x],
-            u: &[u],
-            p: &[3.0],
-            f: 0.0,
-        };
-        Program::compile(&node).expect("compiles").eval(&env)
-    }
-
-    #[test]
-    fn evaluates_like_rust() {
-        let (x, u) = (0.7_f64, -1.3_f64);
-        let cases: [(&str, f64); 15] = [
-            (
-                "-(k/2)*sin(x) - 0.1*x + u",
-                -(3.0 / 2.0) * x.sin() - 0.1 * x + u,
-            ),
-            (
-                "x^2 + x^3 + x^0.5 + 2^x",
-                x * x + x.powi(3) + x.sqrt() + 2f64.powf(x),
-            ),
-            (
-                "(-k*x - k*x^3 + u)/k",
-                (-3.0 * x - 3.0 * x.powi(3) + u) / 3.0,
-            ),
-            ("1 - x - 2", 1.0 - x - 2.0),
-            ("atan2(u, x) + min(x, u) + max(x, u)", u.atan2(x) + u + x),
-            ("pow(x, u) + pow(x, 3)", x.powf(u) + x.powi(3)),
-            ("sign(u) + sign(0) + abs(u)", -1.0 + 0.0 + 1.3),
-            ("exp(x) * log(x) / sqrt(x)", x.exp() * x.ln() / x.sqrt()),
-            (
-                "tanh(x) + sinh(x) + cosh(x) + atan(x) + tan(x)",
-                x.tanh() + x.sinh() + x.cosh() + x.atan() + x.tan(),
-            ),
-            ("t * x - -u", 0.5 * x + u),
-            ("2 / x + 3 * 4", 2.0 / x + 12.0),
-            ("-x^2", -(x * x)),
-            ("2^-1 + pi", 0.5 + std::f64::consts::PI),
-            ("cos(x)^2 + sin(x)^2", 1.0),
-            ("tanh(-807.5 + x) + tanh(30*x)", -1.0 + 1.0),
-        ];
-        for (text, expected) in cases {
-            let v = value(text, x, u);
-            assert!(
-                (v - expected).abs() <= 1e-14 * expected.abs().max(1.0),
-                "{text}: {v} vs {expected}"
-            );
-        }
-    }
-
     #[test]
     fn control_degree_is_structural() {
         let d = |s: &str| control_degree(&fold(parse(s, &vars).expect("parses")));
@@ -573,17 +206,5 @@ mod tests {
         assert_eq!(d("x/u"), None);
         assert_eq!(d("sin(x)*exp(t)"), Some(0));
         assert_eq!(d("u^x"), None);
-    }
-
-    #[test]
-    fn stack_depth_is_exact() {
-        let p = |s: &str| Program::compile(&fold(parse(s, &vars).expect("parses"))).expect("ok");
-        assert_eq!(p("x + x + x + x").stack_depth(), 1);
-        assert_eq!(p("x + x + x + x").len(), 4);
-        // (-k*x - k*x^3 + u)/k: Param Neg MulX | State PowI MulP | Sub AddU DivP.
-        assert_eq!(p("(-k*x - k*x^3 + u)/k").len(), 9);
-        assert_eq!(p("x*(x*(x*(x + 1)))").stack_depth(), 1);
-        assert_eq!(p("sin(x) + cos(x)*sin(x)").stack_depth(), 3);
-        assert_eq!(p("2*3 + 4").len(), 1);
     }
 }

@@ -26,20 +26,22 @@
 //!    sets [`crate::plant::Plant::control_affine`] (every dynamics of degree ≤ 1) and
 //!    [`crate::plant::Plant::cost_quadratic_in_control`] (running cost of degree ≤ 2), so the
 //!    one-Newton-step `u*` path is used for plants like the pendulum, as for a Rust plant.
-//! 4. **Compile** to postfix code for a stack machine, with the common shapes fused into single
-//!    instructions (`x*c`, `x+c`, `x/c`, `c-x`, `x^2`, integer and real constant powers, and
-//!    `a + v`, `a - v`, `a * v`, `a / v` with `v` a state, control or parameter read in place,
-//!    `v + a` and `v * a` commuted to them, which is bitwise exact). The
-//!    largest stack depth is computed at compile time; evaluation runs on a fixed-size array on
-//!    the call stack (4, 8, 16 or [`MAX_STACK`] entries), so an evaluation allocates nothing.
+//! 4. **Compile** ([`Tape`]): the `n` dynamics together, and each cost on its own, become one
+//!    flat three-address program over a register file: common subexpressions shared (also
+//!    across the dynamics), constants carried in the instructions that use them, integer powers
+//!    up to 8 written as products (bitwise the `f64::powi` value), registers reused after a
+//!    value's last use. Evaluation copies the inputs into an array of registers on the call
+//!    stack and runs the instructions in one loop, without recursion or allocation (see
+//!    [`tape`] for the details).
 //!
 //! Measured (`benches/expression_plant.rs`, test case I written both ways, median of criterion
 //! runs on the shared 2-core machine): see `docs/problem-files.md` for the numbers.
 //!
 //! # Limits
 //!
-//! * Expressions nest at most [`parse::MAX_NESTING`] levels and need at most [`MAX_STACK`]
-//!   stack entries; deeper ones are rejected with [`ExprErrorKind::TooDeep`].
+//! * Expressions nest at most [`parse::MAX_NESTING`] levels; deeper ones are rejected with
+//!   [`ExprErrorKind::TooDeep`]. A plant whose program keeps more than 64 values live at once
+//!   evaluates on a heap buffer allocated per call (correct, a little slower).
 //! * The costs see the parameters as constants (the `Plant` trait's `L(t, x, u)` and `φ(x)`
 //!   take no parameters), so a desensitized parameter should not appear in a cost: its
 //!   sensitivity would not reach it. The dynamics see the parameters as variables, so
@@ -50,16 +52,17 @@ mod compile;
 mod friction;
 pub mod parse;
 mod plant;
+pub mod tape;
 
-pub use compile::{MAX_STACK, Program};
 pub use friction::{ExprFrictionPlant, FrictionEquations, FrictionLevel};
 pub use parse::{BinOp, Node, parse};
 pub use plant::{Equations, ExprPlant, linear_output};
+pub use tape::{MAX_REGISTERS, Tape};
 
 use std::fmt;
 
 /// What a name in an expression stands for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Var {
     /// State `x[i]`.
     State(usize),
@@ -231,9 +234,15 @@ pub enum ExprErrorKind {
         "not a linear combination of the states (c1*x1 + c2*x2 + …, constant coefficients, no constant term)"
     )]
     NotLinear,
-    /// The expression nests too deeply or needs too large a stack.
+    /// The expression nests too deeply.
     #[error("the expression nests too deeply (limit {limit})")]
     TooDeep {
+        /// The limit exceeded.
+        limit: usize,
+    },
+    /// The equations need more registers than an evaluation program can address.
+    #[error("the equations are too large to compile (more than {limit} live values)")]
+    TooLarge {
         /// The limit exceeded.
         limit: usize,
     },

@@ -1,7 +1,8 @@
 //! [`ExprPlant`]: a [`Plant`] compiled from [`Equations`].
 
-use super::compile::{Env, Program, control_degree, fold};
+use super::compile::{control_degree, fold};
 use super::parse::{Node, parse};
+use super::tape::{Env, Layout, Tape};
 use super::{ExprError, ExprErrorKind, Var, is_identifier, is_reserved};
 use crate::plant::{Plant, Scalar};
 
@@ -22,8 +23,9 @@ pub struct Equations {
     pub terminal_cost: Option<String>,
 }
 
-/// A plant compiled from [`Equations`]: every expression parsed once, folded and compiled to
-/// stack-machine code evaluated over any AD scalar without allocating.
+/// A plant compiled from [`Equations`]: every expression parsed once and folded, the `n`
+/// dynamics compiled together to one register program ([`Tape`], common subexpressions shared
+/// across them) and each cost to its own, evaluated over any AD scalar without allocating.
 ///
 /// ```
 /// use desens::expr::{Equations, ExprPlant};
@@ -46,10 +48,10 @@ pub struct Equations {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExprPlant {
     equations: Equations,
-    dynamics: Vec<Program>,
+    dynamics: Tape,
     trees: Vec<Node>,
-    running_cost: Program,
-    terminal_cost: Option<Program>,
+    running_cost: Tape,
+    terminal_cost: Option<Tape>,
     control_affine: bool,
     cost_quadratic: bool,
 }
@@ -95,28 +97,43 @@ impl ExprPlant {
             };
             let node = fold(node);
             let degree = control_degree(&node);
-            let program =
-                Program::compile(&node).map_err(|cause| ExprError::at(&field, text, 0, cause))?;
-            Ok::<_, ExprError>((program, degree, node))
+            Ok::<_, ExprError>((node, degree))
         };
-        let mut dynamics = Vec::with_capacity(equations.states.len());
+        let tape = |field: String, text: &str, trees: &[&Node], layout: Layout| {
+            Tape::compile(trees, layout).map_err(|cause| ExprError::at(&field, text, 0, cause))
+        };
+        let (states, controls) = (equations.states.len(), equations.controls.len());
+        let layout = |controls, parameters| Layout {
+            states,
+            controls,
+            parameters,
+        };
         let mut trees = Vec::with_capacity(equations.states.len());
         let mut control_affine = true;
         for (i, text) in equations.dynamics.iter().enumerate() {
-            let (program, degree, tree) =
-                compile(Site::Dynamics, format!("{prefix}.dynamics[{i}]"), text)?;
+            let (tree, degree) = compile(Site::Dynamics, format!("{prefix}.dynamics[{i}]"), text)?;
             control_affine &= degree.is_some_and(|d| d <= 1);
-            dynamics.push(program);
             trees.push(tree);
         }
-        let (running_cost, degree, _) = compile(
-            Site::RunningCost,
-            format!("{prefix}.running_cost"),
+        let dynamics = tape(
+            format!("{prefix}.dynamics"),
+            &equations.dynamics.join(", "),
+            &trees.iter().collect::<Vec<_>>(),
+            layout(controls, equations.parameters.len()),
+        )?;
+        let field = format!("{prefix}.running_cost");
+        let (cost, degree) = compile(Site::RunningCost, field.clone(), &equations.running_cost)?;
+        let running_cost = tape(
+            field,
             &equations.running_cost,
+            &[&cost],
+            layout(controls, 0),
         )?;
         let terminal_cost = match &equations.terminal_cost {
             Some(text) => {
-                Some(compile(Site::TerminalCost, format!("{prefix}.terminal_cost"), text)?.0)
+                let field = format!("{prefix}.terminal_cost");
+                let (tree, _) = compile(Site::TerminalCost, field.clone(), text)?;
+                Some(tape(field, text, &[&tree], layout(0, 0))?)
             }
             None => None,
         };
@@ -136,8 +153,8 @@ impl ExprPlant {
         &self.equations
     }
 
-    /// The compiled dynamics, one program per state.
-    pub fn programs(&self) -> &[Program] {
+    /// The compiled dynamics: one program with one output per state.
+    pub fn tape(&self) -> &Tape {
         &self.dynamics
     }
 
@@ -159,9 +176,7 @@ impl ExprPlant {
             p,
             f: force,
         };
-        for (d, program) in dx.iter_mut().zip(&self.dynamics) {
-            *d = program.eval(&env);
-        }
+        self.dynamics.eval(&env, dx);
     }
 
     /// The folded trees of the dynamics (kept for the analyses of [`super::ExprFrictionPlant`]).
@@ -318,7 +333,7 @@ impl Plant for ExprPlant {
         self.dynamics_with_force(t, x, u, p, T::from(0.0), dx);
     }
     fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
-        self.running_cost.eval(&Env {
+        self.running_cost.eval_one(&Env {
             t,
             x,
             u,
@@ -328,7 +343,7 @@ impl Plant for ExprPlant {
     }
     fn terminal_cost<T: Scalar>(&self, x: &[T]) -> T {
         match &self.terminal_cost {
-            Some(program) => program.eval(&Env {
+            Some(program) => program.eval_one(&Env {
                 t: 0.0,
                 x,
                 u: &[],
@@ -371,10 +386,16 @@ pub fn linear_output(text: &str, states: &[String], field: &str) -> Result<Vec<f
     if !super::compile::degree(&node, &|_| true).is_some_and(|d| d <= 1) {
         return Err(ExprError::at(field, text, 0, ExprErrorKind::NotLinear));
     }
-    let program = Program::compile(&node).map_err(|cause| ExprError::at(field, text, 0, cause))?;
     let n = states.len();
+    let layout = Layout {
+        states: n,
+        controls: 0,
+        parameters: 0,
+    };
+    let program =
+        Tape::compile(&[&node], layout).map_err(|cause| ExprError::at(field, text, 0, cause))?;
     let at = |x: &[f64]| {
-        program.eval(&Env {
+        program.eval_one(&Env {
             t: 0.0,
             x,
             u: &[],
