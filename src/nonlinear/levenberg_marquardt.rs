@@ -15,6 +15,7 @@ const LM_MAX_TRIALS: u32 = 200;
 pub struct LevenbergMarquardt {
     tolerance: f64,
     initial_damping: f64,
+    merit_tolerance: f64,
     mu: Option<f64>,
     nu: f64,
     dims: Option<(usize, usize)>,
@@ -28,6 +29,7 @@ impl LevenbergMarquardt {
         LevenbergMarquardt {
             tolerance: d.tolerance,
             initial_damping: d.initial_damping,
+            merit_tolerance: d.merit_tolerance,
             mu: None,
             nu: 2.0,
             dims: None,
@@ -44,6 +46,14 @@ impl LevenbergMarquardt {
     /// `τ` in `μ₀ = τ·max diag(JᵀJ)`: finite, `> 0`.
     pub fn with_initial_damping(mut self, tau: f64) -> Result<Self, NonlinearError> {
         self.initial_damping = check_initial_damping(tau)?;
+        Ok(self)
+    }
+
+    /// Relative decrease of the merit below which an accepted step ends the run as
+    /// [`Termination::Stagnated`] (see [`NonlinearOptions::merit_tolerance`]): finite, in
+    /// `[0, 1)`, `0` to disable.
+    pub fn with_merit_tolerance(mut self, tolerance: f64) -> Result<Self, NonlinearError> {
+        self.merit_tolerance = check_merit_tolerance(tolerance)?;
         Ok(self)
     }
 
@@ -189,7 +199,12 @@ impl LevenbergMarquardt {
                     "gain_ratio" => rho;
                     "rejections" => rejections;
                 );
-                let state = state.param(xt).residuals(rt).cost(cost);
+                let mut state = state.param(xt).residuals(rt).cost(cost);
+                if phi0 - cost <= self.merit_tolerance * phi0 {
+                    // A least-squares minimum: the merit no longer decreases.
+                    state = state
+                        .terminate_with(TerminationReason::SolverExit(EXIT_STAGNATED.to_owned()));
+                }
                 return Ok((state, Some(kv)));
             }
             mu *= self.nu;

@@ -63,7 +63,10 @@
 //! (default 10⁻³). One argmin iteration therefore makes exactly one accepted step, or ends
 //! the run. The solver stops with [`Termination::Stagnated`] in three cases: `Jᵀr = 0`
 //! exactly (a stationary point of `φ` that is not a root), a step
-//! `‖h‖₂ ≤ ε(‖x‖₂ + ε)`, or `μ > 10¹⁶·max(1, max diag(JᵀJ))`.
+//! `‖h‖₂ ≤ ε(‖x‖₂ + ε)`, or `μ > 10¹⁶·max(1, max diag(JᵀJ))`. With a *merit tolerance*
+//! `δ > 0` ([`NonlinearOptions::merit_tolerance`]) it also stops, as `Stagnated`, after an
+//! accepted step with `φ(x) − φ(x+h) ≤ δ φ(x)`: the rule for least-squares minimisations whose
+//! residual does not vanish at the solution (the direct method of [`crate::friction::direct`]).
 //! LM accepts any shape of system, including underdetermined ones.
 //!
 //! # Termination rules
@@ -456,6 +459,11 @@ pub struct NonlinearOptions {
     pub divergence_factor: f64,
     /// LM: `τ` in `μ₀ = τ·max diag(JᵀJ)`, finite and `> 0`. Default `1e-3`.
     pub initial_damping: f64,
+    /// LM: also stop ([`Termination::Stagnated`]) after an accepted step that lowered the merit
+    /// `½‖r‖²` by at most `merit_tolerance · ½‖r‖²` (relative). This is the stopping rule of a
+    /// least-squares *minimisation*, whose residual does not vanish at the solution (the direct
+    /// method's cost rows). Finite, in `[0, 1)`; `0` disables it. Default 0.
+    pub merit_tolerance: f64,
     /// Wall-clock deadline, checked before every iteration and between the trial points of a
     /// line search (default `None`, no limit). When it has passed the run ends with
     /// [`Termination::TimeLimit`] and the last accepted iterate; a problem can also end the
@@ -485,6 +493,7 @@ impl Default for NonlinearOptions {
             correction_tolerance: 1e-11,
             divergence_factor: 1e12,
             initial_damping: 1e-3,
+            merit_tolerance: 0.0,
             deadline: None,
             progress: None,
         }
@@ -500,6 +509,7 @@ impl NonlinearOptions {
         check_armijo(self.armijo)?;
         check_divergence_factor(self.divergence_factor)?;
         check_initial_damping(self.initial_damping)?;
+        check_merit_tolerance(self.merit_tolerance)?;
         Ok(())
     }
 }
@@ -657,6 +667,18 @@ fn check_initial_damping(v: f64) -> Result<f64, NonlinearError> {
         Ok(v)
     } else {
         Err(invalid("initial_damping", v, "must be finite and > 0"))
+    }
+}
+
+fn check_merit_tolerance(v: f64) -> Result<f64, NonlinearError> {
+    if v.is_finite() && (0.0..1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(invalid(
+            "merit_tolerance",
+            v,
+            "must be finite and in [0, 1)",
+        ))
     }
 }
 
@@ -951,6 +973,7 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
             let solver = LevenbergMarquardt::new()
                 .with_tolerance(options.tolerance)?
                 .with_initial_damping(options.initial_damping)?
+                .with_merit_tolerance(options.merit_tolerance)?
                 .with_deadline(options.deadline);
             run(problem, x0, solver, options)
         }

@@ -1058,3 +1058,49 @@ fn the_progress_hook_sees_every_iteration() {
     assert_eq!(seen, logged);
     assert!(seen.len() >= 3, "{seen:?}");
 }
+
+/// A least-squares minimum with a nonzero residual, `r = [x − 1, x − 3, (y − 2)²]` (the
+/// third a slowly converging row): the merit tolerance ends the run at `x = 2` as
+/// `Stagnated`, in fewer iterations than the step-size rule alone.
+#[test]
+fn merit_tolerance_ends_a_least_squares_minimisation() {
+    let sys = || {
+        Sys::new(
+            |x: &DVector<f64>| Ok(dvector![x[0] - 1.0, x[0] - 3.0, (x[1] - 2.0).powi(2)]),
+            |x: &DVector<f64>| {
+                Ok(DMatrix::from_row_slice(
+                    3,
+                    2,
+                    &[1.0, 0.0, 1.0, 0.0, 0.0, 2.0 * (x[1] - 2.0)],
+                ))
+            },
+        )
+    };
+    let base = NonlinearOptions {
+        method: NonlinearMethod::LevenbergMarquardt,
+        max_iterations: 200,
+        ..NonlinearOptions::default()
+    };
+    let with = NonlinearOptions {
+        merit_tolerance: 1e-10,
+        ..base.clone()
+    };
+    let out = solve(&sys(), dvector![0.0, 0.0], &with).expect("runs");
+    assert_eq!(out.termination, Termination::Stagnated);
+    assert_abs_diff_eq!(out.x[0], 2.0, epsilon = 1e-8);
+    let with_tolerance = out.iterations;
+    let out = solve(&sys(), dvector![0.0, 0.0], &base).expect("runs");
+    assert!(
+        with_tolerance < out.iterations,
+        "{with_tolerance} vs {} iterations",
+        out.iterations
+    );
+    let bad = NonlinearOptions {
+        merit_tolerance: 1.0,
+        ..base
+    };
+    assert!(matches!(
+        solve(&sys(), dvector![0.0, 0.0], &bad),
+        Err(NonlinearError::InvalidOption { .. })
+    ));
+}
