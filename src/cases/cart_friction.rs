@@ -14,9 +14,18 @@
 //! peak spring deflection `|x_c − x_p|` on `[tf, tf + 10 s]`, on the event-driven plant.
 //!
 //! The plant is written once, as a [`FrictionPlant`]; the library derives its modes, holding
-//! force, guards, resets and jump maps.
+//! force, guards, resets and jump maps. The indirect plans come from
+//! [`crate::friction::plan`]; [`direct_nominal`] and [`direct_robust`] plan by the generic
+//! direct method on the event-driven plant ([`crate::friction::direct`]), and
+//! [`peak_deflection`] measures the residual vibration of any open-loop control.
 
-use crate::friction::FrictionPlant;
+use crate::friction::direct::{
+    self, DirectError, DirectOptions, DirectPlan, SensitivityConditions,
+};
+use crate::friction::plan::conditions::after_stick_conditions;
+use crate::friction::plan::{FrictionPlanError, FrictionTask};
+use crate::friction::{self, FrictionPlant};
+use crate::hybrid::{HybridError, HybridOptions};
 use crate::plant::Scalar;
 
 /// Parameter names, in the order of every parameter vector.
@@ -103,4 +112,104 @@ impl FrictionPlant for CartFriction {
     fn stiction<T: Scalar>(&self, p: &[T]) -> T {
         p[4]
     }
+}
+
+/// The rest-to-rest task, desensitized with respect to `k`.
+pub fn task() -> FrictionTask {
+    FrictionTask {
+        x0: vec![0.0; 4],
+        xf: TARGET.to_vec(),
+        tf: FINAL_TIME,
+        desensitize: vec!["k".into()],
+    }
+}
+
+/// The robust conditions on `S_k(tf)` for the direct method: the after-stick conditions
+/// generated from the saltation matrix of the final stick
+/// ([`crate::friction::plan::conditions::after_stick_conditions`]): `Ξ S⁻ = 0` asks
+/// `S_xc = S_xp = S_vp = 0` and leaves `S_vc` free (a cart that arrives with a small velocity
+/// sticks a little later instead).
+pub fn robust_conditions() -> Result<SensitivityConditions, FrictionPlanError> {
+    let after = after_stick_conditions(&CartFriction::default(), &TARGET, &[0.0], 1.0, &[])?;
+    Ok(SensitivityConditions::Rows(after.conditions))
+}
+
+/// The direct method's options for the cart: [`DirectOptions::default`] with `intervals`
+/// grid intervals.
+pub fn direct_options(intervals: usize) -> DirectOptions {
+    DirectOptions {
+        intervals,
+        ..DirectOptions::default()
+    }
+}
+
+/// The nominal plan by the direct method on the event-driven plant, from `guess(t)`.
+pub fn direct_nominal<G: Fn(f64) -> f64>(
+    guess: G,
+    options: &DirectOptions,
+) -> Result<DirectPlan, DirectError> {
+    direct::plan(
+        &CartFriction::default(),
+        &task(),
+        &SensitivityConditions::None,
+        |t, u| u[0] = guess(t),
+        options,
+    )
+}
+
+/// The robust plan (`x(tf) = x_f` and [`robust_conditions`] on `S_k(tf)`) by the direct method
+/// on the event-driven plant, from `guess(t)`.
+pub fn direct_robust<G: Fn(f64) -> f64>(
+    guess: G,
+    options: &DirectOptions,
+) -> Result<DirectPlan, DirectError> {
+    let conditions = robust_conditions().map_err(|e| DirectError::InvalidTask(e.to_string()))?;
+    direct::plan(
+        &CartFriction::default(),
+        &task(),
+        &conditions,
+        |t, u| u[0] = guess(t),
+        options,
+    )
+}
+
+/// Peak spring deflection `max |x_c − x_p|` on `[tf, tf + 10 s]` of the open-loop control
+/// `control` (and `u = 0` after `tf`) on the event-driven plant with stiffness `k`, from rest at
+/// the origin; `breakpoints` are the times where the control jumps or has kinks. The maximum
+/// is taken over the integrator's points and 4001 samples of the dense output.
+pub fn peak_deflection<C: Fn(f64, &mut [f64])>(
+    control: C,
+    breakpoints: Vec<f64>,
+    k: f64,
+) -> Result<f64, HybridError> {
+    let cart = CartFriction {
+        k,
+        ..CartFriction::default()
+    };
+    let options = HybridOptions {
+        breakpoints,
+        ..HybridOptions::default()
+    };
+    let sim = friction::apply_plan(
+        &cart,
+        &cart.nominal_parameters(),
+        &[0.0; 4],
+        0.0,
+        FINAL_TIME,
+        FINAL_TIME + RESIDUAL_WINDOW,
+        control,
+        &options,
+    )?;
+    let traj = &sim.trajectory;
+    let mut peak: f64 = 0.0;
+    for (t, x) in traj.times.iter().zip(&traj.states) {
+        if *t >= FINAL_TIME {
+            peak = peak.max((x[0] - x[2]).abs());
+        }
+    }
+    for i in 0..=4000 {
+        let x = traj.state(FINAL_TIME + RESIDUAL_WINDOW * i as f64 / 4000.0);
+        peak = peak.max((x[0] - x[2]).abs());
+    }
+    Ok(peak)
 }

@@ -45,21 +45,22 @@
 //!
 //! # Method
 //!
-//! An augmented Lagrangian: the outer loop updates the multiplier estimates `μ ← μ + ρ g` (and
-//! raises the penalty `ρ` while `|g|` stays large); the inner loop minimises
-//! `‖[√ρ (g + μ/ρ); R u; √w Γ/c₀]‖²` (`RᵀR` the mass matrix, `w` Simpson's weights) by
-//! Levenberg–Marquardt, with the Jacobian by forward differences in the grid values, one column
-//! per grid node, in parallel. The iteration stops when the largest constraint violation is below
-//! [`DirectOptions::tolerance`].
+//! The generic direct method of [`crate::friction::direct`] on the link as a
+//! [`crate::friction::FrictionPlant`]: an augmented Lagrangian whose inner problems
+//! `‖[√ρ (g + μ/ρ); R u; √w Γ/c₀]‖²` (`RᵀR` the mass matrix, `w` Simpson's weights) are solved by
+//! the library's Levenberg–Marquardt, with the Jacobian by forward differences in the grid
+//! values, one column per grid node, in parallel. This module keeps the link's problem set-up
+//! (the target, the state cost `Γ/c₀` as residuals, which sensitivities) and its plan type.
 
 use crate::cases::exact_friction::PlannedArc;
 use crate::cases::flexible_link::{FINAL_TIME, FlexibleLink};
 use crate::cases::stick_slip::{self, Mode, StickSlipError, StickSlipOptions, StickSlipSimulation};
 use crate::error::ProblemError;
+use crate::friction::direct;
+use crate::friction::plan::FrictionTask;
 use crate::integrate::IntegratorOptions;
-use nalgebra::{DMatrix, DVector};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 
 const XF: [f64; 4] = [std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0];
 
@@ -72,17 +73,6 @@ pub enum Desensitize {
     Vibration,
     /// All four, `S(tf) = 0`.
     Full,
-}
-
-impl Desensitize {
-    /// The constrained entries of `[x(tf) - x_f, S(tf)]` (8 entries).
-    fn active(self) -> [bool; 8] {
-        match self {
-            Desensitize::None => [true, true, true, true, false, false, false, false],
-            Desensitize::Vibration => [true, true, true, true, false, true, true, true],
-            Desensitize::Full => [true; 8],
-        }
-    }
 }
 
 /// Options of [`plan`].
@@ -198,6 +188,9 @@ pub enum DirectError {
     /// A simulation of the real plant failed.
     #[error(transparent)]
     Simulation(#[from] StickSlipError),
+    /// Any other failure of the generic direct method (its solver).
+    #[error(transparent)]
+    Direct(direct::DirectError),
     /// The constraints were not met; the last iterate is attached.
     #[error(
         "direct plan did not converge: constraint violation {violation:e} after {iterations} iterations"
@@ -322,100 +315,68 @@ fn interpolate(values: &[f64], tf: f64, t: f64) -> f64 {
     values[i] * (1.0 - s) + values[i + 1] * s
 }
 
-/// What one evaluation of a control gives: the 8 terminal quantities and the `Γ` samples.
-struct Outputs {
-    terminal: DVector<f64>,
-    gamma: DVector<f64>,
-}
-
-struct Evaluator<'a> {
-    options: &'a DirectOptions,
-    c0: f64,
-    parameters: [Vec<f64>; 3],
-    simulator: StickSlipOptions,
-}
-
-impl<'a> Evaluator<'a> {
-    fn new(options: &'a DirectOptions) -> Result<Self, DirectError> {
-        let link = FlexibleLink::default();
-        let c0 = link.c;
-        let h = options.c_step * c0;
-        let parameters = [
-            link.parameters_with(&[("c", c0)])?,
-            link.parameters_with(&[("c", c0 + h)])?,
-            link.parameters_with(&[("c", c0 - h)])?,
-        ];
-        let simulator = StickSlipOptions {
+/// The generic options of this plan.
+fn generic_options(options: &DirectOptions) -> direct::DirectOptions {
+    let defaults = direct::DirectOptions::default();
+    direct::DirectOptions {
+        intervals: options.intervals,
+        sensitivity: direct::SensitivityMethod::CentralDifference,
+        parameter_step: options.c_step,
+        control_step: options.control_step,
+        cost_samples: options.cost_samples,
+        tolerance: options.tolerance,
+        initial_penalty: options.initial_penalty,
+        inner_iterations: options.inner_iterations as u64,
+        outer_iterations: options.outer_iterations,
+        merit_tolerance: defaults.merit_tolerance,
+        simulation: StickSlipOptions {
             integrator: options.integrator.clone(),
-            breakpoints: grid(options.intervals, options.tf),
-            ..Default::default()
-        };
-        Ok(Self {
-            options,
-            c0,
-            parameters,
-            simulator,
-        })
-    }
-
-    fn final_state(&self, u: &[f64], which: usize) -> Result<StickSlipSimulation, DirectError> {
-        let tf = self.options.tf;
-        Ok(stick_slip::simulate(
-            &self.parameters[which],
-            &[0.0; 4],
-            0.0,
-            tf,
-            |t| interpolate(u, tf, t),
-            &self.simulator,
-        )?)
-    }
-
-    fn outputs(&self, u: &[f64]) -> Result<Outputs, DirectError> {
-        let tf = self.options.tf;
-        let nominal = self.final_state(u, 0)?;
-        let plus = self.final_state(u, 1)?.final_state();
-        let minus = self.final_state(u, 2)?.final_state();
-        let x = nominal.final_state();
-        let h = self.options.c_step * self.c0;
-        let mut terminal = DVector::zeros(8);
-        for k in 0..4 {
-            terminal[k] = x[k] - XF[k];
-            terminal[4 + k] = (plus[k] - minus[k]) / (2.0 * h);
-        }
-        let m = self.options.cost_samples;
-        let gamma = DVector::from_fn(m + 1, |j, _| {
-            nominal.trajectory.state(tf * j as f64 / m as f64)[2]
-        });
-        Ok(Outputs { terminal, gamma })
+            ..defaults.simulation
+        },
     }
 }
 
-/// Simpson weights on `m` (even) intervals of `[0, tf]`.
-fn simpson(m: usize, tf: f64) -> DVector<f64> {
-    let h = tf / m as f64;
-    DVector::from_fn(m + 1, |j, _| {
-        h / 3.0
-            * if j == 0 || j == m {
-                1.0
-            } else if j % 2 == 1 {
-                4.0
-            } else {
-                2.0
-            }
+/// `S(tf) = ∂x(tf)/∂c` of the real plant by central differences with the relative step
+/// `c_step` (for a plan whose conditions did not need it).
+fn central_sensitivity(
+    plan: &direct::DirectPlan,
+    options: &DirectOptions,
+) -> Result<[f64; 4], DirectError> {
+    let link = FlexibleLink::default();
+    let c0 = link.c;
+    let h = options.c_step * c0;
+    let simulator = StickSlipOptions {
+        integrator: options.integrator.clone(),
+        ..Default::default()
+    };
+    let end = |c: f64| -> Result<Vec<f64>, DirectError> {
+        let p = link.parameters_with(&[("c", c)])?;
+        let sim = plan
+            .apply(&link, &p, &[0.0; 4], plan.tf, &simulator)
+            .map_err(StickSlipError::from)?;
+        Ok(sim.final_state().iter().copied().collect())
+    };
+    let (plus, minus) = (end(c0 + h)?, end(c0 - h)?);
+    Ok(std::array::from_fn(|k| (plus[k] - minus[k]) / (2.0 * h)))
+}
+
+fn convert(plan: direct::DirectPlan, options: &DirectOptions) -> Result<DirectPlan, DirectError> {
+    let sensitivity = match plan.sensitivity.first() {
+        Some(s) if s.len() == 4 => [s[0], s[1], s[2], s[3]],
+        _ => central_sensitivity(&plan, options)?,
+    };
+    let e = &plan.terminal_error;
+    Ok(DirectPlan {
+        tf: plan.tf,
+        controls: plan.controls.iter().map(|u| u[0]).collect(),
+        cost: plan.cost,
+        terminal_error: [e[0], e[1], e[2], e[3]],
+        sensitivity,
+        desensitize: options.desensitize,
+        violation: plan.violation,
+        iterations: plan.iterations as usize,
+        simulations: plan.simulations,
     })
-}
-
-/// The mass matrix of `∫ u² dt` for the hat functions of a uniform grid.
-fn mass_matrix(intervals: usize, tf: f64) -> DMatrix<f64> {
-    let h = tf / intervals as f64;
-    let mut m = DMatrix::zeros(intervals + 1, intervals + 1);
-    for i in 0..intervals {
-        m[(i, i)] += h / 3.0;
-        m[(i + 1, i + 1)] += h / 3.0;
-        m[(i, i + 1)] += h / 6.0;
-        m[(i + 1, i)] += h / 6.0;
-    }
-    m
 }
 
 /// Plans by direct single shooting on the real plant from the guess `guess(t)` (e.g. the
@@ -426,165 +387,48 @@ pub fn plan<G: Fn(f64) -> f64>(
     options: &DirectOptions,
 ) -> Result<DirectPlan, DirectError> {
     options.validate()?;
-    let n = options.intervals;
-    let mut u: Vec<f64> = grid(n, options.tf).into_iter().map(&guess).collect();
-    if let Some(i) = u.iter().position(|v| !v.is_finite()) {
-        return Err(DirectError::InvalidGuess(format!(
-            "u({}) = {} is not finite",
-            options.tf * i as f64 / n as f64,
-            u[i]
-        )));
-    }
-    let evaluator = Evaluator::new(options)?;
-    let active = options.desensitize.active();
-    let m = options.cost_samples;
-    let c0 = evaluator.c0;
-    let weights = simpson(m, options.tf);
-    let root_w = weights.map(|w| w.sqrt() / c0);
-    let mass = mass_matrix(n, options.tf);
-    let r_mass = match mass.clone().cholesky() {
-        Some(ch) => ch.l().transpose(),
-        None => {
-            return Err(DirectError::InvalidOption {
-                name: "intervals",
-                value: n.to_string(),
-            });
-        }
+    let link = FlexibleLink::default();
+    let c0 = link.c;
+    let task = FrictionTask {
+        x0: vec![0.0; 4],
+        xf: XF.to_vec(),
+        tf: options.tf,
+        desensitize: vec!["c".into()],
     };
-    let rows = 8 + (n + 1) + (m + 1);
-    let residual = |out: &Outputs, u: &[f64], rho: f64, mu: &DVector<f64>| {
-        let mut r = DVector::zeros(rows);
-        for k in (0..8).filter(|&k| active[k]) {
-            r[k] = rho.sqrt() * (out.terminal[k] + mu[k] / rho);
-        }
-        let ru = &r_mass * DVector::from_column_slice(u);
-        r.rows_mut(8, n + 1).copy_from(&ru);
-        for j in 0..=m {
-            r[9 + n + j] = root_w[j] * out.gamma[j];
-        }
-        r
+    let conditions = match options.desensitize {
+        Desensitize::None => direct::SensitivityConditions::None,
+        Desensitize::Vibration => direct::SensitivityConditions::Components(vec![1, 2, 3]),
+        Desensitize::Full => direct::SensitivityConditions::Full,
     };
-    let violation = |out: &Outputs| {
-        (0..8)
-            .filter(|&k| active[k])
-            .map(|k| out.terminal[k].abs())
-            .fold(0.0, f64::max)
+    // The state part of the cost, (Γ/c₀)²/2, as the signed residual Γ/c₀.
+    let residuals = direct::StateResiduals {
+        count: 1,
+        residuals: Arc::new(move |_t, x, out| out[0] = x[2] / c0),
     };
-    let finish = |u: &[f64], out: &Outputs, iterations: usize, simulations: usize| {
-        let ju: f64 = (0..n)
-            .map(|i| {
-                (u[i] * u[i] + u[i] * u[i + 1] + u[i + 1] * u[i + 1]) * options.tf / n as f64 / 6.0
-            })
-            .sum();
-        let jg: f64 = (0..=m)
-            .map(|j| 0.5 * weights[j] * (out.gamma[j] / c0).powi(2))
-            .sum();
-        let t = &out.terminal;
-        DirectPlan {
-            tf: options.tf,
-            controls: u.to_vec(),
-            cost: ju + jg,
-            terminal_error: [t[0], t[1], t[2], t[3]],
-            sensitivity: [t[4], t[5], t[6], t[7]],
-            desensitize: options.desensitize,
-            violation: violation(out),
+    let generic = generic_options(options);
+    match direct::plan_with_residuals(
+        &link,
+        &task,
+        &conditions,
+        Some(residuals),
+        |t, u| u[0] = guess(t),
+        &generic,
+    ) {
+        Ok(p) => convert(p, options),
+        Err(direct::DirectError::NotConverged {
+            violation,
             iterations,
-            simulations,
+            last,
+        }) => Err(DirectError::NotConverged {
+            violation,
+            iterations: iterations as usize,
+            last: Box::new(convert(*last, options)?),
+        }),
+        Err(direct::DirectError::InvalidGuess(g)) => Err(DirectError::InvalidGuess(g)),
+        Err(direct::DirectError::InvalidOption { name, value }) => {
+            Err(DirectError::InvalidOption { name, value })
         }
-    };
-
-    let mut out = evaluator.outputs(&u)?;
-    let mut simulations = 3;
-    let mut iterations = 0;
-    let mut rho = options.initial_penalty;
-    let mut mu = DVector::zeros(8);
-    let delta = options.control_step;
-    let mut previous = f64::INFINITY;
-    for _outer in 0..options.outer_iterations {
-        let mut r = residual(&out, &u, rho, &mu);
-        let mut nu = 1e-3;
-        for _inner in 0..options.inner_iterations {
-            iterations += 1;
-            let columns: Result<Vec<DVector<f64>>, DirectError> = (0..=n)
-                .into_par_iter()
-                .map(|i| {
-                    let mut up = u.clone();
-                    up[i] += delta;
-                    let o = evaluator.outputs(&up)?;
-                    let mut col = DVector::zeros(8 + m + 1);
-                    for k in 0..8 {
-                        col[k] = (o.terminal[k] - out.terminal[k]) / delta;
-                    }
-                    for j in 0..=m {
-                        col[8 + j] = (o.gamma[j] - out.gamma[j]) / delta;
-                    }
-                    Ok(col)
-                })
-                .collect();
-            let columns = columns?;
-            simulations += 3 * (n + 1);
-            let mut jac = DMatrix::zeros(rows, n + 1);
-            for (i, col) in columns.iter().enumerate() {
-                for k in (0..8).filter(|&k| active[k]) {
-                    jac[(k, i)] = rho.sqrt() * col[k];
-                }
-                for j in 0..=m {
-                    jac[(9 + n + j, i)] = root_w[j] * col[8 + j];
-                }
-            }
-            jac.view_mut((8, 0), (n + 1, n + 1)).copy_from(&r_mass);
-            let normal = jac.transpose() * &jac;
-            let gradient = jac.transpose() * &r;
-            let f0 = r.norm_squared();
-            let mut improved = None;
-            for _ in 0..20 {
-                let mut a = normal.clone();
-                for i in 0..=n {
-                    a[(i, i)] += nu * (1.0 + normal[(i, i)]);
-                }
-                let Some(step) = a.lu().solve(&(-&gradient)) else {
-                    nu *= 4.0;
-                    continue;
-                };
-                let trial: Vec<f64> = u.iter().zip(step.iter()).map(|(x, d)| x + d).collect();
-                let trial_out = evaluator.outputs(&trial)?;
-                simulations += 3;
-                let rt = residual(&trial_out, &trial, rho, &mu);
-                if rt.norm_squared() < f0 {
-                    nu = (nu / 3.0).max(1e-12);
-                    improved = Some((trial, trial_out, rt));
-                    break;
-                }
-                nu *= 4.0;
-            }
-            let Some((trial, trial_out, rt)) = improved else {
-                break;
-            };
-            let decrease = f0 - rt.norm_squared();
-            u = trial;
-            out = trial_out;
-            r = rt;
-            if decrease < 1e-13 * f0 {
-                break;
-            }
-        }
-        let v = violation(&out);
-        if v <= options.tolerance {
-            return Ok(finish(&u, &out, iterations, simulations));
-        }
-        for k in (0..8).filter(|&k| active[k]) {
-            mu[k] += rho * out.terminal[k];
-        }
-        // Raise the penalty when the violation did not fall by 4.
-        if v > 0.25 * previous && rho < 1e12 {
-            rho *= 10.0;
-        }
-        previous = v;
+        Err(direct::DirectError::Simulation(h)) => Err(DirectError::Simulation(h.into())),
+        Err(other) => Err(DirectError::Direct(other)),
     }
-    let last = finish(&u, &out, iterations, simulations);
-    Err(DirectError::NotConverged {
-        violation: last.violation,
-        iterations,
-        last: Box::new(last),
-    })
 }

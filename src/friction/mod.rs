@@ -93,6 +93,7 @@ pub use hybrid::{Mode, StickSlip};
 use crate::error::ProblemError;
 use crate::plant::{Plant, Scalar};
 
+pub mod direct;
 pub mod plan;
 
 /// A plant whose dynamics contain one Coulomb friction force with stiction.
