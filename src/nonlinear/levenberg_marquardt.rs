@@ -16,6 +16,7 @@ pub struct LevenbergMarquardt {
     tolerance: f64,
     initial_damping: f64,
     merit_tolerance: f64,
+    scaled_damping: bool,
     mu: Option<f64>,
     nu: f64,
     dims: Option<(usize, usize)>,
@@ -30,6 +31,7 @@ impl LevenbergMarquardt {
             tolerance: d.tolerance,
             initial_damping: d.initial_damping,
             merit_tolerance: d.merit_tolerance,
+            scaled_damping: d.scaled_damping,
             mu: None,
             nu: 2.0,
             dims: None,
@@ -55,6 +57,13 @@ impl LevenbergMarquardt {
     pub fn with_merit_tolerance(mut self, tolerance: f64) -> Result<Self, NonlinearError> {
         self.merit_tolerance = check_merit_tolerance(tolerance)?;
         Ok(self)
+    }
+
+    /// Marquardt's scaled damping `(JᵀJ + μ D) h = −Jᵀr`, `D = I + diag(JᵀJ)`, with
+    /// `μ₀ = τ`, instead of `μ I` (see [`NonlinearOptions::scaled_damping`]).
+    pub fn with_scaled_damping(mut self, scaled: bool) -> Self {
+        self.scaled_damping = scaled;
+        self
     }
 
     /// Wall-clock deadline (see [`NonlinearOptions::deadline`]); `None` for no limit.
@@ -140,6 +149,7 @@ impl LevenbergMarquardt {
         let a_max = max_diag(&a);
         let mut mu = match self.mu {
             Some(mu) => mu,
+            None if self.scaled_damping => self.initial_damping,
             None if a_max > 0.0 => self.initial_damping * a_max,
             None => self.initial_damping,
         };
@@ -164,7 +174,12 @@ impl LevenbergMarquardt {
             if !(mu.is_finite() && mu <= mu_cap) || (trial > 0 && expired(self.deadline)) {
                 break;
             }
-            let Some(h) = damped_solve(&a, &g, mu) else {
+            let step = if self.scaled_damping {
+                scaled_solve(&a, &g, mu)
+            } else {
+                damped_solve(&a, &g, mu)
+            };
+            let Some(h) = step else {
                 mu *= self.nu;
                 self.nu *= 2.0;
                 rejections += 1;
@@ -176,7 +191,12 @@ impl LevenbergMarquardt {
             }
             let xt = &x + &h;
             let rt = eval_residual(problem, &xt, Some(m), iteration)?;
-            let predicted = 0.5 * h.dot(&(&h * mu - &g));
+            let damped = if self.scaled_damping {
+                h.component_mul(&a.diagonal().add_scalar(1.0)) * mu
+            } else {
+                &h * mu
+            };
+            let predicted = 0.5 * h.dot(&(damped - &g));
             let rho = if usable(&rt) && predicted > 0.0 {
                 (phi0 - merit(&rt)) / predicted
             } else {

@@ -464,6 +464,10 @@ pub struct NonlinearOptions {
     /// least-squares *minimisation*, whose residual does not vanish at the solution (the direct
     /// method's cost rows). Finite, in `[0, 1)`; `0` disables it. Default 0.
     pub merit_tolerance: f64,
+    /// LM: Marquardt's scaled damping, `(JᵀJ + μ (I + diag JᵀJ)) h = −Jᵀr` with `μ₀ = τ`,
+    /// for badly scaled least-squares problems (penalty rows next to cost rows). Default
+    /// `false` (`μ I`).
+    pub scaled_damping: bool,
     /// Wall-clock deadline, checked before every iteration and between the trial points of a
     /// line search (default `None`, no limit). When it has passed the run ends with
     /// [`Termination::TimeLimit`] and the last accepted iterate; a problem can also end the
@@ -494,6 +498,7 @@ impl Default for NonlinearOptions {
             divergence_factor: 1e12,
             initial_damping: 1e-3,
             merit_tolerance: 0.0,
+            scaled_damping: false,
             deadline: None,
             progress: None,
         }
@@ -804,6 +809,16 @@ fn max_diag(a: &DMatrix<f64>) -> f64 {
     a.diagonal().iter().fold(0.0f64, |m, d| m.max(*d))
 }
 
+/// Solves `(A + μ (I + diag A)) h = −g` by Cholesky (Marquardt's scaling); `None` if not SPD or non-finite.
+fn scaled_solve(a: &DMatrix<f64>, g: &DVector<f64>, mu: f64) -> Option<DVector<f64>> {
+    let mut m = a.clone();
+    for i in 0..m.nrows() {
+        m[(i, i)] += mu * (1.0 + a[(i, i)]);
+    }
+    let h = m.cholesky()?.solve(&(-g));
+    all_finite(&h).then_some(h)
+}
+
 /// Solves `(A + μI) h = −g` by Cholesky; `None` if not SPD or the result is non-finite.
 fn damped_solve(a: &DMatrix<f64>, g: &DVector<f64>, mu: f64) -> Option<DVector<f64>> {
     let mut m = a.clone();
@@ -974,6 +989,7 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
                 .with_tolerance(options.tolerance)?
                 .with_initial_damping(options.initial_damping)?
                 .with_merit_tolerance(options.merit_tolerance)?
+                .with_scaled_damping(options.scaled_damping)
                 .with_deadline(options.deadline);
             run(problem, x0, solver, options)
         }
