@@ -29,6 +29,12 @@
 //!   measured in the same run.
 //!
 //! The whole run takes about 75 s (plots are off, see `criterion_group!` below).
+//!
+//! Group `cart_friction` (the cart of `cases::cart_friction`, issue 11 item 4):
+//! * `nominal_indirect`: `friction::plan::plan_nominal` of the cart from the default guess
+//!   (target ≤ 50 ms);
+//! * `nominal_direct_30`: the direct method's check of it on the event-driven plant, 30
+//!   intervals, from the indirect plan's control (computed once, outside the timing).
 
 use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
 use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};
@@ -237,11 +243,31 @@ fn bench(c: &mut Criterion) {
     group.finish();
 }
 
+fn cart(c: &mut Criterion) {
+    use desens::cases::cart_friction::{CartFriction, direct_nominal, direct_options, task};
+    use desens::friction::plan::{PlanOptions, plan_nominal};
+    let cart = CartFriction::default();
+    let options = PlanOptions::default();
+    let mut group = c.benchmark_group("cart_friction");
+    group.sample_size(10);
+    group.warm_up_time(Time::from_secs(1));
+    group.measurement_time(Time::from_secs(3));
+    group.bench_function("nominal_indirect", |b| {
+        b.iter(|| black_box(plan_nominal(&cart, &task(), &options).expect("solves")))
+    });
+    let nominal = plan_nominal(&cart, &task(), &options).expect("solves");
+    let direct = direct_options(30);
+    group.bench_function("nominal_direct_30", |b| {
+        b.iter(|| black_box(direct_nominal(|t| nominal.control(t)[0], &direct).expect("converges")))
+    });
+    group.finish();
+}
+
 criterion_group! {
     name = benches;
     // The HTML plots (plotters backend) took about 4 s per benchmark, half of the run; the
     // medians are in `target/criterion/*/*/new/estimates.json` without them.
     config = Criterion::default().without_plots();
-    targets = bench
+    targets = bench, cart
 }
 criterion_main!(benches);

@@ -1,104 +1,144 @@
 //! The cart with Coulomb friction pulling a payload through a spring (issue 11, item 4),
-//! planned only through the public generic exact-friction API (`desens::friction::plan`).
+//! planned only through the public generic exact-friction API (`desens::friction::plan` for
+//! the indirect plans, `desens::friction::direct` for the direct method on the event-driven
+//! plant).
 //!
 //! `cargo run --release --example cart_friction -- --out DIR` (default `results/cart_friction`)
 //! writes `summary.json` (nominal and robust plans: cost, median solve time of 5 solves, arc
-//! structure, the after-stick conditions and the sensitivities they leave free; the sweep of the
-//! peak spring deflection over `k ∈ [1, 3]` on the event-driven plant), `nominal.csv` and
-//! `robust.csv` (`t,u` with both one-sided values at every switching time) and SVG figures.
+//! structure, the method that produced each, the after-stick conditions; the direct method's
+//! check of the nominal plan; the sweep of the peak spring deflection over `k ∈ [1, 3]` on the
+//! event-driven plant), `nominal.csv` and `robust.csv` (`t,u` with both one-sided values at
+//! every switching time) and SVG figures.
+//!
+//! The indirect multi-arc planner does not reach the robust plan (it reverses four times, see
+//! `docs/cart_friction.md`). When it fails, the robust plan is the direct method's, and the
+//! example says so, on the terminal and in `summary.json` (`robust.method`, `robust.note`).
 
 mod common;
 
-use desens::cases::cart_friction::{CartFriction, FINAL_TIME, RESIDUAL_WINDOW, TARGET};
-use desens::friction::plan::{FrictionPlan, FrictionTask, PlanOptions, plan_nominal, plan_robust};
-use desens::friction::{self, FrictionPlant};
-use desens::hybrid::HybridOptions;
+use desens::cases::cart_friction::{
+    self, CartFriction, FINAL_TIME, direct_nominal, direct_options, direct_robust,
+    robust_conditions, task,
+};
+use desens::friction::direct::{DirectArc, DirectError, DirectPlan};
+use desens::friction::plan::{FrictionPlan, PlanOptions, plan_nominal, plan_robust};
 use serde_json::json;
 use std::error::Error;
 use std::fmt::Write as _;
 use std::path::Path;
 use std::time::Instant;
 
-fn task() -> FrictionTask {
-    FrictionTask {
-        x0: vec![0.0; 4],
-        xf: TARGET.to_vec(),
-        tf: FINAL_TIME,
-        desensitize: vec!["k".into()],
-    }
+/// Grid of the direct method's check of the nominal plan.
+const CHECK_INTERVALS: usize = 30;
+/// Grid of the direct robust plan.
+const ROBUST_INTERVALS: usize = 60;
+
+/// The robust plan the example reports: the indirect planner's, or the direct method's.
+enum Robust {
+    Indirect(FrictionPlan<CartFriction>),
+    Direct(DirectPlan),
 }
 
-/// Peak spring deflection `|x_c − x_p|` on `[tf, tf + 10 s]` of the plan applied to the
-/// event-driven plant with stiffness `k`.
-fn peak_deflection(plan: &FrictionPlan<CartFriction>, k: f64) -> Result<f64, Box<dyn Error>> {
-    let cart = CartFriction::default();
-    let mut p = cart.nominal_parameters();
-    p[0] = k;
-    let options = HybridOptions {
-        breakpoints: plan.breakpoints(),
-        ..HybridOptions::default()
-    };
-    let sim = friction::apply_plan(
-        &cart,
-        &p,
-        &[0.0; 4],
-        0.0,
-        plan.tf,
-        plan.tf + RESIDUAL_WINDOW,
-        |t, u| u.copy_from_slice(plan.control(t).as_slice()),
-        &options,
-    )?;
-    let traj = &sim.trajectory;
-    let mut peak: f64 = 0.0;
-    for (t, x) in traj.times.iter().zip(&traj.states) {
-        if *t >= plan.tf {
-            peak = peak.max((x[0] - x[2]).abs());
+impl Robust {
+    fn control(&self, t: f64) -> f64 {
+        match self {
+            Robust::Indirect(p) => p.control(t)[0],
+            Robust::Direct(p) => p.control(t)[0],
         }
     }
-    for i in 0..=4000 {
-        let x = traj.state(plan.tf + RESIDUAL_WINDOW * i as f64 / 4000.0);
-        peak = peak.max((x[0] - x[2]).abs());
+    fn control_right(&self, t: f64) -> f64 {
+        match self {
+            Robust::Indirect(p) => p.control_right(t)[0],
+            Robust::Direct(p) => p.control(t)[0],
+        }
     }
-    Ok(peak)
+    /// Where the control may jump or has kinks (for the simulator).
+    fn breakpoints(&self) -> Vec<f64> {
+        match self {
+            Robust::Indirect(p) => p.breakpoints(),
+            Robust::Direct(p) => p.nodes(),
+        }
+    }
+    /// The switching times of the arc structure.
+    fn switches(&self) -> Vec<f64> {
+        match self {
+            Robust::Indirect(p) => p.breakpoints(),
+            Robust::Direct(p) => arc_ends(&p.structure(1e-3)),
+        }
+    }
+    fn cost(&self) -> f64 {
+        match self {
+            Robust::Indirect(p) => p.cost,
+            Robust::Direct(p) => p.cost,
+        }
+    }
+    fn peak(&self, k: f64) -> Result<f64, Box<dyn Error>> {
+        Ok(cart_friction::peak_deflection(
+            |t, u| u[0] = self.control(t),
+            self.breakpoints(),
+            k,
+        )?)
+    }
 }
 
-fn write_control(path: &Path, plan: &FrictionPlan<CartFriction>) -> Result<(), Box<dyn Error>> {
-    let mut times: Vec<f64> = (0..=2000).map(|i| plan.tf * i as f64 / 2000.0).collect();
-    let switches: Vec<f64> = plan.breakpoints();
+fn arc_ends(arcs: &[DirectArc]) -> Vec<f64> {
+    arcs.iter()
+        .map(|a| a.t_end)
+        .filter(|&t| t < FINAL_TIME)
+        .collect()
+}
+
+fn nominal_peak(plan: &FrictionPlan<CartFriction>, k: f64) -> Result<f64, Box<dyn Error>> {
+    Ok(cart_friction::peak_deflection(
+        |t, u| u.copy_from_slice(plan.control(t).as_slice()),
+        plan.breakpoints(),
+        k,
+    )?)
+}
+
+/// `t,u` on 2001 uniform times and both one-sided values at every switching time.
+fn write_control(
+    path: &Path,
+    left: impl Fn(f64) -> f64,
+    right: impl Fn(f64) -> f64,
+    switches: &[f64],
+) -> Result<(), Box<dyn Error>> {
+    let mut times: Vec<f64> = (0..=2000).map(|i| FINAL_TIME * i as f64 / 2000.0).collect();
     times.extend(switches.iter().copied());
     times.sort_by(f64::total_cmp);
+    times.dedup();
     let mut text = String::from("t,u\n");
-    let mut last = f64::NAN;
     for &t in &times {
-        if t == last {
-            continue;
-        }
-        last = t;
-        if switches.iter().any(|&s| s == t) {
-            writeln!(text, "{t},{}", plan.control(t)[0])?;
-            let right = if t >= plan.tf {
-                0.0
-            } else {
-                plan.control_right(t)[0]
-            };
-            writeln!(text, "{t},{right}")?;
-        } else {
-            writeln!(text, "{t},{}", plan.control(t)[0])?;
+        writeln!(text, "{t},{}", left(t))?;
+        if switches.contains(&t) {
+            let r = if t >= FINAL_TIME { 0.0 } else { right(t) };
+            writeln!(text, "{t},{r}")?;
         }
     }
     std::fs::write(path, text)?;
     Ok(())
 }
 
-fn median_ms<F: FnMut() -> Result<(), Box<dyn Error>>>(mut f: F) -> Result<f64, Box<dyn Error>> {
+fn median_ms<T, F: FnMut() -> Result<T, Box<dyn Error>>>(
+    mut f: F,
+) -> Result<(f64, T), Box<dyn Error>> {
     let mut v = Vec::with_capacity(5);
+    let mut last = None;
     for _ in 0..5 {
         let t = Instant::now();
-        f()?;
+        last = Some(f()?);
         v.push(t.elapsed().as_secs_f64() * 1e3);
     }
     v.sort_by(f64::total_cmp);
-    Ok(v[2])
+    Ok((v[2], last.ok_or("no solve")?))
+}
+
+fn arcs_json(arcs: &[DirectArc]) -> serde_json::Value {
+    json!(
+        arcs.iter()
+            .map(|a| json!({"mode": a.mode, "t_start": a.t_start, "t_end": a.t_end}))
+            .collect::<Vec<_>>()
+    )
 }
 
 fn main() -> Result<(), Box<dyn Error>> {
@@ -106,89 +146,146 @@ fn main() -> Result<(), Box<dyn Error>> {
     std::fs::create_dir_all(&out)?;
     let cart = CartFriction::default();
     let options = PlanOptions::default();
-    let nominal = plan_nominal(&cart, &task(), &options)?;
-    // No free direction is requested: the planner restricts the generated after-stick
-    // conditions to the sensitivities the arc structure can reach (see below).
-    let robust_options = PlanOptions::default();
-    let robust = plan_robust(&cart, &task(), &robust_options);
-    let nominal_ms = median_ms(|| {
-        plan_nominal(&cart, &task(), &options)?;
-        Ok(())
-    })?;
-    let robust_ms = match &robust {
-        Ok(_) => Some(median_ms(|| {
-            plan_robust(&cart, &task(), &robust_options)?;
-            Ok(())
-        })?),
-        Err(e) => {
-            println!("robust plan failed: {e}");
-            None
-        }
-    };
-    let robust = robust.ok();
-    let values: Vec<f64> = (0..=40).map(|i| 1.0 + 2.0 * i as f64 / 40.0).collect();
-    let mut sweep_nominal = Vec::with_capacity(values.len());
-    let mut sweep_robust = Vec::with_capacity(values.len());
-    for &k in &values {
-        sweep_nominal.push(peak_deflection(&nominal, k)?);
-        if let Some(r) = &robust {
-            sweep_robust.push(peak_deflection(r, k)?);
-        }
-    }
+    let (nominal_ms, nominal) = median_ms(|| Ok(plan_nominal(&cart, &task(), &options)?))?;
     println!(
-        "nominal: J = {:.10}, {nominal_ms:.1} ms, structure {:?}",
+        "nominal (indirect): J = {:.10}, {nominal_ms:.1} ms (median of 5), structure {:?}",
         nominal.cost,
         nominal.structure()
     );
-    if let (Some(robust), Some(ms)) = (&robust, robust_ms) {
+
+    // The direct method on the event-driven plant: an independent check of the nominal plan.
+    let check_options = direct_options(CHECK_INTERVALS);
+    let (check_ms, check) =
+        median_ms(|| Ok(direct_nominal(|t| nominal.control(t)[0], &check_options)?))?;
+    let relative = (check.cost - nominal.cost) / nominal.cost;
+    println!(
+        "nominal (direct, {CHECK_INTERVALS} intervals): J = {:.10}, relative difference to the \
+         indirect plan {relative:.2e}, {check_ms:.0} ms (median of 5)",
+        check.cost
+    );
+
+    // The robust plan: the indirect planner first; the direct method when it fails.
+    let (robust, robust_ms, method, note) = match plan_robust(&cart, &task(), &options) {
+        Ok(plan) => {
+            let (ms, plan) = median_ms(|| Ok(plan_robust(&cart, &task(), &options)?))?;
+            (Robust::Indirect(plan), ms, "indirect", None)
+        }
+        Err(e) => {
+            let note = format!(
+                "the indirect multi-arc planner failed ({e}); the robust plan is the direct \
+                 method's on the event-driven plant ({ROBUST_INTERVALS} intervals, x(tf) = x_f \
+                 and the generated after-stick conditions on S_k(tf))"
+            );
+            println!("robust: {note}");
+            let robust_options = direct_options(ROBUST_INTERVALS);
+            match direct_robust(|t| nominal.control(t)[0], &robust_options) {
+                Ok(_) => {
+                    let (ms, plan) = median_ms(|| {
+                        Ok(direct_robust(|t| nominal.control(t)[0], &robust_options)?)
+                    })?;
+                    (Robust::Direct(plan), ms, "direct", Some(note))
+                }
+                Err(DirectError::NotConverged {
+                    violation, last, ..
+                }) => {
+                    let note = format!(
+                        "{note}; the direct method did not converge either (constraint \
+                         violation {violation:.2e}): the robust plan reported is its last \
+                         iterate, NOT a valid robust plan"
+                    );
+                    println!("robust: {note}");
+                    (
+                        Robust::Direct(*last),
+                        f64::NAN,
+                        "direct (not converged)",
+                        Some(note),
+                    )
+                }
+                Err(e) => return Err(e.into()),
+            }
+        }
+    };
+    let robust_structure = match &robust {
+        Robust::Indirect(p) => json!(p.structure()),
+        Robust::Direct(p) => arcs_json(&p.structure(1e-3)),
+    };
+    println!(
+        "robust ({method}): J = {:.10}, {robust_ms:.0} ms (median of 5), structure {robust_structure}",
+        robust.cost()
+    );
+    if let Robust::Direct(p) = &robust {
+        let (reversals, rests) = p.reversals_and_rests(1e-3);
         println!(
-            "robust:  J = {:.10}, {ms:.1} ms, structure {:?}",
-            robust.cost,
-            robust.structure()
+            "robust (direct): {reversals} reversals, {rests} rests, violation {:.1e}, S_k(tf) = {:?}",
+            p.violation, p.sensitivity
         );
     }
-    if let Some(after) = robust.as_ref().and_then(|r| r.after_stick.as_ref()) {
+    if let Robust::Indirect(p) = &robust
+        && let Some(after) = &p.after_stick
+    {
         for f in &after.free {
             println!(
                 "robust plan leaves S(tf) free along {:?}: {}",
                 f.direction, f.reason
             );
         }
-        for c in &after.invariants {
-            println!(
-                "c·S(tf) ≡ 0 for c = {c:?} on every plan of this structure: while the cart \
-                 slides, the friction ±Fc does not depend on k, so neither does the centre of \
-                 mass ((M + m) X'' = u − Fc); the generated condition along it is redundant and \
-                 dropped"
-            );
-        }
+    }
+    println!(
+        "after-stick conditions on S_k(tf) (generated from the saltation of the final stick): \
+         {:?}; S_vc is left free: the stick absorbs it (a cart that arrives with a small \
+         velocity sticks a little later instead)",
+        robust_conditions()?
+    );
+
+    let values: Vec<f64> = (0..=40).map(|i| 1.0 + 2.0 * i as f64 / 40.0).collect();
+    let mut sweep_nominal = Vec::with_capacity(values.len());
+    let mut sweep_robust = Vec::with_capacity(values.len());
+    for &k in &values {
+        sweep_nominal.push(nominal_peak(&nominal, k)?);
+        sweep_robust.push(robust.peak(k)?);
     }
     for k in [1.6, 2.0, 2.4] {
+        let (n, r) = (nominal_peak(&nominal, k)?, robust.peak(k)?);
         println!(
-            "k = {k}: peak deflection nominal {:.3e} m",
-            peak_deflection(&nominal, k)?
+            "k = {k}: peak deflection on [tf, tf + 10 s]: nominal {n:.3e} m, robust {r:.3e} m \
+             (ratio {:.3})",
+            r / n
         );
-        if let Some(r) = &robust {
-            println!(
-                "k = {k}: peak deflection robust {:.3e} m",
-                peak_deflection(r, k)?
-            );
-        }
     }
-    let plan_json = |plan: &FrictionPlan<CartFriction>, ms: f64| {
-        json!({
-            "cost": plan.cost,
-            "solve_ms": ms,
-            "residual_norm": plan.residual_norm,
-            "structure": plan.structure(),
-            "after_stick": plan.after_stick,
-        })
-    };
+
+    let mut robust_json = json!({
+        "cost": robust.cost(),
+        "solve_ms": robust_ms,
+        "structure": robust_structure,
+        "method": method,
+    });
+    if let Some(note) = &note {
+        robust_json["note"] = json!(note);
+    }
+    if let Robust::Direct(p) = &robust {
+        let (reversals, rests) = p.reversals_and_rests(1e-3);
+        robust_json["intervals"] = json!(p.intervals());
+        robust_json["violation"] = json!(p.violation);
+        robust_json["sensitivity"] = json!(p.sensitivity);
+        robust_json["conditions"] = json!(p.conditions);
+        robust_json["reversals"] = json!(reversals);
+        robust_json["rests"] = json!(rests);
+    }
     let summary = json!({
-        "nominal": plan_json(&nominal, nominal_ms),
-        "robust": match (&robust, robust_ms) {
-            (Some(r), Some(ms)) => plan_json(r, ms),
-            _ => json!({"error": "the σ-ramp of the generated after-stick conditions did not converge"}),
+        "nominal": {
+            "cost": nominal.cost,
+            "solve_ms": nominal_ms,
+            "residual_norm": nominal.residual_norm,
+            "structure": nominal.structure(),
+            "method": "indirect",
+        },
+        "robust": robust_json,
+        "direct": {
+            "intervals": CHECK_INTERVALS,
+            "cost": check.cost,
+            "relative_difference": relative,
+            "solve_ms": check_ms,
+            "structure": arcs_json(&check.structure(1e-3)),
         },
         "sweep": {"parameter": "k", "values": values, "nominal": sweep_nominal, "robust": sweep_robust},
     });
@@ -196,10 +293,18 @@ fn main() -> Result<(), Box<dyn Error>> {
         out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
-    write_control(&out.join("nominal.csv"), &nominal)?;
-    if let Some(r) = &robust {
-        write_control(&out.join("robust.csv"), r)?;
-    }
+    write_control(
+        &out.join("nominal.csv"),
+        |t| nominal.control(t)[0],
+        |t| nominal.control_right(t)[0],
+        &nominal.breakpoints(),
+    )?;
+    write_control(
+        &out.join("robust.csv"),
+        |t| robust.control(t),
+        |t| robust.control_right(t),
+        &robust.switches(),
+    )?;
     let t: Vec<f64> = (0..=600).map(|i| FINAL_TIME * i as f64 / 600.0).collect();
     common::line_plot(
         &out.join("controls.svg"),
@@ -207,10 +312,16 @@ fn main() -> Result<(), Box<dyn Error>> {
         "t [s]",
         "u [N]",
         &t,
-        &[(
-            "nominal",
-            t.iter().map(|&s| nominal.control(s)[0]).collect(),
-        )],
+        &[
+            (
+                "nominal",
+                t.iter().map(|&s| nominal.control(s)[0]).collect(),
+            ),
+            (
+                &format!("robust ({method})"),
+                t.iter().map(|&s| robust.control(s)).collect(),
+            ),
+        ],
     )?;
     common::line_plot_log(
         &out.join("sweep.svg"),

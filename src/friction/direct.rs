@@ -67,8 +67,9 @@
 //! ½ ‖[√ρ (g + μ/ρ);  Lᵀ U;  √w_k ρ_k]‖²
 //! ```
 //!
-//! by the library's Levenberg–Marquardt ([`crate::nonlinear::LevenbergMarquardt`], stopped by
-//! its merit tolerance, since the residual does not vanish). The Jacobian of `g` and `ρ` with
+//! by the library's Levenberg–Marquardt ([`crate::nonlinear::LevenbergMarquardt`], with
+//! Marquardt's scaled damping `μ (I + diag JᵀJ)`, since the penalty rows dwarf the cost rows,
+//! and stopped by its merit tolerance, since the residual does not vanish). The Jacobian of `g` and `ρ` with
 //! respect to the grid values is taken by forward differences, one column per grid value, in
 //! parallel (rayon); the mass rows are constant. A trial control whose simulation fails
 //! (chattering, an integrator failure) is a rejected step, not an error. The iteration stops
@@ -935,6 +936,7 @@ where
         tolerance: f64::MIN_POSITIVE,
         max_iterations: options.inner_iterations,
         merit_tolerance: options.merit_tolerance,
+        scaled_damping: true,
         ..NonlinearOptions::default()
     };
     let nc = evaluator.constraint_count();
