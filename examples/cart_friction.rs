@@ -166,7 +166,7 @@ fn main() -> Result<(), Box<dyn Error>> {
 
     // The robust plan: the indirect planner first; the direct method when it fails.
     let (robust, robust_ms, method, note) = match plan_robust(&cart, &task(), &options) {
-        Ok(plan) => {
+        Ok(_) => {
             let (ms, plan) = median_ms(|| Ok(plan_robust(&cart, &task(), &options)?))?;
             (Robust::Indirect(plan), ms, "indirect", None)
         }
