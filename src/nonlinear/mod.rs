@@ -63,7 +63,10 @@
 //! (default 10⁻³). One argmin iteration therefore makes exactly one accepted step, or ends
 //! the run. The solver stops with [`Termination::Stagnated`] in three cases: `Jᵀr = 0`
 //! exactly (a stationary point of `φ` that is not a root), a step
-//! `‖h‖₂ ≤ ε(‖x‖₂ + ε)`, or `μ > 10¹⁶·max(1, max diag(JᵀJ))`.
+//! `‖h‖₂ ≤ ε(‖x‖₂ + ε)`, or `μ > 10¹⁶·max(1, max diag(JᵀJ))`. With a *merit tolerance*
+//! `δ > 0` ([`NonlinearOptions::merit_tolerance`]) it also stops, as `Stagnated`, after an
+//! accepted step with `φ(x) − φ(x+h) ≤ δ φ(x)`: the rule for least-squares minimisations whose
+//! residual does not vanish at the solution (the direct method of [`crate::friction::direct`]).
 //! LM accepts any shape of system, including underdetermined ones.
 //!
 //! # Termination rules
@@ -456,6 +459,15 @@ pub struct NonlinearOptions {
     pub divergence_factor: f64,
     /// LM: `τ` in `μ₀ = τ·max diag(JᵀJ)`, finite and `> 0`. Default `1e-3`.
     pub initial_damping: f64,
+    /// LM: also stop ([`Termination::Stagnated`]) after an accepted step that lowered the merit
+    /// `½‖r‖²` by at most `merit_tolerance · ½‖r‖²` (relative). This is the stopping rule of a
+    /// least-squares *minimisation*, whose residual does not vanish at the solution (the direct
+    /// method's cost rows). Finite, in `[0, 1)`; `0` disables it. Default 0.
+    pub merit_tolerance: f64,
+    /// LM: Marquardt's scaled damping, `(JᵀJ + μ (I + diag JᵀJ)) h = −Jᵀr` with `μ₀ = τ`,
+    /// for badly scaled least-squares problems (penalty rows next to cost rows). Default
+    /// `false` (`μ I`).
+    pub scaled_damping: bool,
     /// Wall-clock deadline, checked before every iteration and between the trial points of a
     /// line search (default `None`, no limit). When it has passed the run ends with
     /// [`Termination::TimeLimit`] and the last accepted iterate; a problem can also end the
@@ -485,6 +497,8 @@ impl Default for NonlinearOptions {
             correction_tolerance: 1e-11,
             divergence_factor: 1e12,
             initial_damping: 1e-3,
+            merit_tolerance: 0.0,
+            scaled_damping: false,
             deadline: None,
             progress: None,
         }
@@ -500,6 +514,7 @@ impl NonlinearOptions {
         check_armijo(self.armijo)?;
         check_divergence_factor(self.divergence_factor)?;
         check_initial_damping(self.initial_damping)?;
+        check_merit_tolerance(self.merit_tolerance)?;
         Ok(())
     }
 }
@@ -660,6 +675,18 @@ fn check_initial_damping(v: f64) -> Result<f64, NonlinearError> {
     }
 }
 
+fn check_merit_tolerance(v: f64) -> Result<f64, NonlinearError> {
+    if v.is_finite() && (0.0..1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(invalid(
+            "merit_tolerance",
+            v,
+            "must be finite and in [0, 1)",
+        ))
+    }
+}
+
 // ---------------------------------------------------------------------------------------------
 // Shared numerics
 // ---------------------------------------------------------------------------------------------
@@ -780,6 +807,16 @@ fn converged_status(state: &NonlinearState, tolerance: f64) -> TerminationStatus
 
 fn max_diag(a: &DMatrix<f64>) -> f64 {
     a.diagonal().iter().fold(0.0f64, |m, d| m.max(*d))
+}
+
+/// Solves `(A + μ (I + diag A)) h = −g` by Cholesky (Marquardt's scaling); `None` if not SPD or non-finite.
+fn scaled_solve(a: &DMatrix<f64>, g: &DVector<f64>, mu: f64) -> Option<DVector<f64>> {
+    let mut m = a.clone();
+    for i in 0..m.nrows() {
+        m[(i, i)] += mu * (1.0 + a[(i, i)]);
+    }
+    let h = m.cholesky()?.solve(&(-g));
+    all_finite(&h).then_some(h)
 }
 
 /// Solves `(A + μI) h = −g` by Cholesky; `None` if not SPD or the result is non-finite.
@@ -951,6 +988,8 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
             let solver = LevenbergMarquardt::new()
                 .with_tolerance(options.tolerance)?
                 .with_initial_damping(options.initial_damping)?
+                .with_merit_tolerance(options.merit_tolerance)?
+                .with_scaled_damping(options.scaled_damping)
                 .with_deadline(options.deadline);
             run(problem, x0, solver, options)
         }
