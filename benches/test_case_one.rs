@@ -1,6 +1,7 @@
 //! Criterion benchmark: smooth plants solved by multiple shooting from the default guess, with
-//! the default fast path (coarse to fine, loose Jacobians) and without it (`*_exact_jacobians`,
-//! `fast_path: None`) in the same run:
+//! the default options (`fast_path: None`: Newton at the full tolerances, Jacobians as accurate
+//! as the residuals) and with the opt-in fast path (`*_fast_path`, coarse to fine, loose
+//! Jacobians) in the same run:
 //!
 //! * `nominal`: test case I, the nominal plan;
 //! * `robust_direct`: the desensitized plan straight from the default guess;
@@ -17,7 +18,7 @@ use desens::cases::mass_spring;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::robust::{RobustOptions, solve_robust};
-use desens::shooting::{Guess, MultipleShooting, ShootingOptions};
+use desens::shooting::{FastPath, Guess, MultipleShooting, ShootingOptions};
 use std::hint::black_box;
 
 #[path = "common/smooth_plants.rs"]
@@ -41,8 +42,8 @@ fn plant_rows<P: Plant + Clone>(
 
 fn bench(c: &mut Criterion) {
     let solver = MultipleShooting::default();
-    let exact = MultipleShooting::new(ShootingOptions {
-        fast_path: None,
+    let fast = MultipleShooting::new(ShootingOptions {
+        fast_path: Some(FastPath::default()),
         ..Default::default()
     })
     .expect("valid");
@@ -50,7 +51,7 @@ fn bench(c: &mut Criterion) {
     let robust = mass_spring::problem(true).expect("test case I is valid");
     let mut group = c.benchmark_group("test_case_one");
     group.sample_size(20);
-    for (suffix, s) in [("", &solver), ("_exact_jacobians", &exact)] {
+    for (suffix, s) in [("", &solver), ("_fast_path", &fast)] {
         group.bench_function(format!("nominal{suffix}"), |b| {
             b.iter(|| black_box(s.solve(&nominal, &Guess::Default).expect("solves")))
         });

@@ -1,5 +1,6 @@
 //! Medians of repeated solves from the default guess by multiple shooting, with the default
-//! fast path and without it (`fast_path: None`) in the same run: test case I, the README
+//! options (`fast_path: None`) and with the opt-in coarse-to-fine fast path
+//! (`fast_path: Some(FastPath::default())`) in the same run: test case I, the README
 //! oscillator and a 4-state two-mass plant, nominal and robust chain (`solve_robust`).
 //!
 //! `cargo run --release --example solve_timing -- [repeats] [--scipy]`: with `--scipy` it also
@@ -9,7 +10,7 @@ use desens::cases::mass_spring;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::robust::{RobustOptions, solve_robust};
-use desens::shooting::{Guess, MultipleShooting, ShootingOptions};
+use desens::shooting::{FastPath, Guess, MultipleShooting, ShootingOptions};
 use std::time::Instant;
 
 #[path = "../benches/common/smooth_plants.rs"]
@@ -66,22 +67,22 @@ fn time<P: Plant + Clone>(
 }
 
 /// `--only CASE`: `repeats` solves of one case of test case I and nothing else (for
-/// instruction counts under callgrind). CASE is `nominal`, `robust`, `nominal-exact` or
-/// `robust-exact` (the last two with `fast_path: None`).
-fn only(case: &str, repeats: usize, fast: &MultipleShooting, exact: &MultipleShooting) {
+/// instruction counts under callgrind). CASE is `nominal`, `robust` (default options),
+/// `nominal-fast` or `robust-fast` (the opt-in fast path).
+fn only(case: &str, repeats: usize, exact: &MultipleShooting, fast: &MultipleShooting) {
     let robust = mass_spring::problem(true).expect("valid");
     let nominal = robust.nominal();
     for _ in 0..repeats {
         let cost = match case {
-            "nominal" => fast.solve(&nominal, &Guess::Default).expect("solves").cost,
-            "nominal-exact" => exact.solve(&nominal, &Guess::Default).expect("solves").cost,
-            "robust" => {
+            "nominal" => exact.solve(&nominal, &Guess::Default).expect("solves").cost,
+            "nominal-fast" => fast.solve(&nominal, &Guess::Default).expect("solves").cost,
+            "robust-fast" => {
                 solve_robust(&robust, fast, &RobustOptions::default())
                     .expect("solves")
                     .robust
                     .cost
             }
-            "robust-exact" => {
+            "robust" => {
                 solve_robust(&robust, exact, &RobustOptions::default())
                     .expect("solves")
                     .robust
@@ -101,44 +102,61 @@ fn main() {
         .unwrap_or(11)
         .max(1);
     let scipy = args.iter().any(|a| a == "--scipy");
-    let fast = MultipleShooting::default();
-    let exact = MultipleShooting::new(ShootingOptions {
-        fast_path: None,
+    // The default options (no fast path) and the opt-in coarse-to-fine fast path.
+    let exact = MultipleShooting::default();
+    let fast = MultipleShooting::new(ShootingOptions {
+        fast_path: Some(FastPath::default()),
         ..Default::default()
     })
     .expect("valid");
     if let Some(i) = args.iter().position(|a| a == "--only") {
         let case = args.get(i + 1).map(String::as_str).unwrap_or("robust");
-        only(case, repeats, &fast, &exact);
+        only(case, repeats, &exact, &fast);
         return;
     }
     let case_one = mass_spring::problem(true).expect("valid");
-    let (n_fast, r_fast) = time("test case I", &case_one, repeats, &fast);
-    let (n_exact, r_exact) = time("test case I (no fast)", &case_one, repeats, &exact);
+    let (n_exact, r_exact) = time("test case I", &case_one, repeats, &exact);
+    let (n_fast, r_fast) = time("test case I (fast path)", &case_one, repeats, &fast);
     println!(
-        "same-run ratios, no fast path / fast path: nominal {:.2}x, robust chain {:.2}x",
+        "same-run ratios, default / fast path: nominal {:.2}x, robust chain {:.2}x",
         n_exact / n_fast,
         r_exact / r_fast
     );
     let osc = smooth_plants::oscillator();
-    time("oscillator", &osc, repeats, &fast);
-    time("oscillator (no fast)", &osc, repeats, &exact);
+    time("oscillator", &osc, repeats, &exact);
+    time("oscillator (fast path)", &osc, repeats, &fast);
     let two = smooth_plants::two_mass();
-    time("two-mass", &two, repeats, &fast);
-    time("two-mass (no fast)", &two, repeats, &exact);
+    time("two-mass", &two, repeats, &exact);
+    time("two-mass (fast path)", &two, repeats, &fast);
     if scipy {
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/scipy_reference.py");
+        let mut scipy_ms = None;
         match std::process::Command::new("python3")
             .arg(script)
             .arg(repeats.to_string())
-            .arg(r_fast.to_string())
-            .status()
+            .arg(r_exact.to_string())
+            .output()
         {
-            Ok(s) if s.success() => {}
+            Ok(o) if o.status.success() => {
+                let text = String::from_utf8_lossy(&o.stdout);
+                print!("{text}");
+                // "... median 532.06 ms over 11 ..."
+                scipy_ms = text
+                    .split("median ")
+                    .nth(1)
+                    .and_then(|rest| rest.split(" ms").next())
+                    .and_then(|v| v.trim().parse::<f64>().ok());
+            }
             other => eprintln!("scipy reference did not run ({other:?}); needs scipy, numpy"),
         }
+        if let Some(ms) = scipy_ms {
+            println!(
+                "scipy / desens (robust chain with the fast path, same run): {:.1}x",
+                ms / r_fast
+            );
+        }
         // desens again after scipy, so load drift shows.
-        let (_, again) = time("test case I (again)", &case_one, repeats, &fast);
-        println!("desens robust chain before / after scipy: {r_fast:.3} / {again:.3} ms");
+        let (_, again) = time("test case I (again)", &case_one, repeats, &exact);
+        println!("desens robust chain before / after scipy: {r_exact:.3} / {again:.3} ms");
     }
 }

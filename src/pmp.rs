@@ -30,6 +30,8 @@ use num_dual::Dual;
 use smallvec::SmallVec;
 use std::cell::{Ref, RefCell};
 
+mod fixed;
+
 /// Inline buffer used in the hot evaluation loops.
 pub(crate) type Buf<T> = SmallVec<[T; 8]>;
 
@@ -373,8 +375,12 @@ impl<P: Plant> HamiltonianSystem<P> {
         let max_steps = if self.quadratic { 1 } else { 30 };
         let mut residual = f64::INFINITY;
         let mut hess: Buf<f64> = SmallVec::new();
+        // The LU factors of `hess`, when the last Newton step factored the final `hess`.
+        let mut factored: Option<(Buf<f64>, Buf<usize>)> = None;
         for step in 0..=max_steps {
-            self.hamiltonian_control_gradient(t, z, lambda, &u, &mut g);
+            if !self.control_gradient_fixed(t, z, lambda, &u, &mut g) {
+                self.hamiltonian_control_gradient(t, z, lambda, &u, &mut g);
+            }
             residual = g.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
             if !residual.is_finite() {
                 return Err(PmpError::NonFinite { time: t });
@@ -403,11 +409,13 @@ impl<P: Plant> HamiltonianSystem<P> {
             {
                 return Err(PmpError::LegendreClebsch { time: t });
             }
+            factored = Some((a, pivots));
             let dmax = delta.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
             for a in 0..m {
                 u[a] += delta[a];
             }
             if self.quadratic {
+                // `factored` is the factorization of the final `hess` (independent of u).
                 // One exact step; the Hessian is independent of u.
                 residual = 0.0;
                 break;
@@ -415,6 +423,8 @@ impl<P: Plant> HamiltonianSystem<P> {
             if dmax <= 1e-14 * scale {
                 break;
             }
+            // The next step evaluates a new Hessian.
+            factored = None;
         }
         if !self.quadratic
             && residual > 1e-8 * (1.0 + u.iter().fold(0.0_f64, |a, v| a.max(v.abs())))
@@ -427,11 +437,17 @@ impl<P: Plant> HamiltonianSystem<P> {
         }
         // H_uu⁻¹ column by column.
         buf!(huu_inv: f64 = [0.0; m * m]);
-        let mut lu = hess.clone();
-        buf!(pivots: usize = [0; m]);
-        if lu_factor(&mut lu, &mut pivots, m).is_err() {
-            return Err(PmpError::LegendreClebsch { time: t });
-        }
+        let (lu, pivots) = match factored {
+            Some(f) => f,
+            None => {
+                let mut lu = hess.clone();
+                buf!(pivots: usize = [0; m]);
+                if lu_factor(&mut lu, &mut pivots, m).is_err() {
+                    return Err(PmpError::LegendreClebsch { time: t });
+                }
+                (lu, pivots)
+            }
+        };
         for col in 0..m {
             buf!(e: f64 = [0.0; m]);
             e[col] = 1.0;
@@ -482,7 +498,9 @@ impl<P: Plant> HamiltonianSystem<P> {
     pub fn field(&self, t: f64, y: &[f64], out: &mut [f64]) -> Result<(), PmpError> {
         check_length("G(t, y)", self.dimension(), out.len())?;
         let cp = self.control_point(t, y)?;
-        self.field_with_control(t, y, &cp.u, out);
+        if !self.field_fixed(t, y, &cp.u, out) {
+            self.field_with_control(t, y, &cp.u, out);
+        }
         if out.iter().any(|v| !v.is_finite()) {
             return Err(PmpError::NonFinite { time: t });
         }
@@ -517,7 +535,9 @@ impl<P: Plant> HamiltonianSystem<P> {
             ud[a].eps = du;
         }
         buf!(od: Dual<f64> = [Dual::from_re(0.0); 2 * nz]);
-        self.field_with_control(t, &yd, &ud, &mut od);
+        if !self.field_fixed(t, &yd, &ud, &mut od) {
+            self.field_with_control(t, &yd, &ud, &mut od);
+        }
         for (o, d) in out.iter_mut().zip(&od) {
             *o = d.eps;
         }
@@ -542,13 +562,15 @@ impl<P: Plant> HamiltonianSystem<P> {
         let Some(jp) = cache.as_ref() else {
             return Err(PmpError::NonFinite { time: t });
         };
+        // Column by column (the storage order); each entry accumulates over the columns in
+        // the same order as a row-by-row dot product.
         let d = jp.jac.nrows();
-        for (r, o) in out.iter_mut().enumerate().take(d) {
-            let mut s = 0.0;
-            for (c, vc) in v.iter().enumerate().take(d) {
-                s += jp.jac[(r, c)] * vc;
+        let out = &mut out[..d];
+        out.fill(0.0);
+        for (col, &vc) in jp.jac.as_slice().chunks_exact(d).zip(v) {
+            for (o, &a) in out.iter_mut().zip(col) {
+                *o += a * vc;
             }
-            *o = s;
         }
         Ok(())
     }
@@ -575,15 +597,24 @@ impl<P: Plant> HamiltonianSystem<P> {
             }
         }
         let cp = self.control_point(t, y)?;
-        let jac = self.compute_field_jacobian(t, y, &cp);
-        if jac.iter().any(|v| !v.is_finite()) {
+        let mut cache = self.jacobian_cache.borrow_mut();
+        // The cached point's buffers are reused: no allocation per evaluation.
+        let jp = cache.get_or_insert_with(|| JacobianPoint {
+            t: f64::NAN,
+            y: Vec::new(),
+            jac: DMatrix::zeros(0, 0),
+        });
+        // Invalid (t = NaN never matches) until the new Jacobian is complete and finite.
+        jp.t = f64::NAN;
+        if !self.field_jacobian_fixed(t, y, &cp, &mut jp.jac) {
+            jp.jac = self.compute_field_jacobian(t, y, &cp);
+        }
+        if jp.jac.iter().any(|v| !v.is_finite()) {
             return Err(PmpError::NonFinite { time: t });
         }
-        *self.jacobian_cache.borrow_mut() = Some(JacobianPoint {
-            t,
-            y: y.to_vec(),
-            jac,
-        });
+        jp.t = t;
+        jp.y.clear();
+        jp.y.extend_from_slice(y);
         Ok(())
     }
 
