@@ -1,7 +1,7 @@
 //! Criterion benchmark: smooth plants solved by multiple shooting from the default guess, with
-//! the default options (`fast_path: None`: Newton at the full tolerances, Jacobians as accurate
-//! as the residuals) and with the opt-in fast path (`*_fast_path`, coarse to fine, loose
-//! Jacobians) in the same run:
+//! `fast_path: None` (Newton at the full tolerances, Jacobians as accurate as the residuals)
+//! and with the default options (`*_fast_path`: coarse to fine, loose Jacobians) in the same
+//! run:
 //!
 //! * `nominal`: test case I, the nominal plan;
 //! * `robust_direct`: the desensitized plan straight from the default guess;
@@ -18,7 +18,7 @@ use desens::cases::mass_spring;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::robust::{RobustOptions, solve_robust};
-use desens::shooting::{FastPath, Guess, MultipleShooting, ShootingOptions};
+use desens::shooting::{Guess, MultipleShooting, ShootingOptions};
 use std::hint::black_box;
 
 #[path = "common/smooth_plants.rs"]
@@ -41,12 +41,12 @@ fn plant_rows<P: Plant + Clone>(
 }
 
 fn bench(c: &mut Criterion) {
-    let solver = MultipleShooting::default();
-    let fast = MultipleShooting::new(ShootingOptions {
-        fast_path: Some(FastPath::default()),
+    let solver = MultipleShooting::new(ShootingOptions {
+        fast_path: None,
         ..Default::default()
     })
     .expect("valid");
+    let fast = MultipleShooting::default();
     let nominal = mass_spring::problem(false).expect("test case I is valid");
     let robust = mass_spring::problem(true).expect("test case I is valid");
     let mut group = c.benchmark_group("test_case_one");
@@ -67,9 +67,9 @@ fn bench(c: &mut Criterion) {
         &mut group,
         "oscillator",
         &smooth_plants::oscillator(),
-        &solver,
+        &fast,
     );
-    plant_rows(&mut group, "two_mass", &smooth_plants::two_mass(), &solver);
+    plant_rows(&mut group, "two_mass", &smooth_plants::two_mass(), &fast);
     group.finish();
 }
 

@@ -14,7 +14,7 @@
 //! `docs/cart_friction.md`). When it fails, the robust plan is the direct method's, and the
 //! example says so, on the terminal and in `summary.json` (`robust.method`, `robust.note`).
 
-mod common;
+use desens_examples as common;
 
 use desens::cases::cart_friction::{
     self, CartFriction, FINAL_TIME, direct_nominal, direct_options, direct_robust,

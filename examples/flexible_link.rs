@@ -5,7 +5,7 @@
 //! sweep over `c ∈ [1, 9]` on the exact plant with stiction, `∂E/∂c`, spectra and SVG figures.
 //! `--smoothed-robust` adds the robust smoothed-friction ε-chain (slow: 6–11 min on 2 cores).
 
-mod common;
+use desens_examples as common;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = common::out_dir("results/flexible_link");

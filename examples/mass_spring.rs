@@ -4,7 +4,7 @@
 //! writes `summary.json`, CSV trajectories of both plans, the residual-vibration sweep over
 //! `k ∈ [0.3, 1.7]` and SVG figures.
 
-mod common;
+use desens_examples as common;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = common::out_dir("results/mass_spring");

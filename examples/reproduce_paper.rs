@@ -6,7 +6,7 @@
 //! and evaluated on the event-driven plant with stiction); see `docs/paper-reproduction.md`.
 //! Progress goes to stderr, the findings to stdout.
 
-mod common;
+use desens_examples as common;
 
 use std::time::Instant;
 

@@ -1,6 +1,7 @@
 //! Medians of repeated solves from the default guess by multiple shooting, with the default
-//! options (`fast_path: None`) and with the opt-in coarse-to-fine fast path
-//! (`fast_path: Some(FastPath::default())`) in the same run: test case I, the README
+//! options (the coarse-to-fine fast path, `fast_path: Some(FastPath::default())`) and with
+//! Newton at the full tolerances and exact Jacobians (`fast_path: None`) in the same run:
+//! test case I, the README
 //! oscillator and a 4-state two-mass plant, nominal and robust chain (`solve_robust`).
 //!
 //! `cargo run --release --example solve_timing -- [repeats] [--scipy]`: with `--scipy` it also
@@ -10,7 +11,7 @@ use desens::cases::mass_spring;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::robust::{RobustOptions, solve_robust};
-use desens::shooting::{FastPath, Guess, MultipleShooting, ShootingOptions};
+use desens::shooting::{Guess, MultipleShooting, ShootingOptions};
 use std::time::Instant;
 
 #[path = "../benches/common/smooth_plants.rs"]
@@ -68,7 +69,8 @@ fn time<P: Plant + Clone>(
 
 /// `--only CASE`: `repeats` solves of one case of test case I and nothing else (for
 /// instruction counts under callgrind). CASE is `nominal`, `robust` (default options),
-/// `nominal-fast` or `robust-fast` (the opt-in fast path).
+/// `nominal-fast` or `robust-fast` (the default fast path); `nominal` and `robust` run
+/// without it.
 fn only(case: &str, repeats: usize, exact: &MultipleShooting, fast: &MultipleShooting) {
     let robust = mass_spring::problem(true).expect("valid");
     let nominal = robust.nominal();
@@ -102,31 +104,32 @@ fn main() {
         .unwrap_or(11)
         .max(1);
     let scipy = args.iter().any(|a| a == "--scipy");
-    // The default options (no fast path) and the opt-in coarse-to-fine fast path.
-    let exact = MultipleShooting::default();
-    let fast = MultipleShooting::new(ShootingOptions {
-        fast_path: Some(FastPath::default()),
+    // Newton at the full tolerances with exact Jacobians, and the default options (the
+    // coarse-to-fine fast path).
+    let exact = MultipleShooting::new(ShootingOptions {
+        fast_path: None,
         ..Default::default()
     })
     .expect("valid");
+    let fast = MultipleShooting::default();
     if let Some(i) = args.iter().position(|a| a == "--only") {
         let case = args.get(i + 1).map(String::as_str).unwrap_or("robust");
         only(case, repeats, &exact, &fast);
         return;
     }
     let case_one = mass_spring::problem(true).expect("valid");
-    let (n_exact, r_exact) = time("test case I", &case_one, repeats, &exact);
+    let (n_exact, r_exact) = time("test case I (no fast path)", &case_one, repeats, &exact);
     let (n_fast, r_fast) = time("test case I (fast path)", &case_one, repeats, &fast);
     println!(
-        "same-run ratios, default / fast path: nominal {:.2}x, robust chain {:.2}x",
+        "same-run ratios, no fast path / default (fast path): nominal {:.2}x, robust chain {:.2}x",
         n_exact / n_fast,
         r_exact / r_fast
     );
     let osc = smooth_plants::oscillator();
-    time("oscillator", &osc, repeats, &exact);
+    time("oscillator (no fast path)", &osc, repeats, &exact);
     time("oscillator (fast path)", &osc, repeats, &fast);
     let two = smooth_plants::two_mass();
-    time("two-mass", &two, repeats, &exact);
+    time("two-mass (no fast path)", &two, repeats, &exact);
     time("two-mass (fast path)", &two, repeats, &fast);
     if scipy {
         let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/scipy_reference.py");

@@ -139,12 +139,9 @@ pub struct ShootingOptions {
     /// Control the integration error of the variational equations too (default `false`: the
     /// Jacobian only steers Newton, the residual is always integrated to full accuracy).
     pub jacobian_error_control: bool,
-    /// The coarse-to-fine recipe of [`MultipleShooting::solve`] (opt-in: `Some(FastPath::default())`,
-    /// see [`FastPath`]); `None` (the default) runs Newton at the full tolerances with Jacobians
-    /// integrated as accurately as the residuals. Not yet the default: with its loose
-    /// Jacobians Newton stops just inside the tolerance instead of well below it, and the
-    /// check `λ(t0) = ∂J*/∂x0` by central differences of warm-started solves then misses by
-    /// 6.5e-6 relative (1e-6 is asserted).
+    /// The coarse-to-fine recipe of [`MultipleShooting::solve`] (default
+    /// `Some(FastPath::default())`, see [`FastPath`]); `None` runs Newton at the full
+    /// tolerances with Jacobians integrated as accurately as the residuals.
     pub fast_path: Option<FastPath>,
 }
 
@@ -155,7 +152,7 @@ impl Default for ShootingOptions {
             integrator: IntegratorOptions::default(),
             nonlinear: NonlinearOptions::default(),
             jacobian_error_control: false,
-            fast_path: None,
+            fast_path: Some(FastPath::default()),
         }
     }
 }
@@ -951,7 +948,11 @@ impl MultipleShooting {
             integrator.clone(),
             loose.then_some(jacobian),
         );
-        let outcome = run_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear);
+        let outcome = if loose {
+            polished_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear)
+        } else {
+            run_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear)
+        };
         let converged =
             matches!(&outcome, Ok(o) if o.termination == nonlinear::Termination::Converged);
         if converged || !(loose || from_coarse) {
@@ -1002,6 +1003,55 @@ fn run_newton<P: Plant>(
     let linear = BandedSolve::for_shooting(system.problem.dimension());
     nonlinear::solve_with_linear_solver(system, x0, options, linear)
         .map_err(|e| system.take_failure().unwrap_or(ShootingError::Nonlinear(e)))
+}
+
+/// How far below the requested tolerance Newton with approximate (loose) Jacobians iterates.
+///
+/// Exact Newton converges quadratically: the step that first meets `‖r‖∞ ≤ tolerance` usually
+/// lands many orders below it, and quantities derived from the solution (the cost, `λ(t0)`)
+/// carry that accuracy. With a Jacobian of relative error `δ` the convergence is linear with
+/// factor ≈ `δ` and the first iterate inside the tolerance sits just inside it; a cost of
+/// `O(100)` then moves by `O(1e-8)`. One more step (a residual and a loose Jacobian, the
+/// cheapest iteration there is) restores the accuracy of exact Newton.
+const POLISH_FACTOR: f64 = 1e-3;
+
+/// At most this many polishing steps follow convergence with approximate Jacobians.
+const POLISH_STEPS: u64 = 2;
+
+/// [`run_newton`] for a system with approximate Jacobians: Newton to the requested tolerance,
+/// then at most [`POLISH_STEPS`] more steps towards `POLISH_FACTOR × tolerance` from there (a
+/// separate run, so a polish that stalls in the integration noise costs two steps at most and
+/// never loses the converged iterate).
+fn polished_newton<P: Plant>(
+    system: &ShootingSystem<'_, P>,
+    x0: DVector<f64>,
+    options: &NonlinearOptions,
+) -> Result<nonlinear::NonlinearOutcome, ShootingError> {
+    let first = run_newton(system, x0, options)?;
+    if first.termination != nonlinear::Termination::Converged || first.iterations == 0 {
+        return Ok(first);
+    }
+    let tight = NonlinearOptions {
+        tolerance: options.tolerance * POLISH_FACTOR,
+        max_iterations: POLISH_STEPS,
+        ..options.clone()
+    };
+    let polish = match run_newton(system, first.x.clone(), &tight) {
+        Ok(p) if p.residual_norm <= first.residual_norm => p,
+        // A failed or worse polish keeps the converged iterate.
+        _ => return Ok(first),
+    };
+    let mut log = first.log;
+    log.extend(polish.log);
+    Ok(nonlinear::NonlinearOutcome {
+        iterations: first.iterations + polish.iterations,
+        residual_evaluations: first.residual_evaluations + polish.residual_evaluations,
+        jacobian_evaluations: first.jacobian_evaluations + polish.jacobian_evaluations,
+        initial_residual_norm: first.initial_residual_norm,
+        termination: nonlinear::Termination::Converged,
+        log,
+        ..polish
+    })
 }
 
 #[cfg(test)]

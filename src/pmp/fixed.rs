@@ -17,7 +17,8 @@
 //!   with `H_ww = L_ww + Σᵢ λᵢ (Fᵢ)_ww`.
 //!
 //! Padding slots (when `K` exceeds the dimension) carry zero derivatives. Dimensions beyond the
-//! largest bucket fall back to the scalar passes. The forward-mode product `G_y v` runs the
+//! largest bucket fall back to the scalar passes (the field and `H_u` passes beyond `N = 2`,
+//! see [`MAX_FIELD`]). The forward-mode product `G_y v` runs the
 //! field pass on `DualSVec<Dual64, K>` (the direction in the inner dual).
 
 use super::{ControlPoint, HamiltonianSystem};
@@ -25,8 +26,12 @@ use crate::plant::{Plant, Scalar};
 use nalgebra::{Const, DMatrix, SMatrix};
 use num_dual::{Derivative, Dual, Dual2Vec, DualNum, DualVec};
 
-/// Largest augmented dimension `N` of the fixed-size field pass.
-pub(super) const MAX_FIELD: usize = 16;
+/// Largest augmented dimension `N` of the fixed-size field pass. Beyond `N = 2` the scalar
+/// passes are as fast or faster in CPU time (measured on the robust test case I, `N = 4`: the
+/// fixed pass executed fewer instructions but took about 18 % more time, through num-dual's
+/// `Option`-wrapped vector derivatives), so only the smallest bucket is compiled: every bucket
+/// is a monomorphization of the plant's dynamics per plant, and the build time is the cost.
+pub(super) const MAX_FIELD: usize = 2;
 /// Largest `N + m` of the fixed-size Jacobian pass.
 pub(super) const MAX_JACOBIAN: usize = 9;
 
@@ -53,10 +58,7 @@ impl<P: Plant> HamiltonianSystem<P> {
     /// untouched) when `N` exceeds [`MAX_FIELD`].
     pub(super) fn field_fixed<B: Scalar>(&self, t: f64, y: &[B], u: &[B], out: &mut [B]) -> bool {
         match self.augmented_states() {
-            0..=2 => self.field_k::<B, 2>(t, y, u, out),
-            3..=4 => self.field_k::<B, 4>(t, y, u, out),
-            5..=8 => self.field_k::<B, 8>(t, y, u, out),
-            9..=MAX_FIELD => self.field_k::<B, MAX_FIELD>(t, y, u, out),
+            0..=MAX_FIELD => self.field_k::<B, MAX_FIELD>(t, y, u, out),
             _ => return false,
         }
         true
@@ -102,8 +104,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         }
         match self.m {
             1 => self.control_gradient_k::<1>(t, z, lambda, u, out),
-            2 => self.control_gradient_k::<2>(t, z, lambda, u, out),
-            3..=4 => self.control_gradient_k::<4>(t, z, lambda, u, out),
+            2..=4 => self.control_gradient_k::<4>(t, z, lambda, u, out),
             _ => return false,
         }
         true
@@ -151,8 +152,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         match self.augmented_states() + self.m {
             0..=3 => self.field_jacobian_k::<3>(t, y, cp, jac),
             4..=5 => self.field_jacobian_k::<5>(t, y, cp, jac),
-            6 => self.field_jacobian_k::<6>(t, y, cp, jac),
-            7..=MAX_JACOBIAN => self.field_jacobian_k::<MAX_JACOBIAN>(t, y, cp, jac),
+            6..=MAX_JACOBIAN => self.field_jacobian_k::<MAX_JACOBIAN>(t, y, cp, jac),
             _ => return false,
         }
         true
@@ -305,26 +305,35 @@ mod tests {
             let v = point(d, shift + 0.4);
             let t = 0.3;
             let cp = system.solve_control(t, &y).expect("regular point");
-            let mut fixed = vec![0.0; d];
-            assert!(system.field_fixed(t, &y, &cp.u, &mut fixed));
-            let mut scalar = vec![0.0; d];
-            system.field_with_control(t, &y, &cp.u, &mut scalar);
-            let e = rel(&fixed, &scalar);
-            assert!(e < 1e-14, "field differs by {e:e}");
-
             let nz = system.augmented_states();
+            // The fixed field and `H_u` passes exist for `N ≤ MAX_FIELD` only.
+            let small = nz <= MAX_FIELD;
+            let mut fixed = vec![0.0; d];
+            assert_eq!(system.field_fixed(t, &y, &cp.u, &mut fixed), small);
+            if small {
+                let mut scalar = vec![0.0; d];
+                system.field_with_control(t, &y, &cp.u, &mut scalar);
+                let e = rel(&fixed, &scalar);
+                assert!(e < 1e-14, "field differs by {e:e}");
+            }
+
             // Away from u* (where ∂H/∂u vanishes).
             let u: Vec<f64> = cp.u.iter().map(|v| v + 0.3).collect();
             let mut g_fixed = vec![0.0; system.controls()];
-            assert!(system.control_gradient_fixed(t, &y[..nz], &y[nz..], &u, &mut g_fixed));
-            let mut g_scalar = vec![0.0; system.controls()];
-            system.hamiltonian_control_gradient(t, &y[..nz], &y[nz..], &u, &mut g_scalar);
-            assert!(
-                g_scalar.iter().any(|g| g.abs() > 1e-3),
-                "H_u is not trivial"
+            assert_eq!(
+                system.control_gradient_fixed(t, &y[..nz], &y[nz..], &u, &mut g_fixed),
+                small
             );
-            let e = rel(&g_fixed, &g_scalar);
-            assert!(e < 1e-14, "H_u differs by {e:e}");
+            if small {
+                let mut g_scalar = vec![0.0; system.controls()];
+                system.hamiltonian_control_gradient(t, &y[..nz], &y[nz..], &u, &mut g_scalar);
+                assert!(
+                    g_scalar.iter().any(|g| g.abs() > 1e-3),
+                    "H_u is not trivial"
+                );
+                let e = rel(&g_fixed, &g_scalar);
+                assert!(e < 1e-14, "H_u differs by {e:e}");
+            }
 
             let mut jac = DMatrix::zeros(0, 0);
             assert!(system.field_jacobian_fixed(t, &y, &cp, &mut jac));
@@ -348,7 +357,8 @@ mod tests {
     fn fixed_size_passes_match_the_scalar_passes() {
         let plant = TwoInput;
         let p = plant.nominal_parameters();
-        // N = 2, m = 2 (buckets 2 and 5); N = 4 (4 and 6); N = 6 (8 and 9).
+        // N = 2, m = 2 (field bucket 2, Jacobian bucket 5); N = 4 and N = 6 (scalar field
+        // passes, Jacobian bucket 9).
         for desensitized in [vec![], vec![0], vec![0, 1]] {
             let system = HamiltonianSystem::new(plant.clone(), p.clone(), desensitized);
             check(&system);
@@ -362,7 +372,7 @@ mod tests {
 
     #[test]
     fn dimensions_beyond_the_buckets_fall_back() {
-        // N = 2 · (1 + 8) = 18 > MAX_FIELD: both fixed passes decline.
+        // N = 2 · (1 + 8) = 18 > MAX_FIELD and N + m > MAX_JACOBIAN: both fixed passes decline.
         #[derive(Clone)]
         struct Wide;
         impl Plant for Wide {

@@ -1,4 +1,6 @@
-//! Helpers shared by the examples: command line, CSV and SVG figures.
+//! The code behind desens's examples, compiled once for all of them: test case I
+//! ([`mass_spring`], [`mass_spring_range`]), test case II ([`flexible_link`]), and the helpers
+//! they share (command line, CSV and SVG figures).
 #![allow(dead_code)]
 
 pub mod flexible_link;
