@@ -591,10 +591,11 @@ impl<P: Plant> HamiltonianSystem<P> {
 
     fn ensure_jacobian(&self, t: f64, y: &[f64]) -> Result<(), PmpError> {
         check_length("y = [z, λ]", self.dimension(), y.len())?;
-        if let Some(jp) = self.jacobian_cache.borrow().as_ref() {
-            if jp.t == t && jp.y.as_slice() == y {
-                return Ok(());
-            }
+        if let Some(jp) = self.jacobian_cache.borrow().as_ref()
+            && jp.t == t
+            && jp.y.as_slice() == y
+        {
+            return Ok(());
         }
         let cp = self.control_point(t, y)?;
         let mut cache = self.jacobian_cache.borrow_mut();

@@ -781,8 +781,8 @@ impl MultipleShooting {
             });
         }
         let mut x0 = DVector::zeros(d * kk);
-        for k in 0..kk {
-            let g = guess.at(problem, nodes[k]);
+        for (k, &node) in nodes[..kk].iter().enumerate() {
+            let g = guess.at(problem, node);
             if g.len() != d {
                 return Err(ShootingError::GuessDimension {
                     expected: d,

@@ -168,7 +168,7 @@ impl ExprFrictionPlant {
         };
         let is_force = |v: Var| v == Var::Friction;
         for (i, tree) in plant.trees().iter().enumerate() {
-            if !degree(tree, &is_force).is_some_and(|d| d <= 1) {
+            if degree(tree, &is_force).is_none_or(|d| d > 1) {
                 return Err(ExprError::Friction {
                     field: format!("{prefix}.dynamics[{i}]"),
                     reason: format!(

@@ -383,7 +383,7 @@ pub fn linear_output(text: &str, states: &[String], field: &str) -> Result<Vec<f
     };
     let node =
         fold(parse(text, &resolve).map_err(|(o, cause)| ExprError::at(field, text, o, cause))?);
-    if !super::compile::degree(&node, &|_| true).is_some_and(|d| d <= 1) {
+    if super::compile::degree(&node, &|_| true).is_none_or(|d| d > 1) {
         return Err(ExprError::at(field, text, 0, ExprErrorKind::NotLinear));
     }
     let n = states.len();

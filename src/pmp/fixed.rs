@@ -182,8 +182,8 @@ impl<P: Plant> HamiltonianSystem<P> {
             zd[i] = seed2(z[i], i);
         }
         let mut ud = [zero; K];
-        for c in 0..m {
-            ud[c] = seed2(cp.u[c], nz + c);
+        for (c, udc) in ud[..m].iter_mut().enumerate() {
+            *udc = seed2(cp.u[c], nz + c);
         }
         let mut f = [zero; K];
         self.augmented_dynamics(t, &zd[..nz], &ud[..m], &mut f[..nz]);
@@ -225,9 +225,9 @@ impl<P: Plant> HamiltonianSystem<P> {
             for r in 0..nz {
                 let mut fk = 0.0;
                 let mut hk = 0.0;
-                for a in 0..m {
-                    fk += fu(r, a) * k[a][c];
-                    hk += hww(r, nz + a) * k[a][c];
+                for (a, ka) in k[..m].iter().enumerate() {
+                    fk += fu(r, a) * ka[c];
+                    hk += hww(r, nz + a) * ka[c];
                 }
                 let (top, bottom) = if c < nz {
                     (fz(r, c), hww(r, c))

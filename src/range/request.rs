@@ -200,7 +200,7 @@ where
 {
     let names = first_order_problem.plant().parameter_names();
     let values = first_order_problem.system().parameters();
-    let index = request.validate(&names, &values)?;
+    let index = request.validate(&names, values)?;
     let spec = request.spec();
     let grid = spec.grid(request.grid);
     let options = IntegratorOptions::default();

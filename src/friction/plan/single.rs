@@ -170,7 +170,7 @@ fn moving_arc<P: FrictionPlant + Clone>(
     task: &FrictionTask,
     options: &PlanOptions,
     counters: &mut SolveCounters,
-) -> Result<(Problem<ModePlant<P>>, Solution), FrictionPlanError> {
+) -> Result<SolvedArc<P>, FrictionPlanError> {
     let solver = MultipleShooting::new(options.shooting.clone())?;
     let problem = arc_problem(
         plant,
@@ -197,6 +197,9 @@ fn moving_arc<P: FrictionPlant + Clone>(
     Ok((problem, s))
 }
 
+/// An arc problem with its solution.
+type SolvedArc<P> = (Problem<ModePlant<P>>, Solution);
+
 /// The free-duration nominal arc in `mode`, coarse to fine; `None` when its optimal duration
 /// exceeds the horizon or a solve fails.
 fn free_arc<P: FrictionPlant + Clone>(
@@ -205,7 +208,7 @@ fn free_arc<P: FrictionPlant + Clone>(
     task: &FrictionTask,
     options: &PlanOptions,
     counters: &mut SolveCounters,
-) -> Result<Option<(Problem<ModePlant<P>>, Solution)>, FrictionPlanError> {
+) -> Result<Option<SolvedArc<P>>, FrictionPlanError> {
     let solver = MultipleShooting::new(options.shooting.clone())?;
     let problem = arc_problem(
         plant,
@@ -276,7 +279,7 @@ fn free_arc<P: FrictionPlant + Clone>(
     };
     counters.add(&s.counters);
     let duration = s.state(0.0)[task.xf.len()];
-    if !s.converged() || !(duration > 0.0 && duration <= task.tf) {
+    if !(s.converged() && duration > 0.0 && duration <= task.tf) {
         return Ok(None);
     }
     Ok(Some((problem, s)))
