@@ -149,6 +149,9 @@ pub enum SensitivityMethod {
     Events,
 }
 
+/// `(t, x, ρ)`: writes `ρ(t, x)` into the slice (see [`StateResiduals`]).
+pub type StateResidualFn = Arc<dyn Fn(f64, &[f64], &mut [f64]) + Send + Sync>;
+
 /// The state part of the running cost as squares, `L − ½ uᵀ R u = ½ |ρ(t, x)|²`, for plants
 /// whose `√(2 L_r)` is not smooth where it vanishes (see the module docs).
 #[derive(Clone)]
@@ -156,7 +159,7 @@ pub struct StateResiduals {
     /// Number of components of `ρ`.
     pub count: usize,
     /// `ρ(t, x)` into the slice (length [`Self::count`]).
-    pub residuals: Arc<dyn Fn(f64, &[f64], &mut [f64]) + Send + Sync>,
+    pub residuals: StateResidualFn,
 }
 
 impl std::fmt::Debug for StateResiduals {
@@ -701,7 +704,7 @@ impl<P: FrictionPlant + Sync> Jacobian for Inner<'_, '_, P> {
     fn jacobian(&self, x: &DVector<f64>) -> Result<DMatrix<f64>, ArgminError> {
         let base = self.outputs_at(x)?;
         let nx = x.len();
-        let columns: Result<Vec<(DVector<f64>, DVector<f64>)>, DirectError> = (0..nx)
+        let columns = (0..nx)
             .into_par_iter()
             .map(|i| {
                 let mut xp = x.clone();
@@ -712,8 +715,7 @@ impl<P: FrictionPlant + Sync> Jacobian for Inner<'_, '_, P> {
                     (&o.cost - &base.cost) / self.delta,
                 ))
             })
-            .collect();
-        let columns = columns?;
+            .collect::<Result<Vec<(DVector<f64>, DVector<f64>)>, DirectError>>()?;
         let nc = self.eval.constraint_count();
         let sr = self.rho.sqrt();
         let m = self.eval.residual_count;

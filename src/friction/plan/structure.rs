@@ -541,10 +541,7 @@ pub fn refine_structure<P: FrictionPlant + Clone>(
                            modes: &[(ArcMode, ArcMode)],
                            junctions: &[Vec<Junction>],
                            s_w: &[Vec<f64>]|
-         -> Result<
-            (Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>),
-            FrictionPlanError,
-        > {
+         -> Result<HomotopyProblems<P>, FrictionPlanError> {
             homotopy_problems(
                 plant,
                 task,
@@ -652,7 +649,7 @@ fn homotopy_problems<P: FrictionPlant + Clone>(
     modes: &[(ArcMode, ArcMode)],
     junctions: &[Vec<Junction>],
     s_w: &[Vec<f64>],
-) -> Result<(Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>), FrictionPlanError> {
+) -> Result<HomotopyProblems<P>, FrictionPlanError> {
     let last = modes.len().saturating_sub(1);
     let problems = modes
         .iter()
@@ -701,13 +698,16 @@ const MODE_HOMOTOPY_STEPS: StepRule = StepRule {
     max_steps: crate::continuation::MAX_CONTINUATION_STEPS,
 };
 
+/// The arc problems of the mode homotopy at one `h` and their junction rules.
+type HomotopyProblems<P> = (Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>);
+
 /// The arc problems and junction rules of the mode homotopy at `h` (see [`homotopy_problems`]).
 type ProblemsAt<'a, P> = dyn Fn(
         f64,
         &[(ArcMode, ArcMode)],
         &[Vec<Junction>],
         &[Vec<f64>],
-    ) -> Result<(Vec<Problem<ModePlant<P>>>, Vec<Vec<Junction>>), FrictionPlanError>
+    ) -> Result<HomotopyProblems<P>, FrictionPlanError>
     + 'a;
 
 /// The mode homotopy of a split structure as a [`Homotopy`]: every step a multi-arc solve from
