@@ -762,6 +762,11 @@ pub struct ProblemFile {
 
 /// A built problem: one of the [`Case`]s or a plant given as equations.
 #[derive(Clone, Debug)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "every variant is a whole problem (hundreds of bytes); one is built per problem file \
+              and the CLI, the bindings and the tests match the variants by value"
+)]
 pub enum CaseProblem {
     /// Test case I.
     MassSpring(Problem<MassSpring>),

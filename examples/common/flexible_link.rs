@@ -100,7 +100,7 @@ enum AnyPlan {
     /// A direct plan with its nominal trajectory and the two trajectories at `c (1 ± h)` that
     /// give `S` by central differences.
     Direct {
-        plan: DirectPlan,
+        plan: Box<DirectPlan>,
         nominal: Trajectory,
         plus: Trajectory,
         minus: Trajectory,
@@ -116,7 +116,7 @@ impl AnyPlan {
         let plus = plan.simulate(c + h)?.trajectory;
         let minus = plan.simulate(c - h)?.trajectory;
         Ok(AnyPlan::Direct {
-            plan,
+            plan: Box::new(plan),
             nominal,
             plus,
             minus,
