@@ -966,8 +966,8 @@ mod cart {
             r.events[0].time_sensitivity[0],
             -tau / (2.0 * g)
         );
-        for j in 0..2 {
-            assert!((r.sensitivity[(0, j)] - fd[j]).abs() < 1e-7 * fd[j].abs().max(1.0));
+        for (j, &fd_j) in fd.iter().enumerate() {
+            assert!((r.sensitivity[(0, j)] - fd_j).abs() < 1e-7 * fd_j.abs().max(1.0));
         }
         assert!((r.transition[(0, 0)] - fd_h0).abs() < 1e-7);
         assert!((r.events[0].time_sensitivity[0] + tau / (2.0 * g)).abs() < 1e-8);

@@ -150,7 +150,7 @@ fn ad_derivatives_of_an_expression_plant_match_finite_differences() {
     }
     // Second derivative of the running cost in u by nested duals: 2.
     let ud: [Dual<Dual<f64>>; 1] = [Dual::new(Dual::new(0.8, 1.0), Dual::new(1.0, 0.0))];
-    let xd: [Dual<Dual<f64>>; 2] = [Dual::from(Dual::from(0.4)), Dual::from(Dual::from(-0.35))];
+    let xd: [Dual<Dual<f64>>; 2] = [Dual::from(0.4), Dual::from(-0.35)];
     let l = plant.running_cost(t, &xd, &ud);
     assert!((l.eps.eps - 2.0).abs() < 1e-14);
     assert!((plant.terminal_cost(&x) - 0.16 * -0.35).abs() < 1e-15);
@@ -391,7 +391,7 @@ fn random_plant(text: &str) -> Result<ExprPlant, ExprError> {
             controls: vec!["u".into()],
             parameters: vec![("k".into(), 2.0)],
             dynamics: vec![text.into(), "u".into()],
-            running_cost: text.replace('k', "2").into(),
+            running_cost: text.replace('k', "2"),
             terminal_cost: None,
         },
         "plant",
@@ -399,7 +399,7 @@ fn random_plant(text: &str) -> Result<ExprPlant, ExprError> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 300, rng_seed: proptest::test_runner::RngSeed::Fixed(0x5EED_300), ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig { cases: 300, rng_seed: proptest::test_runner::RngSeed::Fixed(0x05EE_D300), ..ProptestConfig::default() })]
 
     #[test]
     fn random_expressions_never_panic(text in expression(), cut in 0usize..200, junk in "[ -~]{0,3}") {
@@ -412,9 +412,9 @@ proptest! {
             if let Ok(plant) = random_plant(&v) {
                 let mut dx = [0.0; 2];
                 plant.dynamics(0.3, &[0.5, -1.5], &[0.25], &[2.0], &mut dx);
-                let mut dd: [Dual<Dual<f64>>; 2] = [Dual::from(Dual::from(0.0)); 2];
-                let xd: [Dual<Dual<f64>>; 2] = [Dual::new(Dual::new(0.5, 1.0), Dual::new(1.0, 0.0)), Dual::from(Dual::from(-1.5))];
-                plant.dynamics(0.3, &xd, &[Dual::from(Dual::from(0.25))], &[Dual::from(Dual::from(2.0))], &mut dd);
+                let mut dd: [Dual<Dual<f64>>; 2] = [Dual::from(0.0); 2];
+                let xd: [Dual<Dual<f64>>; 2] = [Dual::new(Dual::new(0.5, 1.0), Dual::new(1.0, 0.0)), Dual::from(-1.5)];
+                plant.dynamics(0.3, &xd, &[Dual::from(0.25)], &[Dual::from(2.0)], &mut dd);
                 // The AD value is the plain value.
                 // Bit-equal except where the dual evaluates a power through exp(y ln x): to round-off.
                 let (a, b) = (dd[0].re.re, dx[0]);
@@ -422,7 +422,7 @@ proptest! {
                     a == b || (a.is_nan() && b.is_nan()) || (a - b).abs() <= 1e-12 * b.abs().max(1.0),
                     "AD value {a} vs plain {b}"
                 );
-                let _ = plant.running_cost(0.3, &xd, &[Dual::from(Dual::from(0.25))]);
+                let _ = plant.running_cost(0.3, &xd, &[Dual::from(0.25)]);
             }
         }
     }

@@ -475,8 +475,8 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
         sn[2].abs() > 0.1 && sn[3].abs() > 1.0,
         "nominal S(tf) = {sn:?}"
     );
-    for k in 1..4 {
-        assert!(si[k].abs() < 1e-5, "indirect S_{k}(tf) = {:e}", si[k]);
+    for (k, &s) in si.iter().enumerate().skip(1) {
+        assert!(s.abs() < 1e-5, "indirect S_{k}(tf) = {s:e}");
         assert!(
             direct.sensitivity[k].abs() < 1e-6,
             "direct S_{k}(tf) = {:e}",
@@ -514,10 +514,10 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     .expect("differentiates");
     let stick = es.events.last().expect("one stick");
     assert!(stick.time > 1.5 && (stick.time - robust.motion_end()).abs() < 1e-6);
-    for k in 1..4 {
+    for (k, &s_fd) in si.iter().enumerate().skip(1) {
         let s = es.sensitivity[(k, 0)];
         assert!(s.abs() < 1e-7, "S_{k}(tf) by the jump maps = {s:e}");
-        assert!((s - si[k]).abs() < 1e-5);
+        assert!((s - s_fd).abs() < 1e-5);
     }
     assert!((es.sensitivity[(0, 0)] - si[0]).abs() < 1e-6);
     // Without the jump the link would keep a sensitivity c S_θm' in Γ'.
