@@ -719,8 +719,8 @@ pub struct SolverSpec {
     pub collocation: CollocationOptions,
     /// The σ-ramp to the robust plan (shooting with a desensitized problem).
     pub continuation: ContinuationSpec,
-    /// Wall-clock limit of a solve, sweep or continuation [s] (default: none). The `desens`
-    /// tool turns it into the deadline of every Newton iteration
+    /// Wall-clock limit, in seconds, of a solve, sweep or continuation (default: none). The
+    /// `desens` tool turns it into the deadline of every Newton iteration
     /// ([`NonlinearOptions::deadline`], [`CollocationOptions::deadline`]), shooting
     /// integration, continuation step ([`ContinuationOptions::deadline`]) and sweep point,
     /// and ends the run with status 1 and the last iterate written.

@@ -1,16 +1,16 @@
 //! `desens._desens`: the Python extension module of `desens` (pyo3).
 //!
-//! A [`Problem`] is a problem file ([`ProblemFile`], `docs/problem-files.md`) held as data: a
+//! A `Problem` is a problem file ([`ProblemFile`], `docs/problem-files.md`) held as data: a
 //! built-in case or a plant given as equations, whose derivatives all come by AD in the
 //! library. Solving builds the typed problem from it exactly as `desens solve` does, with the
-//! GIL released, and returns a [`Plan`]: the [`Solution`] with the completed problem it solves,
+//! GIL released, and returns a `Plan`: the [`Solution`] with the completed problem it solves,
 //! so that a plan can rebuild its problem anywhere (after unpickling in another process, say)
 //! and evaluate `u*(t)` or feed its control forward to a perturbed plant.
 //!
 //! Errors: invalid input (a bad file, an unknown parameter, an invalid option) raises
 //! `ValueError` with the library's message, which names the field; a file that cannot be read
 //! `OSError`; a solve that does not converge `desens.SolveError`, whose `last_iterate` is the
-//! last iterate as a [`Plan`] (or `None` when the solve broke down without one). A panic of the
+//! last iterate as a `Plan` (or `None` when the solve broke down without one). A panic of the
 //! library comes back as pyo3's `PanicException`, never as a crash of the interpreter.
 
 use desens::analysis::{

@@ -68,7 +68,7 @@ impl Output {
 pub struct ResidualWindow {
     /// The output.
     pub output: Output,
-    /// Length of the window after `tf` [s]; cover at least one period of the slowest mode.
+    /// Length of the window after `tf` \[s\]; cover at least one period of the slowest mode.
     pub duration: f64,
 }
 

@@ -24,7 +24,7 @@ use std::f64::consts::PI;
 pub struct Shaper {
     /// Impulse amplitudes `A_i`.
     pub amplitudes: Vec<f64>,
-    /// Impulse times `t_i` [s], increasing from 0.
+    /// Impulse times `t_i` \[s\], increasing from 0.
     pub times: Vec<f64>,
 }
 
@@ -73,7 +73,7 @@ impl Shaper {
         })
     }
 
-    /// Length of the shaper, `t_N` [s].
+    /// Length of the shaper, `t_N` \[s\].
     pub fn duration(&self) -> f64 {
         self.times.last().copied().unwrap_or(0.0)
     }
@@ -108,13 +108,13 @@ impl Shaper {
 pub struct ShapedReference {
     /// The shaper.
     pub shaper: Shaper,
-    /// Start time `t0` [s].
+    /// Start time `t0` \[s\].
     pub t0: f64,
     /// Initial position.
     pub start: f64,
     /// Final position.
     pub end: f64,
-    /// Duration `T_b` of the base step [s], `≥ 0`.
+    /// Duration `T_b` of the base step \[s\], `≥ 0`.
     pub base_duration: f64,
 }
 

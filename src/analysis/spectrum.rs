@@ -33,11 +33,11 @@ impl Window {
 /// DC bin is the mean.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Spectrum {
-    /// Bin frequencies `k / (L Δt)` [Hz], `k = 0 … L/2` for an FFT of length `L`.
+    /// Bin frequencies `k / (L Δt)` \[Hz\], `k = 0 … L/2` for an FFT of length `L`.
     pub frequencies: Vec<f64>,
     /// Amplitudes, in the unit of the signal.
     pub amplitudes: Vec<f64>,
-    /// Sampling interval `Δt` [s].
+    /// Sampling interval `Δt` \[s\].
     pub sample_interval: f64,
     /// Number of signal samples (before zero padding).
     pub samples: usize,
@@ -46,7 +46,7 @@ pub struct Spectrum {
 }
 
 impl Spectrum {
-    /// Frequency resolution of the record, `1 / (N Δt)` [Hz] (zero padding interpolates between
+    /// Frequency resolution of the record, `1 / (N Δt)` \[Hz\] (zero padding interpolates between
     /// bins but does not refine this).
     pub fn resolution(&self) -> f64 {
         1.0 / (self.samples as f64 * self.sample_interval)

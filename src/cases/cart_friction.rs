@@ -31,10 +31,10 @@ use crate::plant::Scalar;
 /// Parameter names, in the order of every parameter vector.
 pub const PARAMETER_NAMES: [&str; 5] = ["k", "M", "m", "Fc", "Fs"];
 
-/// The horizon of the task [s].
+/// The horizon of the task \[s\].
 pub const FINAL_TIME: f64 = 3.0;
 
-/// The window after `tf` in which the residual vibration is measured [s].
+/// The window after `tf` in which the residual vibration is measured \[s\].
 pub const RESIDUAL_WINDOW: f64 = 10.0;
 
 /// The target state `[x_c, v_c, x_p, v_p]`.
@@ -45,13 +45,13 @@ pub const TARGET: [f64; 4] = [1.0, 0.0, 1.0, 0.0];
 pub struct CartFriction {
     /// Spring stiffness `k` [N/m] (nominal 2).
     pub k: f64,
-    /// Cart mass `M` [kg] (nominal 1).
+    /// Cart mass `M` \[kg\] (nominal 1).
     pub cart_mass: f64,
-    /// Payload mass `m` [kg] (nominal 0.5).
+    /// Payload mass `m` \[kg\] (nominal 0.5).
     pub payload_mass: f64,
-    /// Coulomb friction on the cart `Fc` [N] (nominal 0.4).
+    /// Coulomb friction on the cart `Fc` \[N\] (nominal 0.4).
     pub coulomb: f64,
-    /// Stiction on the cart `Fs` [N] (nominal 0.4).
+    /// Stiction on the cart `Fs` \[N\] (nominal 0.4).
     pub stiction: f64,
 }
 

@@ -87,7 +87,7 @@ pub struct DirectOptions {
     pub desensitize: Desensitize,
     /// Relative step in `c` of the central difference for `S` (default `1e-3`).
     pub c_step: f64,
-    /// Step in the grid values of the forward-difference Jacobian [V] (default `1e-5`).
+    /// Step in the grid values of the forward-difference Jacobian \[V\] (default `1e-5`).
     pub control_step: f64,
     /// Simpson intervals for `∫ (Γ/c₀)²/2`, even, at least 2 (default 400).
     pub cost_samples: usize,
@@ -208,9 +208,9 @@ pub enum DirectError {
 /// A plan of the direct method: a piecewise-linear control on a uniform grid.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DirectPlan {
-    /// End of the horizon [s]; `u = 0` after it.
+    /// End of the horizon \[s\]; `u = 0` after it.
     pub tf: f64,
-    /// The control at the grid nodes `t_i = i tf / N` [V].
+    /// The control at the grid nodes `t_i = i tf / N` \[V\].
     pub controls: Vec<f64>,
     /// `J` on the real plant at the nominal `c`.
     pub cost: f64,

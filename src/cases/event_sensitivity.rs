@@ -67,6 +67,8 @@
 //! * Events that do not change the mode (a tangential touch of `θm' = 0`) do not appear in the
 //!   simulator's switch list; `S` is continuous across them in the limit.
 //!
+//! [`IntegrationError::NonFinite`]: crate::integrate::IntegrationError::NonFinite
+//!
 //! ```
 //! use desens::cases::event_sensitivity::{self, EventKind};
 //! use desens::cases::flexible_link::FlexibleLink;

@@ -144,9 +144,9 @@ impl From<FrictionPlanError> for ExactFrictionError {
 pub struct PlannedArc {
     /// The friction mode on the arc.
     pub mode: Mode,
-    /// Start time [s].
+    /// Start time \[s\].
     pub t_start: f64,
-    /// End time [s].
+    /// End time \[s\].
     pub t_end: f64,
 }
 
@@ -155,9 +155,9 @@ pub struct PlannedArc {
 pub struct SlidingArc {
     /// Forward, backward or stuck.
     pub mode: Mode,
-    /// Start time [s].
+    /// Start time \[s\].
     pub t_start: f64,
-    /// Duration [s].
+    /// Duration \[s\].
     pub duration: f64,
     /// The arc's problem.
     pub problem: Problem<ArcPlant>,
@@ -170,7 +170,7 @@ pub struct SlidingArc {
 pub struct ExactPlan {
     /// The arcs in time order.
     pub arcs: Vec<SlidingArc>,
-    /// End of the horizon [s].
+    /// End of the horizon \[s\].
     pub tf: f64,
     /// `J = Σ ∫ L dt` (the rest costs nothing).
     pub cost: f64,
@@ -223,7 +223,7 @@ impl From<FrictionPlan<FlexibleLink>> for ExactPlan {
 }
 
 impl ExactPlan {
-    /// End of the motion (start of the final rest) [s].
+    /// End of the motion (start of the final rest) \[s\].
     pub fn motion_end(&self) -> f64 {
         self.arcs.last().map_or(0.0, |a| a.t_start + a.duration)
     }
@@ -233,7 +233,7 @@ impl ExactPlan {
         Some((a, ((t - a.t_start) / a.duration).clamp(0.0, 1.0)))
     }
 
-    /// The planned control `u(t)` [V]; `0` on the final rest.
+    /// The planned control `u(t)` \[V\]; `0` on the final rest.
     pub fn control(&self, t: f64) -> f64 {
         match self.locate(t) {
             Some((a, s)) => a.solution.control(&a.problem, s).map_or(f64::NAN, |u| u[0]),

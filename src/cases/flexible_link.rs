@@ -2,7 +2,7 @@
 //! Coulomb friction, defined exactly as in `docs/test-cases.md`.
 //!
 //! Angles are on the link side: `θm` motor, `θt` tip, coupling torque `Γ = c (θm - θt)`. The state
-//! is `x = [θm, θm', Γ, Γ']`, the control the motor voltage `u` [V], and
+//! is `x = [θm, θm', Γ, Γ']`, the control the motor voltage `u` \[V\], and
 //!
 //! ```text
 //! θm'' = -(v/Jm) θm' - Γ/(Jm n²) + (k/(Jm n)) (u - μr σ(θm')),
@@ -122,11 +122,11 @@ impl Friction {
 pub struct FlexibleLink {
     /// Link stiffness `c` [Nm/rad] (nominal 5).
     pub c: f64,
-    /// Coulomb friction `μr`, as the balancing voltage [V] (nominal 0.5).
+    /// Coulomb friction `μr`, as the balancing voltage \[V\] (nominal 0.5).
     pub mu_r: f64,
-    /// Tip mass `m` [kg] (nominal 0.3).
+    /// Tip mass `m` \[kg\] (nominal 0.3).
     pub m: f64,
-    /// Link length `L` [m] (nominal 0.7).
+    /// Link length `L` \[m\] (nominal 0.7).
     pub length: f64,
     /// Motor inertia `Jm` [kg m²] (nominal 2e-4).
     pub jm: f64,

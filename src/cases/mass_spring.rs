@@ -17,7 +17,7 @@ use crate::problem::{Problem, ProblemBuilder};
 pub struct MassSpring {
     /// Nominal stiffness `k` [N/m].
     pub k: f64,
-    /// Nominal mass `m` [kg].
+    /// Nominal mass `m` \[kg\].
     pub m: f64,
 }
 

@@ -302,7 +302,7 @@ impl SmoothedPlan {
         self.solution.cost
     }
 
-    /// The optimal control `u*(t)` [V].
+    /// The optimal control `u*(t)` \[V\].
     pub fn control(&self, t: f64) -> Result<f64, crate::pmp::PmpError> {
         Ok(self.solution.control(&self.problem, t)?[0])
     }

@@ -13,7 +13,7 @@
 //!
 //! State `x = [θm, θm', Γ, Γ']`, parameters in the order of
 //! [`crate::cases::flexible_link::PARAMETER_NAMES`], and the *net drive* `d = u - Γ/(k n)`
-//! [V], the voltage left for the motor once the link's reaction is balanced (the link's holding
+//! \[V\], the voltage left for the motor once the link's reaction is balanced (the link's holding
 //! force, in volts). The plant is in one of three [`Mode`]s:
 //!
 //! | mode | dynamics | leaves it when |
@@ -219,7 +219,7 @@ impl From<HybridError> for StickSlipError {
 pub struct StickSlipSimulation {
     /// `[θm, θm', Γ, Γ']` with dense output; event and breakpoint times appear twice.
     pub trajectory: Trajectory,
-    /// The cumulative works `[W_input, W_coulomb, W_viscous]` [J] at the same times.
+    /// The cumulative works `[W_input, W_coulomb, W_viscous]` \[J\] at the same times.
     pub work: Trajectory,
     /// The mode at `t_start`.
     pub initial_mode: Mode,

@@ -67,6 +67,8 @@ pub struct ContinuationOptions {
     pub deadline: Option<std::time::Instant>,
     /// Told of every step, accepted or rejected ([`ProgressEvent::Continuation`]); default
     /// `None`. Never serialized.
+    ///
+    /// [`ProgressEvent::Continuation`]: crate::nonlinear::ProgressEvent::Continuation
     #[serde(skip)]
     pub progress: Option<ProgressHook>,
 }

@@ -10,11 +10,11 @@
 //! `sin cos tan exp log sqrt abs tanh sinh cosh atan` (one argument), `atan2(y, x)`,
 //! `min(a, b)`, `max(a, b)`, `pow(a, b)` and `sign(a)` (`log` is the natural logarithm; `sign` is
 //! `-1, 0, 1` with zero derivative; `min`, `max` and `abs` take the derivative of the branch
-//! taken). Nothing is ever executed: the text is only parsed ([`parse`]).
+//! taken). Nothing is ever executed: the text is only parsed ([`parse()`]).
 //!
 //! # How it is evaluated
 //!
-//! 1. **Parse** ([`parse`]): a recursive-descent parser turns the text into a tree, resolving
+//! 1. **Parse** ([`mod@parse`]): a recursive-descent parser turns the text into a tree, resolving
 //!    every name to a state, control, parameter or `t` and checking every function's argument
 //!    count; errors carry the byte offset of the offending token.
 //! 2. **Fold** constants: a subtree without variables becomes a number (`g/l` stays symbolic

@@ -308,16 +308,16 @@ pub enum DirectError {
 pub struct DirectArc {
     /// The friction mode.
     pub mode: Mode,
-    /// Start [s].
+    /// Start \[s\].
     pub t_start: f64,
-    /// End [s].
+    /// End \[s\].
     pub t_end: f64,
 }
 
 /// A plan of the direct method: a continuous piecewise-linear control on a uniform grid.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct DirectPlan {
-    /// End of the horizon [s]; `u = 0` after it.
+    /// End of the horizon \[s\]; `u = 0` after it.
     pub tf: f64,
     /// The control at the grid nodes `t_i = i tf / N`: `controls[i]` is `U_i`.
     pub controls: Vec<Vec<f64>>,

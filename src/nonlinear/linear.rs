@@ -10,6 +10,8 @@ use nalgebra::{DMatrix, DVector};
 /// (same fallback) if it has the wrong length, is non-finite, or is not a descent direction.
 ///
 /// Closures `Fn(&DMatrix<f64>, &DVector<f64>) -> Option<DVector<f64>>` implement this trait.
+///
+/// [`Newton`]: super::Newton
 pub trait LinearSolve {
     /// Returns `Δ` solving `J Δ = rhs`, or `None`.
     fn solve(&self, j: &DMatrix<f64>, rhs: &DVector<f64>) -> Option<DVector<f64>>;

@@ -355,9 +355,9 @@ impl FrictionProblem {
 pub struct SavedArc {
     /// Its friction mode.
     pub mode: ArcMode,
-    /// Start time [s].
+    /// Start time \[s\].
     pub t_start: f64,
-    /// Duration [s].
+    /// Duration \[s\].
     pub duration: f64,
     /// The arc's solution on scaled time `s ∈ [0, 1]` (its state carries the duration).
     pub solution: Solution,
@@ -367,7 +367,7 @@ pub struct SavedArc {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SavedFrictionPlan {
-    /// End of the horizon [s].
+    /// End of the horizon \[s\].
     pub tf: f64,
     /// The final rest state.
     pub xf: Vec<f64>,

@@ -112,9 +112,9 @@ impl ArcMode {
 pub struct ArcSpan {
     /// The friction mode on the arc.
     pub mode: ArcMode,
-    /// Start time [s].
+    /// Start time \[s\].
     pub t_start: f64,
-    /// End time [s].
+    /// End time \[s\].
     pub t_end: f64,
 }
 
@@ -129,7 +129,7 @@ pub struct FrictionTask {
     pub x0: Vec<f64>,
     /// Final state (at rest).
     pub xf: Vec<f64>,
-    /// End of the horizon [s]; the control is 0 after it.
+    /// End of the horizon \[s\]; the control is 0 after it.
     pub tf: f64,
     /// Parameters to desensitize in robust plans (names of the plant's parameters).
     pub desensitize: Vec<String>,
@@ -261,9 +261,9 @@ pub enum FrictionPlanError {
 pub struct PlannedArc<P: FrictionPlant + Clone> {
     /// The mode of the arc.
     pub mode: ArcMode,
-    /// Start time [s].
+    /// Start time \[s\].
     pub t_start: f64,
-    /// Duration [s].
+    /// Duration \[s\].
     pub duration: f64,
     /// The arc's problem.
     pub problem: Problem<ModePlant<P>>,
@@ -276,7 +276,7 @@ pub struct PlannedArc<P: FrictionPlant + Clone> {
 pub struct FrictionPlan<P: FrictionPlant + Clone> {
     /// The arcs in time order (the final rest is implicit).
     pub arcs: Vec<PlannedArc<P>>,
-    /// End of the horizon [s].
+    /// End of the horizon \[s\].
     pub tf: f64,
     /// The final (rest) state.
     pub xf: Vec<f64>,
@@ -296,7 +296,7 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
         self.after_stick.is_some()
     }
 
-    /// End of the motion (start of the final rest) [s].
+    /// End of the motion (start of the final rest) \[s\].
     pub fn motion_end(&self) -> f64 {
         self.arcs.last().map_or(0.0, |a| a.t_start + a.duration)
     }
