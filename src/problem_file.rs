@@ -719,8 +719,8 @@ pub struct SolverSpec {
     pub collocation: CollocationOptions,
     /// The σ-ramp to the robust plan (shooting with a desensitized problem).
     pub continuation: ContinuationSpec,
-    /// Wall-clock limit of a solve, sweep or continuation [s] (default: none). The `desens`
-    /// tool turns it into the deadline of every Newton iteration
+    /// Wall-clock limit, in seconds, of a solve, sweep or continuation (default: none). The
+    /// `desens` tool turns it into the deadline of every Newton iteration
     /// ([`NonlinearOptions::deadline`], [`CollocationOptions::deadline`]), shooting
     /// integration, continuation step ([`ContinuationOptions::deadline`]) and sweep point,
     /// and ends the run with status 1 and the last iterate written.
@@ -762,6 +762,11 @@ pub struct ProblemFile {
 
 /// A built problem: one of the [`Case`]s or a plant given as equations.
 #[derive(Clone, Debug)]
+#[allow(
+    clippy::large_enum_variant,
+    reason = "every variant is a whole problem (hundreds of bytes); one is built per problem file \
+              and the CLI, the bindings and the tests match the variants by value"
+)]
 pub enum CaseProblem {
     /// Test case I.
     MassSpring(Problem<MassSpring>),
