@@ -79,9 +79,10 @@
 //! singular Jacobian, i.e. a zero pivot, is a [`CollocationError::SingularJacobian`]; the
 //! solver is [`crate::linalg::block_bordered::BlockLu`]). One
 //! factorisation serves several solves (simplified Newton steps and the damping test below),
-//! which is why this module runs its own damped Newton iteration rather than
-//! [`crate::nonlinear::solve_with_linear_solver`], whose [`crate::nonlinear::LinearSolve`]
-//! receives a dense matrix and refactorises it at every call.
+//! which is why this module drives the shared [`crate::nonlinear::Newton`] through its
+//! factor/solve hook ([`crate::nonlinear::FactoredSystem`],
+//! [`crate::nonlinear::Newton::solve_factored`]) rather than [`crate::nonlinear::solve_with_linear_solver`], whose
+//! [`crate::nonlinear::LinearSolve`] receives a dense matrix and refactorises it at every call.
 //!
 //! # Newton's method on a fixed mesh
 //!
@@ -162,7 +163,8 @@
 //!
 //! `mod.rs` holds the options, outcomes, errors and the driver [`Collocation::solve`];
 //! `system.rs` the discretised system on one mesh (residual, Jacobian blocks, dense output);
-//! `newton.rs` the damped Newton iteration; `mesh.rs` the residual estimate and refinement; the
+//! `newton.rs` the collocation system as a [`crate::nonlinear::FactoredSystem`] of the shared
+//! Newton; `mesh.rs` the residual estimate and refinement; the
 //! almost-block-diagonal LU is [`crate::linalg::block_bordered`].
 //!
 //! # References

@@ -1,8 +1,12 @@
-//! The damped, affine-invariant Newton iteration on a fixed mesh (see the [module docs](super)).
+//! The damped, affine-invariant Newton iteration on a fixed mesh (see the [module docs](super)):
+//! the shared [`Newton`] of [`crate::nonlinear`] on the collocation system as a
+//! [`FactoredSystem`] (its almost-block-diagonal LU, [`BlockLu`], factorised once for several
+//! solves).
 
 use super::system::*;
 use super::*;
 use crate::linalg::Factorization;
+use crate::nonlinear::{FactoredSystem, Newton};
 
 impl<P: Plant> CollocationSystem<'_, P> {
     /// The Newton tolerances at an iterate.
@@ -34,115 +38,97 @@ impl<P: Plant> CollocationSystem<'_, P> {
         true
     }
 
+    /// The shared Newton with this solve's options: `σ` = [`CollocationOptions::armijo`], the
+    /// backtracks and deadline of the options, Jacobian reuse below [`MAX_CONTRACTION`], step
+    /// tolerance [`NEWTON_STEP_TOLERANCE`]. The step length is bounded by the backtracks alone
+    /// (`0.25^61` at most is far above `min_step`).
+    fn newton_solver(&self) -> Result<Newton, CollocationError> {
+        let o = self.options;
+        let built = Newton::new()
+            .with_armijo(o.armijo)
+            .and_then(|n| n.with_max_backtracks(o.max_backtracks))
+            .and_then(|n| n.with_min_step(f64::MIN_POSITIVE))
+            .and_then(|n| n.with_jacobian_reuse(Some(MAX_CONTRACTION)))
+            .and_then(|n| n.with_step_tolerance(NEWTON_STEP_TOLERANCE));
+        built
+            .map(|n| n.with_deadline(o.deadline))
+            .map_err(|e| CollocationError::InvalidOption {
+                name: "newton",
+                reason: e.to_string(),
+            })
+    }
+
     /// Damped Newton on the current mesh from the current iterate (which must be evaluated).
     pub(super) fn newton(&mut self) -> Result<(NewtonStatus, u64), CollocationError> {
         self.log.clear();
-        if self.meets_newton_tolerance(&self.current) {
-            return Ok((NewtonStatus::Converged, 0));
+        let solver = self.newton_solver()?;
+        let max_iterations = self.options.max_newton_iterations;
+        let outcome = solver.solve_factored(self, max_iterations)?;
+        self.log = outcome.log;
+        let status = match outcome.termination {
+            Termination::Converged => NewtonStatus::Converged,
+            Termination::MaxIterations => NewtonStatus::MaxIterations,
+            Termination::TimeLimit => NewtonStatus::TimeLimit,
+            _ => NewtonStatus::Stalled,
+        };
+        Ok((status, outcome.iterations))
+    }
+}
+
+impl<P: Plant> FactoredSystem for CollocationSystem<'_, P> {
+    type Error = CollocationError;
+
+    fn unknowns(&self) -> &[f64] {
+        &self.current.y
+    }
+
+    fn residual(&self) -> &[f64] {
+        &self.current.residual
+    }
+
+    fn converged(&self) -> bool {
+        self.meets_newton_tolerance(&self.current)
+    }
+
+    fn factor(&mut self, fresh: bool) -> Result<bool, CollocationError> {
+        self.assemble_and_factor(fresh)
+    }
+
+    fn solve_in_place(&mut self, rhs: &mut [f64]) -> Result<(), CollocationError> {
+        Ok(self.lu.solve_in_place(rhs)?)
+    }
+
+    fn evaluate_trial(&mut self, alpha: f64, step: &[f64]) -> bool {
+        for ((yt, y), s) in self.trial.y.iter_mut().zip(&self.current.y).zip(step) {
+            *yt = y + alpha * s;
         }
-        let sigma = self.options.armijo;
-        let mut iterations = 0;
-        // `factorised`: the LU belongs to this mesh; `fresh`: its G_y were evaluated at the
-        // current iterate; `have_step`: `step` holds the correction at the current iterate.
-        let (mut factorised, mut fresh, mut want_fresh, mut have_step) =
-            (false, false, false, false);
-        let mut cost = 0.0;
-        while iterations < self.options.max_newton_iterations {
-            if crate::nonlinear::expired(self.options.deadline) {
-                return Ok((NewtonStatus::TimeLimit, iterations));
-            }
-            if !have_step {
-                if !factorised || want_fresh {
-                    fresh = self.assemble_and_factor(want_fresh)?;
-                    factorised = true;
-                    want_fresh = false;
-                }
-                for (s, r) in self.step.iter_mut().zip(&self.current.residual) {
-                    *s = -r;
-                }
-                self.lu.solve_in_place(&mut self.step)?;
-                cost = dot(&self.step, &self.step);
-                if !cost.is_finite() {
-                    return Err(CollocationError::SingularJacobian {
-                        mesh_nodes: self.nodes(),
-                        column: 0,
-                        size: self.size(),
-                    });
-                }
-                have_step = true;
-            }
-            let mut alpha = 1.0_f64;
-            let mut accepted = None;
-            for _ in 0..=self.options.max_backtracks {
-                for ((yt, y), s) in self.trial.y.iter_mut().zip(&self.current.y).zip(&self.step) {
-                    *yt = y + alpha * s;
-                }
-                let ok = Self::evaluate(
-                    self.problem,
-                    &self.t,
-                    &self.h,
-                    &mut self.trial,
-                    &mut self.bc,
-                    &mut self.work,
-                    &[],
-                    &[],
-                )
-                .is_ok();
-                if !ok {
-                    alpha *= 0.25;
-                    continue;
-                }
-                for (s, r) in self.step_trial.iter_mut().zip(&self.trial.residual) {
-                    *s = -r;
-                }
-                self.lu.solve_in_place(&mut self.step_trial)?;
-                let cost_trial = dot(&self.step_trial, &self.step_trial);
-                if cost_trial.is_finite() && cost_trial < (1.0 - 2.0 * alpha * sigma) * cost {
-                    accepted = Some(cost_trial);
-                    break;
-                }
-                alpha *= 0.5;
-            }
-            let Some(cost_trial) = accepted else {
-                if !fresh {
-                    // The Jacobian is not the current one: evaluate it afresh and retry.
-                    want_fresh = true;
-                    have_step = false;
-                    continue;
-                }
-                return Ok((NewtonStatus::Stalled, iterations));
-            };
-            std::mem::swap(&mut self.current, &mut self.trial);
-            iterations += 1;
-            self.work.newton_iterations += 1;
-            self.log.push(IterationRecord {
-                iteration: iterations,
-                residual_norm: max_abs(&self.current.residual),
-                step_length: alpha,
-                step_norm: alpha * cost.sqrt(),
-                damping: None,
-            });
-            let full = alpha == 1.0;
-            let tiny_step = full
-                && self
-                    .step_trial
-                    .iter()
-                    .zip(&self.current.y)
-                    .all(|(s, y)| s.abs() <= NEWTON_STEP_TOLERANCE * (1.0 + y.abs()));
-            if tiny_step || self.meets_newton_tolerance(&self.current) {
-                return Ok((NewtonStatus::Converged, iterations));
-            }
-            let contraction = (cost_trial / cost).sqrt();
-            if full && contraction <= MAX_CONTRACTION {
-                // Simplified Newton: keep the factorisation; the next step is already solved.
-                std::mem::swap(&mut self.step, &mut self.step_trial);
-                cost = cost_trial;
-                fresh = false;
-            } else {
-                want_fresh = true;
-                have_step = false;
-            }
+        Self::evaluate(
+            self.problem,
+            &self.t,
+            &self.h,
+            &mut self.trial,
+            &mut self.bc,
+            &mut self.work,
+            &[],
+            &[],
+        )
+        .is_ok()
+    }
+
+    fn trial_residual(&self) -> &[f64] {
+        &self.trial.residual
+    }
+
+    fn accept_trial(&mut self) {
+        std::mem::swap(&mut self.current, &mut self.trial);
+        self.work.newton_iterations += 1;
+    }
+
+    fn singular_step(&self) -> CollocationError {
+        CollocationError::SingularJacobian {
+            mesh_nodes: self.nodes(),
+            column: 0,
+            size: self.size(),
         }
-        Ok((NewtonStatus::MaxIterations, iterations))
     }
 }

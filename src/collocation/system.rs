@@ -91,8 +91,6 @@ pub(super) struct CollocationSystem<'a, P: Plant> {
     pub(super) h: Vec<f64>,
     pub(super) current: Iterate,
     pub(super) trial: Iterate,
-    pub(super) step: Vec<f64>,
-    pub(super) step_trial: Vec<f64>,
     pub(super) bc: Vec<f64>,
     pub(super) lu: BlockLu,
     /// `G_y` from the last AD evaluation, on the mesh where it was evaluated.
@@ -165,8 +163,6 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
             h: Vec::new(),
             current: Iterate::default(),
             trial: Iterate::default(),
-            step: Vec::new(),
-            step_trial: Vec::new(),
             bc: vec![0.0; d],
             lu: BlockLu::new(d),
             jacobians: JacobianSource::default(),
@@ -200,8 +196,6 @@ impl<'a, P: Plant> CollocationSystem<'a, P> {
         self.t = t;
         self.current.resize(m, d);
         self.current.y.copy_from_slice(&y);
-        self.step.resize(m * d, 0.0);
-        self.step_trial.resize(m * d, 0.0);
         self.jacobians.on_current_mesh = false;
     }
 
@@ -458,10 +452,6 @@ pub(super) fn multiply(x: &[f64], y: &[f64], out: &mut [f64], d: usize) {
             }
         }
     }
-}
-
-pub(super) fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 pub(super) fn max_abs(v: &[f64]) -> f64 {

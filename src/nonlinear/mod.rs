@@ -118,7 +118,9 @@
 //! `mod.rs` holds the problem interface, errors, options, outcome and the driver [`solve`];
 //! `newton.rs` [`Newton`], `levenberg_marquardt.rs` [`LevenbergMarquardt`], `linear.rs` the
 //! Newton-step strategy [`LinearSolve`] (dense, and banded through [`crate::linalg::banded`]),
-//! `observer.rs` the [`IterationLog`] observer.
+//! `observer.rs` the [`IterationLog`] observer, [`factored`] the same [`Newton`] on a system that
+//! factorises its own Newton matrix ([`FactoredSystem`], [`Newton::solve_factored`]: the
+//! collocation solver's iteration).
 //!
 //! # References
 //!
@@ -162,6 +164,7 @@
 //! # Ok::<(), desens::nonlinear::NonlinearError>(())
 //! ```
 
+pub mod factored;
 mod levenberg_marquardt;
 mod linear;
 mod newton;
@@ -169,6 +172,7 @@ mod observer;
 #[cfg(test)]
 mod tests;
 
+pub use factored::{FactoredOutcome, FactoredSystem};
 pub use levenberg_marquardt::{LM_MAX_DAMPING, LevenbergMarquardt};
 pub use linear::{DenseLinearSolve, LinearSolve};
 pub use newton::Newton;
@@ -766,6 +770,25 @@ fn eval_jacobian<O: ResidualSystem>(
 }
 
 /// Reads and checks the initial guess from the state and evaluates `r(x₀)`.
+/// What one iteration starts from: its number (from 1), `(m, n)` from `init`, the iterate and
+/// its residual. `solver` names the solver in the error when `init` has not run.
+fn iteration_start(
+    state: &NonlinearState,
+    dims: Option<(usize, usize)>,
+    solver: &str,
+) -> Result<(u64, (usize, usize), DVector<f64>, DVector<f64>), NonlinearError> {
+    let dims = dims.ok_or_else(|| internal(&format!("{solver}::next_iter called before init")))?;
+    let x = state
+        .get_param()
+        .cloned()
+        .ok_or_else(|| internal("state has no parameter"))?;
+    let r = state
+        .get_residuals()
+        .cloned()
+        .ok_or_else(|| internal("state has no residual"))?;
+    Ok((state.get_iter() + 1, dims, x, r))
+}
+
 fn initial_point<O: ResidualSystem>(
     problem: &mut Problem<O>,
     state: &NonlinearState,

@@ -10,15 +10,19 @@ use super::*;
 #[derive(Clone, Debug)]
 pub struct Newton<L = DenseLinearSolve> {
     tolerance: f64,
-    max_backtracks: u32,
-    min_step: f64,
-    armijo: f64,
+    pub(super) max_backtracks: u32,
+    pub(super) min_step: f64,
+    pub(super) armijo: f64,
     line_search: bool,
     globalization: Globalization,
     correction_tolerance: f64,
     correction_converged: bool,
     divergence_factor: f64,
-    deadline: Option<Instant>,
+    pub(super) deadline: Option<Instant>,
+    /// [`Newton::solve_factored`]: keep the factorisation below this contraction.
+    pub(super) max_contraction: Option<f64>,
+    /// [`Newton::solve_factored`]: the step tolerance (0 = off).
+    pub(super) step_tolerance: f64,
     linear_solver: L,
     /// `(m, n)`, set by `init`.
     dims: Option<(usize, usize)>,
@@ -43,6 +47,8 @@ impl Newton<DenseLinearSolve> {
             correction_converged: false,
             divergence_factor: d.divergence_factor,
             deadline: None,
+            max_contraction: None,
+            step_tolerance: 0.0,
             linear_solver: DenseLinearSolve,
             dims: None,
             initial_residual_norm: f64::NAN,
@@ -133,6 +139,8 @@ impl<L> Newton<L> {
             correction_converged: false,
             divergence_factor: self.divergence_factor,
             deadline: self.deadline,
+            max_contraction: self.max_contraction,
+            step_tolerance: self.step_tolerance,
             linear_solver,
             dims: None,
             initial_residual_norm: f64::NAN,
@@ -375,18 +383,7 @@ impl<L: LinearSolve> Newton<L> {
         problem: &mut Problem<O>,
         state: NonlinearState,
     ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
-        let iteration = state.get_iter() + 1;
-        let dims @ (m, _) = self
-            .dims
-            .ok_or_else(|| internal("Newton::next_iter called before init"))?;
-        let x = state
-            .get_param()
-            .cloned()
-            .ok_or_else(|| internal("state has no parameter"))?;
-        let r = state
-            .get_residuals()
-            .cloned()
-            .ok_or_else(|| internal("state has no residual"))?;
+        let (iteration, dims @ (m, _), x, r) = iteration_start(&state, self.dims, "Newton")?;
 
         let j = eval_jacobian(problem, &x, dims, iteration)?;
         let g = j.tr_mul(&r);
