@@ -127,18 +127,8 @@ impl LevenbergMarquardt {
         problem: &mut Problem<O>,
         state: NonlinearState,
     ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
-        let iteration = state.get_iter() + 1;
-        let dims @ (m, _) = self
-            .dims
-            .ok_or_else(|| internal("LevenbergMarquardt::next_iter called before init"))?;
-        let x = state
-            .get_param()
-            .cloned()
-            .ok_or_else(|| internal("state has no parameter"))?;
-        let r = state
-            .get_residuals()
-            .cloned()
-            .ok_or_else(|| internal("state has no residual"))?;
+        let (iteration, dims @ (m, _), x, r) =
+            iteration_start(&state, self.dims, "LevenbergMarquardt")?;
 
         let j = eval_jacobian(problem, &x, dims, iteration)?;
         let a = j.tr_mul(&j);
