@@ -126,44 +126,27 @@ impl Default for DirectOptions {
 }
 
 impl DirectOptions {
-    /// Checks the options ([`DirectError::InvalidOption`]).
+    /// Checks the options ([`DirectError::InvalidOption`]): `tf` here, the rest by the generic
+    /// method's [`direct::DirectOptions::validate`] (under this type's names: `c_step`,
+    /// `integrator`).
     pub fn validate(&self) -> Result<(), DirectError> {
-        let bad =
-            |name: &'static str, value: String| Err(DirectError::InvalidOption { name, value });
-        let positive = |v: f64| v.is_finite() && v > 0.0;
-        if !(2..=1000).contains(&self.intervals) {
-            return bad("intervals", self.intervals.to_string());
+        if !(self.tf.is_finite() && self.tf > 0.0) {
+            return Err(DirectError::InvalidOption {
+                name: "tf",
+                value: self.tf.to_string(),
+            });
         }
-        if !positive(self.tf) {
-            return bad("tf", self.tf.to_string());
-        }
-        if !(positive(self.c_step) && self.c_step < 0.5) {
-            return bad("c_step", self.c_step.to_string());
-        }
-        if !positive(self.control_step) {
-            return bad("control_step", self.control_step.to_string());
-        }
-        if self.cost_samples < 2 || self.cost_samples % 2 == 1 || self.cost_samples > 100_000 {
-            return bad("cost_samples", self.cost_samples.to_string());
-        }
-        if !positive(self.tolerance) {
-            return bad("tolerance", self.tolerance.to_string());
-        }
-        if !positive(self.initial_penalty) {
-            return bad("initial_penalty", self.initial_penalty.to_string());
-        }
-        if self.inner_iterations == 0 || self.outer_iterations == 0 {
-            return bad(
-                "inner_iterations/outer_iterations",
-                format!("{}/{}", self.inner_iterations, self.outer_iterations),
-            );
-        }
-        self.integrator
-            .validate()
-            .map_err(|e| DirectError::InvalidOption {
-                name: "integrator",
-                value: e.to_string(),
-            })
+        generic_options(self).validate().map_err(|e| match e {
+            direct::DirectError::InvalidOption { name, value } => DirectError::InvalidOption {
+                name: match name {
+                    "parameter_step" => "c_step",
+                    "simulation" => "integrator",
+                    other => other,
+                },
+                value,
+            },
+            other => DirectError::Direct(other),
+        })
     }
 }
 
@@ -231,12 +214,14 @@ pub struct DirectPlan {
 impl DirectPlan {
     /// The control `u(t)`: linear between the grid nodes, `0` after `tf` (and before 0).
     pub fn control(&self, t: f64) -> f64 {
-        interpolate(&self.controls, self.tf, t)
+        let mut u = [0.0];
+        direct::interpolate(&self.controls, 1, self.tf, t, &mut u);
+        u[0]
     }
 
     /// The grid nodes, where `u` has kinks.
     pub fn nodes(&self) -> Vec<f64> {
-        grid(self.controls.len().saturating_sub(1), self.tf)
+        direct::grid(self.controls.len().saturating_sub(1), self.tf)
     }
 
     /// Applies the plan to the real plant with stiffness `c`, from 0 to `tf + 5 s`.
@@ -296,23 +281,6 @@ impl DirectPlan {
             .filter(|a| a.mode == Mode::Stuck)
             .map(|a| a.t_start))
     }
-}
-
-fn grid(intervals: usize, tf: f64) -> Vec<f64> {
-    (0..=intervals)
-        .map(|i| tf * i as f64 / intervals as f64)
-        .collect()
-}
-
-fn interpolate(values: &[f64], tf: f64, t: f64) -> f64 {
-    let n = values.len().saturating_sub(1);
-    if n == 0 || !(0.0..=tf).contains(&t) {
-        return 0.0;
-    }
-    let x = (t / tf * n as f64).clamp(0.0, n as f64);
-    let i = (x.floor() as usize).min(n - 1);
-    let s = x - i as f64;
-    values[i] * (1.0 - s) + values[i + 1] * s
 }
 
 /// The generic options of this plan.

@@ -423,7 +423,8 @@ impl DirectPlan {
     }
 }
 
-fn grid(intervals: usize, tf: f64) -> Vec<f64> {
+/// The nodes `t_i = i tf / N`, `i = 0 … N`, of a uniform control grid.
+pub(crate) fn grid(intervals: usize, tf: f64) -> Vec<f64> {
     (0..=intervals)
         .map(|i| tf * i as f64 / intervals as f64)
         .collect()
@@ -431,7 +432,7 @@ fn grid(intervals: usize, tf: f64) -> Vec<f64> {
 
 /// `u(t)` from node-major values (`values[i nu + a]` is `u_a(t_i)`), linear between nodes, 0
 /// outside `[0, tf]`.
-fn interpolate(values: &[f64], nu: usize, tf: f64, t: f64, u: &mut [f64]) {
+pub(crate) fn interpolate(values: &[f64], nu: usize, tf: f64, t: f64, u: &mut [f64]) {
     let n = (values.len() / nu.max(1)).saturating_sub(1);
     if n == 0 || !(0.0..=tf).contains(&t) {
         u.fill(0.0);
