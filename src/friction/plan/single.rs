@@ -295,13 +295,7 @@ pub fn plan_nominal<P: FrictionPlant + Clone>(
     task: &FrictionTask,
     options: &PlanOptions,
 ) -> Result<FrictionPlan<P>, FrictionPlanError> {
-    validate(plant, task)?;
-    let mode = options.first_direction.unwrap_or(ArcMode::Forward);
-    if mode == ArcMode::Stuck {
-        return Err(FrictionPlanError::InvalidTask {
-            what: "the first arc must slide",
-        });
-    }
+    let mode = first_slide(plant, task, options)?;
     let mut counters = SolveCounters::default();
     let (problem, solution) = match free_arc(plant, mode, task, options, &mut counters)? {
         Some(found) => found,
@@ -321,6 +315,19 @@ pub fn plan_over_horizon<P: FrictionPlant + Clone>(
     task: &FrictionTask,
     options: &PlanOptions,
 ) -> Result<FrictionPlan<P>, FrictionPlanError> {
+    let mode = first_slide(plant, task, options)?;
+    let mut counters = SolveCounters::default();
+    let (problem, solution) = moving_arc(plant, mode, task, options, &mut counters)?;
+    Ok(one_arc(mode, problem, solution, task, counters, None))
+}
+
+/// Checks `task` for `plant` and returns the mode of the first arc
+/// ([`PlanOptions::first_direction`], forward by default), which must slide.
+fn first_slide<P: FrictionPlant>(
+    plant: &P,
+    task: &FrictionTask,
+    options: &PlanOptions,
+) -> Result<ArcMode, FrictionPlanError> {
     validate(plant, task)?;
     let mode = options.first_direction.unwrap_or(ArcMode::Forward);
     if mode == ArcMode::Stuck {
@@ -328,9 +335,7 @@ pub fn plan_over_horizon<P: FrictionPlant + Clone>(
             what: "the first arc must slide",
         });
     }
-    let mut counters = SolveCounters::default();
-    let (problem, solution) = moving_arc(plant, mode, task, options, &mut counters)?;
-    Ok(one_arc(mode, problem, solution, task, counters, None))
+    Ok(mode)
 }
 
 /// Re-solves the structure when the one-arc plan is not a plan for the exact plant, then checks.
