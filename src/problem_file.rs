@@ -63,7 +63,9 @@ use std::fmt;
 use std::path::Path;
 
 mod friction;
+pub mod route;
 pub use friction::{FrictionFileError, FrictionProblem, SavedArc, SavedFrictionPlan};
+pub use route::{Route, RoutedPlan};
 
 /// The built-in plants a problem file can name.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]

@@ -20,13 +20,9 @@ use desens::analysis::{
 use desens::continuation::ContinuationRecord;
 use desens::error::{Error, FileError, ProblemError};
 use desens::integrate::IntegratorOptions;
-use desens::plant::Plant;
-use desens::problem::Problem as TypedProblem;
 use desens::problem_file::{
-    BuiltProblem, Case, CaseProblem, ProblemFile, Solver, SolverMethod, check_solution,
+    BuiltProblem, Case, CaseProblem, ProblemFile, SolverMethod, check_solution, route,
 };
-use desens::robust::{RobustOptions, solve_robust};
-use desens::shooting::Guess;
 use desens::solution::Solution;
 use numpy::ndarray::Array2;
 use numpy::{
@@ -105,113 +101,22 @@ struct PlanState {
     solve_seconds: f64,
 }
 
-/// How the plan of one typed problem was reached.
-struct Planned {
-    solution: Solution,
-    nominal_cost: Option<f64>,
-    converged: bool,
-    failure: Option<String>,
-    route: &'static str,
-    continuation: Vec<ContinuationRecord>,
-}
-
-fn direct<P: Plant>(
-    problem: &TypedProblem<P>,
-    solver: &Solver,
-    guess: &Guess,
-) -> Result<Solution, Error> {
-    Ok(match solver {
-        Solver::Shooting(s) => s.solve(problem, guess)?,
-        Solver::Collocation(c) => c.solve(problem, guess)?,
-    })
-}
-
-/// The route of `desens solve`: a nominal problem, or any problem by collocation, directly from
-/// the default guess; a desensitized problem by shooting through the chain nominal →
-/// σ-continuation → robust. A stage that stops without converging gives its last iterate.
-fn plan_typed<P: Plant + Clone>(
-    problem: &TypedProblem<P>,
-    solver: &Solver,
-    robust: &RobustOptions,
-) -> Result<Planned, Error> {
-    let single = |solution: Solution| {
-        let converged = solution.converged();
-        Planned {
-            failure: (!converged).then(|| {
-                format!(
-                    "the solve did not converge: {} (residual {:.3e})",
-                    solution.termination, solution.residual_norm
-                )
-            }),
-            solution,
-            nominal_cost: None,
-            converged,
-            route: "direct solve from the default guess",
-            continuation: Vec::new(),
-        }
-    };
-    let shooting = match solver {
-        Solver::Shooting(s) if !problem.desensitized_names().is_empty() => s,
-        _ => return Ok(single(direct(problem, solver, &Guess::Default)?)),
-    };
-    let route = "nominal solve, then σ-continuation of S(tf) to 0";
-    let failed = |solution: Solution, failure: String| Planned {
-        solution,
-        nominal_cost: None,
-        converged: false,
-        failure: Some(failure),
-        route,
-        continuation: Vec::new(),
-    };
-    match solve_robust(problem, shooting, robust).map_err(|e| match e {
-        Error::Robust(r) => r.into_stage_error(),
-        e => e,
-    }) {
-        Ok(chain) => {
-            let converged = chain.robust.converged();
-            Ok(Planned {
-                failure: (!converged).then(|| "the robust solve did not converge".to_string()),
-                solution: chain.robust,
-                nominal_cost: Some(chain.nominal.cost),
-                converged,
-                route,
-                continuation: chain.path,
-            })
-        }
-        Err(Error::NotConverged {
-            stage,
-            termination,
-            residual_norm,
-            last,
-        }) => Ok(failed(
-            *last,
-            format!("the {stage} did not converge: {termination} (residual {residual_norm:.3e})"),
-        )),
-        Err(Error::Continuation(e)) => match e.last_good() {
-            Some(last) => Ok(failed(
-                last.clone(),
-                format!("the robust solve did not converge: {e}"),
-            )),
-            None => Err(Error::Continuation(e)),
-        },
-        Err(e) => Err(e),
-    }
-}
-
 /// Builds and solves `spec` (no GIL needed).
 fn solve_spec(spec: &ProblemFile) -> Result<PlanState, Error> {
     let built: BuiltProblem = spec.build()?;
     let completed = spec.completed()?;
     let start = Instant::now();
-    let planned = on_case!(&built.problem, p => plan_typed(p, &built.solver, &built.robust))?;
+    // The route of `desens solve`, from the default guess.
+    let planned =
+        on_case!(&built.problem, p => route::plan(p, &built.solver, &built.robust, None))?;
     Ok(PlanState {
         problem: completed,
+        nominal_cost: planned.nominal.as_ref().map(|n| n.cost),
         solution: planned.solution,
-        nominal_cost: planned.nominal_cost,
         converged: planned.converged,
         failure: planned.failure,
-        route: planned.route.to_string(),
-        continuation: planned.continuation,
+        route: planned.route.describe().to_string(),
+        continuation: planned.path,
         solve_seconds: start.elapsed().as_secs_f64(),
     })
 }
@@ -982,12 +887,13 @@ fn sweep_points<'py>(
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let points = points_of_sweep(plan, name, values.as_slice()?)?;
     let cols = plan.state.problem.parameter_names().len();
-    Ok(PyPlan::rows(
-        py,
-        &(0..points.len()).map(|i| i as f64).collect::<Vec<_>>(),
-        cols,
-        |i| points[i as usize].clone(),
-    ))
+    Ok(point_rows(py, &points, cols))
+}
+
+/// The parameter vectors `points` as the rows of a `(points, cols)` array.
+fn point_rows<'py>(py: Python<'py>, points: &[Vec<f64>], cols: usize) -> Bound<'py, PyArray2<f64>> {
+    let index: Vec<f64> = (0..points.len()).map(|i| i as f64).collect();
+    PyPlan::rows(py, &index, cols, |i| points[i as usize].clone())
 }
 
 /// Residual vibration rows `(peak, rms, error)` at each parameter vector (row) of `points`.
@@ -1047,13 +953,7 @@ fn monte_carlo_samples<'py>(
         ..Default::default()
     };
     let points = monte_carlo_points(&nominal, &draws, &options).map_err(analysis_error)?;
-    let cols = nominal.len();
-    Ok(PyPlan::rows(
-        py,
-        &(0..points.len()).map(|i| i as f64).collect::<Vec<_>>(),
-        cols,
-        |i| points[i as usize].clone(),
-    ))
+    Ok(point_rows(py, &points, nominal.len()))
 }
 
 /// Names of the built-in cases.

@@ -12,9 +12,9 @@ use desens::continuation::ContinuationRecord;
 use desens::error::Error;
 use desens::plant::Plant;
 use desens::problem::Problem;
-use desens::problem_file::{BuiltProblem, ProblemFile, Solver};
+use desens::problem_file::{BuiltProblem, ProblemFile, Route, Solver, route};
 use desens::range::{RangeOutcome, RangePlanKind, RangeRequest, plan_over_range};
-use desens::robust::{RobustOptions, solve_robust};
+use desens::robust::RobustOptions;
 use desens::shooting::Guess;
 use desens::solution::Solution;
 use serde_json::{Value, json};
@@ -43,16 +43,8 @@ pub(crate) struct Planned {
     pub(crate) time_limited: bool,
 }
 
-pub(crate) fn direct_solve<P: Plant>(
-    problem: &Problem<P>,
-    solver: &Solver,
-    guess: &Guess,
-) -> Result<Solution, Error> {
-    Ok(match solver {
-        Solver::Shooting(s) => s.solve(problem, guess)?,
-        Solver::Collocation(c) => c.solve(problem, guess)?,
-    })
-}
+/// Solves `problem` with `solver` from `guess`, in one run.
+pub(crate) use desens::problem_file::route::solve_direct as direct_solve;
 
 /// Solves `problem`: from `guess` directly; else nominal problems and collocation directly from
 /// the default guess; else the shooting chain nominal → σ-continuation → robust.
@@ -93,103 +85,31 @@ pub(crate) fn plan<P: Plant + Clone>(
         Solver::Collocation(c) => c.options.deadline = deadline,
     }
     let solver = &solver;
-    let single = |plan: Solution, route| {
-        let converged = plan.converged();
-        Planned {
-            failure: (!converged).then(|| {
-                format!(
-                    "the solve did not converge: {} (residual {:.3e})",
-                    plan.termination, plan.residual_norm
-                )
-            }),
-            plan,
-            nominal: None,
-            path: Vec::new(),
-            converged,
-            route,
-            seconds: start.elapsed().as_secs_f64(),
-            time_limited: expired(deadline),
-        }
-    };
-    if let Some(g) = guess {
-        progress.line(format_args!("{label} solve from the given guess"));
-        return Ok(single(
-            direct_solve(problem, solver, &Guess::Solution(g))?,
-            "direct solve from the given guess",
+    match Route::of(problem, solver, guess.is_some()) {
+        Route::GivenGuess => progress.line(format_args!("{label} solve from the given guess")),
+        Route::DefaultGuess => progress.line(format_args!("{label} solve from the default guess")),
+        Route::RobustChain => progress.line(format_args!(
+            "robust chain: nominal solve, then σ-continuation (w.r.t. {})",
+            problem.desensitized_names().join(", ")
+        )),
+    }
+    let routed = route::plan(problem, solver, robust, guess)?;
+    for r in &routed.path {
+        progress.line(format_args!(
+            "σ-continuation: σ = {:.6}, {} Newton iterations, residual {:.3e}",
+            r.sigma, r.iterations, r.residual_norm
         ));
     }
-    let shooting = match solver {
-        Solver::Shooting(s) if !problem.desensitized_names().is_empty() => s,
-        _ => {
-            progress.line(format_args!("{label} solve from the default guess"));
-            return Ok(single(
-                direct_solve(problem, solver, &Guess::Default)?,
-                "direct solve from the default guess",
-            ));
-        }
-    };
-    let route = "nominal solve, then σ-continuation of S(tf) to 0";
-    progress.line(format_args!(
-        "robust chain: nominal solve, then σ-continuation (w.r.t. {})",
-        problem.desensitized_names().join(", ")
-    ));
-    // The failing stage's own error decides what is reported.
-    let chain = solve_robust(problem, shooting, robust).map_err(|e| match e {
-        desens::Error::Robust(r) => r.into_stage_error(),
-        e => e,
-    });
-    match chain {
-        Ok(chain) => {
-            for r in &chain.path {
-                progress.line(format_args!(
-                    "σ-continuation: σ = {:.6}, {} Newton iterations, residual {:.3e}",
-                    r.sigma, r.iterations, r.residual_norm
-                ));
-            }
-            let converged = chain.robust.converged();
-            Ok(Planned {
-                failure: (!converged).then(|| "the robust solve did not converge".to_string()),
-                plan: chain.robust,
-                nominal: Some(chain.nominal),
-                path: chain.path,
-                converged,
-                route,
-                seconds: start.elapsed().as_secs_f64(),
-                time_limited: expired(deadline),
-            })
-        }
-        Err(Error::NotConverged {
-            stage,
-            termination,
-            residual_norm,
-            last,
-        }) => Ok(Planned {
-            plan: *last,
-            nominal: None,
-            path: Vec::new(),
-            converged: false,
-            failure: Some(format!(
-                "the {stage} did not converge: {termination} (residual {residual_norm:.3e})"
-            )),
-            route,
-            seconds: start.elapsed().as_secs_f64(),
-            time_limited: expired(deadline),
-        }),
-        Err(Error::Continuation(e)) => match e.last_good() {
-            Some(last) => Ok(Planned {
-                plan: last.clone(),
-                nominal: None,
-                path: Vec::new(),
-                converged: false,
-                failure: Some(format!("the robust solve did not converge: {e}")),
-                route,
-                seconds: start.elapsed().as_secs_f64(),
-                time_limited: expired(deadline),
-            }),
-            None => Err(Error::Continuation(e)),
-        },
-        Err(e) => Err(e),
-    }
+    Ok(Planned {
+        plan: routed.solution,
+        nominal: routed.nominal,
+        path: routed.path,
+        converged: routed.converged,
+        failure: routed.failure,
+        route: routed.route.describe(),
+        seconds: start.elapsed().as_secs_f64(),
+        time_limited: expired(deadline),
+    })
 }
 
 /// The problem whose Hamiltonian state `plan` carries: `problem` itself, or its nominal
