@@ -12,6 +12,7 @@ use crate::Failure;
 use crate::args::{FrictionArg, ProblemArgs};
 use crate::commands::prepare_out;
 use crate::commands::solve::{json_bytes, write_failed};
+use crate::output::plan_csv;
 use desens::cases::exact_friction::{self, ExactFrictionError, ExactOptions, ExactPlan};
 use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW};
 use desens::cases::stick_slip::Mode;
@@ -21,7 +22,6 @@ use desens::plant::Plant;
 use desens::shooting::{Nodes, ShootingOptions};
 use rayon::prelude::*;
 use serde_json::{Value, json};
-use std::fmt::Write as _;
 use std::sync::Mutex;
 use std::time::Instant;
 
@@ -206,26 +206,14 @@ pub fn report(outcome: &Outcome) -> Value {
 /// The plan sampled at 401 uniform times and at the arc ends: `t`, the states, `u`.
 pub fn trajectory_csv(plan: &ExactPlan) -> String {
     let link = FlexibleLink::default();
-    let mut text = String::from("t");
-    for name in link.state_names().iter().chain(&link.control_names()) {
-        let _ = write!(text, ",{name}");
-    }
-    text.push('\n');
-    let samples = 400;
-    let mut times: Vec<f64> = (0..=samples)
-        .map(|i| plan.tf * i as f64 / samples as f64)
-        .chain(plan.breakpoints().into_iter().filter(|t| *t < plan.tf))
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times.dedup();
-    for t in times {
-        let _ = write!(text, "{t}");
-        for v in plan.state(t).iter().chain(&[plan.control(t)]) {
-            let _ = write!(text, ",{v}");
-        }
-        text.push('\n');
-    }
-    text
+    let names = (link.state_names(), link.control_names());
+    plan_csv(names, plan.tf, plan.breakpoints(), |t| {
+        plan.state(t)
+            .iter()
+            .copied()
+            .chain([plan.control(t)])
+            .collect()
+    })
 }
 
 /// One line about a plan: cost, arcs, residual, mode check.

@@ -5,17 +5,17 @@
 
 use crate::Failure;
 use crate::args::{SimulateArgs, SolveArgs};
+use crate::commands::simulate::{
+    describe, perturbed, residual_window, trajectory_csv, write_results,
+};
 use crate::commands::solve::{json_bytes, write_failed};
-use crate::commands::sweep::{response_output, window_length};
 use crate::commands::{input_cap, prepare_out, problem_file};
-use crate::output::check_manifest;
-use desens::analysis::ResidualWindow;
+use crate::output::{check_manifest, plan_csv};
 use desens::expr::ExprFrictionPlant;
 use desens::friction::FrictionPlant;
 use desens::friction::plan::{ArcMode, FrictionPlan};
 use desens::problem_file::{FrictionFileError, FrictionProblem, ProblemFile, SavedFrictionPlan};
 use serde_json::{Value, json};
-use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -72,27 +72,14 @@ fn report(
 }
 
 fn trajectory_csv(problem: &FrictionProblem, plan: &FrictionPlan<ExprFrictionPlant>) -> String {
-    let plant = &problem.plant;
-    let mut text = String::from("t");
-    for name in plant.state_names().iter().chain(&plant.control_names()) {
-        let _ = write!(text, ",{name}");
-    }
-    text.push('\n');
-    let samples = 400;
-    let mut times: Vec<f64> = (0..=samples)
-        .map(|i| plan.tf * i as f64 / samples as f64)
-        .chain(plan.breakpoints().into_iter().filter(|t| *t < plan.tf))
-        .collect();
-    times.sort_by(f64::total_cmp);
-    times.dedup();
-    for t in times {
-        let _ = write!(text, "{t}");
-        for v in plan.state(t).iter().chain(plan.control(t).iter()) {
-            let _ = write!(text, ",{v}");
-        }
-        text.push('\n');
-    }
-    text
+    let names = (problem.plant.state_names(), problem.plant.control_names());
+    plan_csv(names, plan.tf, plan.breakpoints(), |t| {
+        plan.state(t)
+            .iter()
+            .chain(plan.control(t).iter())
+            .copied()
+            .collect()
+    })
 }
 
 /// `solve` of a file with exact friction: `problem.json`, `friction_plan.json`, `report.json`
@@ -220,10 +207,7 @@ fn run_simulate(args: &SimulateArgs, spec: ProblemFile) -> Result<(), Failure> {
         )));
     }
     let plan = problem.restore(&saved).map_err(failure)?;
-    let mut perturbed = spec.clone();
-    for (name, value) in &args.perturb {
-        perturbed.plant.parameters.insert(name.clone(), *value);
-    }
+    let perturbed = perturbed(&spec, &args.perturb);
     let parameters = perturbed.parameter_values()?;
     if perturbed.parameter_names() != spec.parameter_names() {
         return Err(Failure::Input(format!(
@@ -231,50 +215,19 @@ fn run_simulate(args: &SimulateArgs, spec: ProblemFile) -> Result<(), Failure> {
             spec.parameter_names().join(", ")
         )));
     }
-    let window = ResidualWindow {
-        output: response_output(&spec)?,
-        duration: window_length(&spec, args.window)?,
-    };
+    let window = residual_window(&spec, args.window)?;
     let target = prepare_out(args.out.as_deref())?;
     let (residual, sim) = problem
         .evaluate(&plan, &parameters, &window)
         .map_err(failure)?;
-    let perturbations: Vec<String> = args
-        .perturb
-        .iter()
-        .map(|(n, v)| format!("{n} = {v}"))
-        .collect();
+    let (which, on) = describe(&saved.desensitized, &args.perturb);
     println!(
-        "equations plan ({}, exact friction) on the event-driven plant with {}: residual vibration over {} s after tf: peak {:.6e}, RMS {:.6e}, {} events",
-        if saved.desensitized.is_empty() {
-            "nominal".to_string()
-        } else {
-            format!("desensitized w.r.t. {}", saved.desensitized.join(", "))
-        },
-        if perturbations.is_empty() {
-            "nominal parameters".to_string()
-        } else {
-            perturbations.join(", ")
-        },
-        window.duration,
-        residual.peak,
-        residual.rms,
-        sim.events
+        "equations plan ({which}, exact friction) on the event-driven plant with {on}: residual vibration over {} s after tf: peak {:.6e}, RMS {:.6e}, {} events",
+        window.duration, residual.peak, residual.rms, sim.events
     );
     if let Some(target) = &target {
-        let mut csv = String::from("t");
-        for name in &problem.plant.state_names() {
-            let _ = write!(csv, ",{name}");
-        }
-        csv.push('\n');
         let traj = &sim.trajectory;
-        for (t, x) in traj.times.iter().zip(&traj.states) {
-            let _ = write!(csv, "{t}");
-            for v in x.iter() {
-                let _ = write!(csv, ",{v}");
-            }
-            csv.push('\n');
-        }
+        let csv = trajectory_csv(&problem.plant.state_names(), traj);
         let summary = json!({
             "case": "equations",
             "friction": "exact",
@@ -290,14 +243,7 @@ fn run_simulate(args: &SimulateArgs, spec: ProblemFile) -> Result<(), Failure> {
             "events": sim.events,
             "state_at_tf": traj.state(plan.tf).as_slice(),
         });
-        let mut out = target.staging()?;
-        out.stage("simulation.csv", csv.as_bytes())?;
-        out.stage("residual.json", &json_bytes(&summary))?;
-        let dir = out.commit(
-            "simulate",
-            if converged { "ok" } else { "unconverged plan" },
-        )?;
-        println!("results in {}", dir.display());
+        write_results(target, &csv, &summary, converged)?;
     }
     Ok(())
 }
