@@ -418,6 +418,11 @@ mod tests {
         }
     }
 
+    /// A driver of `probe` from `start` (value and solution) with default settings.
+    fn driver(p: Probe, start: f64, r: StepRule) -> Driver<Probe> {
+        Driver::new(p, start, start, r, DriverSettings::default())
+    }
+
     fn rule() -> StepRule {
         StepRule {
             initial: 0.25,
@@ -451,13 +456,7 @@ mod tests {
         let mut r = rule();
         r.initial = 0.5;
         r.growth = 1.0;
-        let mut d = Driver::new(
-            probe(false, |_| false),
-            0.0,
-            0.0,
-            r,
-            DriverSettings::default(),
-        );
+        let mut d = driver(probe(false, |_| false), 0.0, r);
         d.advance_to(1.0).expect("reaches 1");
         assert_eq!(d.homotopy.asked, vec![0.5, 0.5, 1.0]);
         assert_eq!(d.homotopy.splits, 1);
@@ -469,13 +468,7 @@ mod tests {
         r.initial = std::f64::consts::LN_2;
         r.max = 10.0;
         r.growth = 1.0;
-        let mut d = Driver::new(
-            probe(true, |_| false),
-            8.0,
-            8.0,
-            r,
-            DriverSettings::default(),
-        );
+        let mut d = driver(probe(true, |_| false), 8.0, r);
         d.advance_to(3.0).expect("reaches 3");
         d.advance_to(0.5).expect("reaches 0.5");
         let asked = &d.homotopy.asked;
@@ -490,13 +483,7 @@ mod tests {
 
     #[test]
     fn failures_shrink_the_step_rescue_once_then_stall_with_the_last_good_point() {
-        let mut d = Driver::new(
-            probe(false, |v| v > 0.3),
-            0.0,
-            0.0,
-            rule(),
-            DriverSettings::default(),
-        );
+        let mut d = driver(probe(false, |v| v > 0.3), 0.0, rule());
         let err = d.advance_to(1.0).expect_err("stalls");
         match err {
             Stop::StepTooSmall {
@@ -520,13 +507,7 @@ mod tests {
         let mut r = rule();
         r.max_steps = 2;
         r.growth = 1.0;
-        let mut d = Driver::new(
-            probe(false, |_| false),
-            0.0,
-            0.0,
-            r,
-            DriverSettings::default(),
-        );
+        let mut d = driver(probe(false, |_| false), 0.0, r);
         assert!(matches!(
             d.advance_to(1.0),
             Err(Stop::TooManySteps { max_steps: 2, .. })
