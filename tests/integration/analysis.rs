@@ -2,25 +2,21 @@
 //! by diffsol's adjoint and by finite differences; amplitude spectra; parallel sweeps; the ZVD
 //! shaper's textbook conditions.
 
+use crate::common::{test_case_one, test_case_one_plans};
+use approx::assert_abs_diff_eq;
 use desens::analysis::{
     Distribution, Evaluator, FeedForward, FnCommand, MonteCarloOptions, Output, ReferenceCommand,
     ResidualEnergy, ResidualWindow, SensitivityMethod, ShapedReference, Shaper, Window,
     amplitude_spectrum, monte_carlo, residual_spectrum, residual_vibration, sweep,
 };
-use desens::cases::mass_spring::{self, MassSpring};
+use desens::cases::mass_spring::MassSpring;
 use desens::integrate::IntegratorOptions;
 use desens::plant::{Plant, Scalar};
-use desens::robust::{RobustPlan, solve_robust};
-use desens::shooting::MultipleShooting;
-use std::sync::OnceLock;
+use desens::robust::RobustPlan;
 
-/// Test case I, nominal and robust plans (solved once for all tests).
+/// Test case I, nominal and robust plans (the robust chain, solved once for all tests).
 fn plans() -> &'static RobustPlan {
-    static PLAN: OnceLock<RobustPlan> = OnceLock::new();
-    PLAN.get_or_init(|| {
-        let problem = mass_spring::problem(true).expect("problem");
-        solve_robust(&problem, &MultipleShooting::default(), &Default::default()).expect("solve")
-    })
+    &test_case_one_plans().chain
 }
 
 fn tight() -> IntegratorOptions {
@@ -40,8 +36,8 @@ fn relative(a: f64, b: f64) -> f64 {
 #[test]
 fn energy_sensitivity_forward_adjoint_and_finite_differences_agree() {
     let plan = plans();
-    let robust_problem = mass_spring::problem(true).unwrap();
-    let nominal_problem = mass_spring::problem(false).unwrap();
+    let robust_problem = test_case_one(true);
+    let nominal_problem = test_case_one(false);
     let options = tight();
     let nominal = FeedForward::from_plan(&nominal_problem, &plan.nominal, &options).unwrap();
     let robust = FeedForward::from_plan(&robust_problem, &plan.robust, &options).unwrap();
@@ -122,12 +118,12 @@ fn spectrum_of_a_pure_sinusoid() {
             "{window:?}: DC {}",
             s.amplitudes[0]
         );
-        assert!((s.resolution() - 0.1).abs() < 1e-12);
+        assert_abs_diff_eq!(s.resolution(), 0.1, epsilon = 1e-12);
     }
     // Zero padding keeps the scaling.
     let padded = amplitude_spectrum(&signal, dt, Window::Hann, Some(4000)).unwrap();
     assert!(relative(padded.peak().1, a) < 1e-3);
-    assert!((padded.peak().0 - f).abs() < 1e-12);
+    assert_abs_diff_eq!(padded.peak().0, f, epsilon = 1e-12);
 
     // Free undamped oscillation q = A cos(ω t) with f = 0.5 Hz, sampled from the dense output
     // over 20 s (bin 10).
@@ -201,8 +197,8 @@ fn spectrum_of_a_pure_sinusoid() {
 #[test]
 fn sweep_residual_vanishes_at_the_nominal_parameter() {
     let plan = plans();
-    let robust_problem = mass_spring::problem(true).unwrap();
-    let nominal_problem = mass_spring::problem(false).unwrap();
+    let robust_problem = test_case_one(true);
+    let nominal_problem = test_case_one(false);
     let options = IntegratorOptions::default();
     let nominal = FeedForward::from_plan(&nominal_problem, &plan.nominal, &options).unwrap();
     let robust = FeedForward::from_plan(&robust_problem, &plan.robust, &options).unwrap();

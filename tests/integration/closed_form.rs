@@ -11,47 +11,17 @@
 //! The solver must reproduce these to 1e-9 with the default options, with single shooting
 //! (K = 1), with K = 5 nodes, with BDF, and with non-uniform explicit node times.
 
+use crate::common::DoubleIntegrator;
+use approx::assert_abs_diff_eq;
 use desens::integrate::{IntegratorOptions, Method};
-use desens::plant::{Plant, Scalar};
 use desens::problem::{Problem, ProblemBuilder};
 use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
-
-#[derive(Clone)]
-struct DoubleIntegrator;
-
-impl Plant for DoubleIntegrator {
-    fn state_names(&self) -> Vec<String> {
-        vec!["q".into(), "q'".into()]
-    }
-    fn control_names(&self) -> Vec<String> {
-        vec!["u".into()]
-    }
-    fn parameter_names(&self) -> Vec<String> {
-        vec![]
-    }
-    fn nominal_parameters(&self) -> Vec<f64> {
-        vec![]
-    }
-    fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], _p: &[T], dx: &mut [T]) {
-        dx[0] = x[1];
-        dx[1] = u[0];
-    }
-    fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T {
-        u[0] * u[0] * 0.5
-    }
-    fn control_affine(&self) -> bool {
-        true
-    }
-    fn cost_quadratic_in_control(&self) -> bool {
-        true
-    }
-}
 
 const D: f64 = 1.5;
 const T: f64 = 2.0;
 
 fn problem() -> Problem<DoubleIntegrator> {
-    ProblemBuilder::new(DoubleIntegrator)
+    ProblemBuilder::new(DoubleIntegrator::default())
         .horizon(0.0, T)
         .initial_state(&[0.0, 0.0])
         .final_state(&[D, 0.0])
@@ -106,8 +76,8 @@ fn check(name: &str, options: ShootingOptions, tol: f64) {
     // λ(t0) = ∂J*/∂x0 in closed form. For rest-to-rest from (q0, v0) to (d, 0) the optimal cost is
     // J = 6 (d - q0 - v0 T/2)²/T³ + v0²/(2T): ∂J/∂q0 = -12 d/T³, ∂J/∂v0 = -6 d/T² at (0, 0).
     let l0 = sol.initial_costate();
-    assert!((l0[0] + 12.0 * D / T.powi(3)).abs() < tol);
-    assert!((l0[1] + 6.0 * D / (T * T)).abs() < tol);
+    assert_abs_diff_eq!(l0[0], -12.0 * D / T.powi(3), epsilon = tol);
+    assert_abs_diff_eq!(l0[1], -6.0 * D / (T * T), epsilon = tol);
 }
 
 #[test]

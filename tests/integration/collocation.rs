@@ -1,7 +1,8 @@
 //! The collocation method against multiple shooting, closed forms and its own order, and its
 //! behaviour on bad input.
 
-use desens::cases::mass_spring;
+use crate::common::{DoubleIntegrator, test_case_one};
+use approx::assert_abs_diff_eq;
 use desens::collocation::{
     Collocation, CollocationError, CollocationOptions, CollocationReport, CollocationTermination,
     InitialMesh, NodeInsertion,
@@ -32,7 +33,7 @@ fn u0(problem: &Problem<impl Plant>, s: &Solution) -> f64 {
 
 /// Solves test case I by both methods from the default guess and compares.
 fn agreement(robust: bool, reference_cost: f64, reference_u0: f64) {
-    let problem = mass_spring::problem(robust).expect("test case I");
+    let problem = test_case_one(robust);
     let shooting = MultipleShooting::default()
         .solve(&problem, &Guess::Default)
         .expect("shooting solves");
@@ -54,10 +55,18 @@ fn agreement(robust: bool, reference_cost: f64, reference_u0: f64) {
         report.max_rms_residual
     );
     assert!(cost_difference < 1e-7);
-    assert!((uc - us).abs() < 1e-6);
+    assert_abs_diff_eq!(uc, us, epsilon = 1e-6);
     // The references of the issue, to their printed digits.
-    assert!((sol.cost - reference_cost).abs() < 1e-6 * reference_cost.abs());
-    assert!((uc - reference_u0).abs() < 1e-6 * reference_u0.abs().max(1.0));
+    assert_abs_diff_eq!(
+        sol.cost,
+        reference_cost,
+        epsilon = 1e-6 * reference_cost.abs()
+    );
+    assert_abs_diff_eq!(
+        uc,
+        reference_u0,
+        epsilon = 1e-6 * reference_u0.abs().max(1.0)
+    );
     // The tolerances asked for hold at the end.
     assert!(report.max_rms_residual <= 1e-8);
     assert!(sol.boundary_residual <= 1e-8);
@@ -186,7 +195,7 @@ fn fourth_order_on_uniform_meshes_against_a_closed_form() {
 #[test]
 fn fourth_order_on_uniform_meshes_for_the_duffing_plant() {
     // The nonlinear test case I (nominal), against a fine-mesh reference.
-    let problem = mass_spring::problem(false).expect("test case I");
+    let problem = test_case_one(false);
     let reference = u0(&problem, &solve(&problem, fixed_mesh(1024)).0);
     let errors: Vec<f64> = [8, 16, 32, 64]
         .iter()
@@ -206,42 +215,10 @@ fn fourth_order_on_uniform_meshes_for_the_duffing_plant() {
     }
 }
 
-/// The double integrator `q'' = u`, state `[q, q']`.
-#[derive(Clone)]
-struct DoubleIntegrator;
-
-impl Plant for DoubleIntegrator {
-    fn state_names(&self) -> Vec<String> {
-        vec!["q".into(), "q'".into()]
-    }
-    fn control_names(&self) -> Vec<String> {
-        vec!["u".into()]
-    }
-    fn parameter_names(&self) -> Vec<String> {
-        vec![]
-    }
-    fn nominal_parameters(&self) -> Vec<f64> {
-        vec![]
-    }
-    fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], _p: &[T], dx: &mut [T]) {
-        dx[0] = x[1];
-        dx[1] = u[0];
-    }
-    fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T {
-        u[0] * u[0] * 0.5
-    }
-    fn control_affine(&self) -> bool {
-        true
-    }
-    fn cost_quadratic_in_control(&self) -> bool {
-        true
-    }
-}
-
 #[test]
 fn double_integrator_rest_to_rest_matches_the_closed_form() {
     let (distance, horizon) = (1.5, 2.0);
-    let problem = ProblemBuilder::new(DoubleIntegrator)
+    let problem = ProblemBuilder::new(DoubleIntegrator::default())
         .horizon(0.0, horizon)
         .initial_state(&[0.0, 0.0])
         .final_state(&[distance, 0.0])
@@ -268,7 +245,7 @@ fn double_integrator_rest_to_rest_matches_the_closed_form() {
             let u = sol.control(&problem, t).expect("control")[0];
             assert!((u - u_exact).abs() <= 1e-9, "u({t}) = {u}, exact {u_exact}");
             let q_exact = distance * (3.0 * (t / horizon).powi(2) - 2.0 * (t / horizon).powi(3));
-            assert!((sol.state(t)[0] - q_exact).abs() <= 1e-10);
+            assert_abs_diff_eq!(sol.state(t)[0], q_exact, epsilon = 1e-10);
         }
         // Cubic states and linear costates are reproduced exactly: no refinement is needed.
         assert_eq!(report.mesh_refinements, 0);
@@ -282,7 +259,7 @@ fn double_integrator_rest_to_rest_matches_the_closed_form() {
 #[test]
 fn warm_starts_work_both_ways() {
     for robust in [false, true] {
-        let problem = mass_spring::problem(robust).expect("test case I");
+        let problem = test_case_one(robust);
         let shooting = MultipleShooting::default();
         let cold = shooting.solve(&problem, &Guess::Default).expect("shooting");
         // Shooting → collocation: the guess's knot times are the initial mesh.
@@ -290,21 +267,21 @@ fn warm_starts_work_both_ways() {
             .solve_with_report(&problem, &Guess::Solution(&cold))
             .expect("collocation");
         assert_eq!(report.termination, CollocationTermination::Converged);
-        assert!((from_shooting.cost - cold.cost).abs() < 1e-7 * cold.cost);
+        assert_abs_diff_eq!(from_shooting.cost, cold.cost, epsilon = 1e-7 * cold.cost);
         // Collocation → shooting.
         let (coll, _) = solve(&problem, CollocationOptions::default());
         let warm = shooting
             .solve(&problem, &Guess::Solution(&coll))
             .expect("shooting");
         assert!(warm.converged());
-        assert!((warm.cost - cold.cost).abs() < 1e-9 * cold.cost);
+        assert_abs_diff_eq!(warm.cost, cold.cost, epsilon = 1e-9 * cold.cost);
         // Collocation → collocation starts on the converged mesh and needs no refinement.
         let (again, report_again) = collocation(CollocationOptions::default())
             .solve_with_report(&problem, &Guess::Solution(&coll))
             .expect("collocation");
         assert_eq!(report_again.mesh_refinements, 0);
         assert!(again.counters.newton_iterations <= 1);
-        assert!((again.cost - coll.cost).abs() < 1e-12 * coll.cost);
+        assert_abs_diff_eq!(again.cost, coll.cost, epsilon = 1e-12 * coll.cost);
         println!(
             "robust = {robust}: shooting from default {} Newton its, from collocation {}; \
              collocation from shooting: {} its, {} refinements, {} → {} nodes; \
@@ -323,7 +300,7 @@ fn warm_starts_work_both_ways() {
 
 #[test]
 fn solution_carries_the_report_counters_and_serialises() {
-    let problem = mass_spring::problem(false).expect("test case I");
+    let problem = test_case_one(false);
     let (sol, report) = solve(&problem, CollocationOptions::default());
     assert_eq!(sol.knots.len(), sol.nodes.len());
     assert_eq!(sol.interval_defects, report.rms_residuals);
@@ -349,7 +326,7 @@ fn solution_carries_the_report_counters_and_serialises() {
 
 #[test]
 fn predicted_insertion_reaches_the_same_solution_in_fewer_refinements() {
-    let problem = mass_spring::problem(true).expect("test case I");
+    let problem = test_case_one(true);
     let (standard, standard_report) = solve(&problem, CollocationOptions::default());
     let (predicted, predicted_report) = solve(
         &problem,
@@ -365,7 +342,11 @@ fn predicted_insertion_reaches_the_same_solution_in_fewer_refinements() {
         CollocationTermination::Converged
     );
     assert!(predicted_report.max_rms_residual <= 1e-8);
-    assert!((predicted.cost - standard.cost).abs() < 1e-9 * standard.cost);
+    assert_abs_diff_eq!(
+        predicted.cost,
+        standard.cost,
+        epsilon = 1e-9 * standard.cost
+    );
     assert!(predicted_report.mesh_refinements < standard_report.mesh_refinements);
     assert!(predicted.counters.rhs_evaluations < standard.counters.rhs_evaluations);
 }
@@ -376,7 +357,7 @@ fn predicted_insertion_reaches_the_same_solution_in_fewer_refinements() {
 
 #[test]
 fn a_small_node_limit_ends_with_mesh_limit() {
-    let problem = mass_spring::problem(true).expect("test case I");
+    let problem = test_case_one(true);
     let start = Instant::now();
     let (sol, report) = solve(
         &problem,
@@ -397,7 +378,7 @@ fn a_small_node_limit_ends_with_mesh_limit() {
 
 #[test]
 fn a_refinement_limit_ends_with_refinement_limit() {
-    let problem = mass_spring::problem(false).expect("test case I");
+    let problem = test_case_one(false);
     let (sol, report) = solve(
         &problem,
         CollocationOptions {
@@ -412,7 +393,7 @@ fn a_refinement_limit_ends_with_refinement_limit() {
 
 #[test]
 fn a_bad_guess_gives_a_termination_value_or_a_typed_error_quickly() {
-    let problem = mass_spring::problem(true).expect("test case I");
+    let problem = test_case_one(true);
     let hostile = |t: f64| DVector::from_fn(8, |i, _| 1e4 * ((i + 1) as f64 * 20.0 * t).sin());
     let start = Instant::now();
     let result = collocation(CollocationOptions {
@@ -428,7 +409,7 @@ fn a_bad_guess_gives_a_termination_value_or_a_typed_error_quickly() {
                 report.termination, report.mesh_refinements, report.mesh_nodes, elapsed
             );
             if report.termination == CollocationTermination::Converged {
-                assert!((sol.cost - 69.982408).abs() < 1e-5 * 69.982408);
+                assert_abs_diff_eq!(sol.cost, 69.982408, epsilon = 1e-5 * 69.982408);
             }
         }
         Err(e) => println!("hostile guess: error {e} after {elapsed:?}"),
@@ -444,8 +425,8 @@ fn a_bad_guess_gives_a_termination_value_or_a_typed_error_quickly() {
 
 #[test]
 fn invalid_input_is_a_typed_error() {
-    let problem = mass_spring::problem(true).expect("test case I");
-    let nominal = mass_spring::problem(false).expect("test case I");
+    let problem = test_case_one(true);
+    let nominal = test_case_one(false);
     let nominal_solution = solve(&nominal, CollocationOptions::default()).0;
     assert!(matches!(
         collocation(CollocationOptions::default())
@@ -526,7 +507,7 @@ fn invalid_input_is_a_typed_error() {
 #[test]
 fn the_robust_chain_runs_on_collocation_and_agrees_with_shooting() {
     use desens::robust::{RobustOptions, solve_robust, solve_robust_with};
-    let problem = mass_spring::problem(true).expect("valid");
+    let problem = test_case_one(true);
     let options = RobustOptions::default();
     let by_shooting =
         solve_robust(&problem, &MultipleShooting::default(), &options).expect("solves");

@@ -8,6 +8,7 @@ mod cart_friction;
 mod cli;
 mod closed_form;
 mod collocation;
+mod common;
 mod event_sensitivity;
 mod expression_plant;
 mod mathematics;

@@ -1,6 +1,8 @@
 //! Robust over a range (`desens::range`): second-order desensitization, ensemble and minimax
 //! plans, budget- and vibration-limited designs, redundant terminal conditions.
 
+use crate::common::test_case_one;
+use approx::assert_abs_diff_eq;
 use desens::analysis::{Evaluator, FeedForward, Output, ResidualWindow};
 use desens::cases::mass_spring::{self, MassSpring};
 use desens::integrate::IntegratorOptions;
@@ -17,7 +19,7 @@ use desens::simulate::feed_forward;
 use desens::solution::Solution;
 
 fn nominal() -> (Problem<MassSpring>, Solution) {
-    let base = mass_spring::problem(false).unwrap();
+    let base = test_case_one(false);
     let plan = MultipleShooting::default()
         .solve(&base, &Guess::Default)
         .unwrap();
@@ -51,11 +53,11 @@ fn window() -> ResidualWindow {
 
 #[test]
 fn second_order_plan_zeroes_two_derivatives_and_leaves_a_cubic_residual() {
-    let base = mass_spring::problem(false).unwrap();
+    let base = test_case_one(false);
     let solver = MultipleShooting::default();
     let chain = solve_second_order(&base, "k", &solver, &RobustOptions::default()).unwrap();
     // The first stage is the existing robust plan.
-    assert!((chain.first_order.robust.cost - 69.982408).abs() < 1e-5);
+    assert_abs_diff_eq!(chain.first_order.robust.cost, 69.982408, epsilon = 1e-5);
     let so = &chain.solution;
     assert!(so.converged());
     let z = so.state(2.0);
@@ -63,7 +65,7 @@ fn second_order_plan_zeroes_two_derivatives_and_leaves_a_cubic_residual() {
     assert!(so.sensitivity(2.0).amax() < 1e-8);
     assert!(so.cost > chain.first_order.robust.cost);
     // Orders: the first-order residual amplitude is O(h²), the second-order one O(h³).
-    let fo_problem = mass_spring::problem(true).unwrap();
+    let fo_problem = test_case_one(true);
     let fo = &chain.first_order.robust;
     let h = 0.05;
     let (a1, a2) = (
@@ -174,7 +176,7 @@ fn at_rest_ensemble_brings_every_copy_to_rest() {
 fn within_the_first_order_budget_the_minimax_plan_has_a_smaller_worst_case() {
     let (base, nom) = nominal();
     let solver = MultipleShooting::default();
-    let first_problem = mass_spring::problem(true).unwrap();
+    let first_problem = test_case_one(true);
     let first = solve_robust(&first_problem, &solver, &RobustOptions::default())
         .unwrap()
         .robust;
@@ -299,14 +301,14 @@ fn redundant_sensitivity_conditions_are_named_dropped_and_the_solve_converges_di
     let hand = solver.solve(&by_hand, &Guess::Default).unwrap();
     let direct_reduced = solver.solve(&reduced.problem, &Guess::Default).unwrap();
     assert!(hand.converged() && direct_reduced.converged());
-    assert!((hand.cost - plan.cost).abs() < 1e-8 * plan.cost);
-    assert!((direct_reduced.cost - plan.cost).abs() < 1e-8 * plan.cost);
+    assert_abs_diff_eq!(hand.cost, plan.cost, epsilon = 1e-8 * plan.cost);
+    assert_abs_diff_eq!(direct_reduced.cost, plan.cost, epsilon = 1e-8 * plan.cost);
     for &t in &[0.0, 1.3, 2.9] {
         let (a, b) = (plan.evaluate(t), hand.evaluate(t));
         assert!((a.rows(0, 8) - b.rows(0, 8)).amax() < 1e-6);
     }
     // Without a rigid-body mode nothing is dropped.
-    let ms = mass_spring::problem(true).unwrap();
+    let ms = test_case_one(true);
     let (_, nom) = nominal();
     let (_, report) = reduce_redundant(&ms, &nom, 1e-6).unwrap();
     assert!(report.dropped.is_empty() && report.rank == report.conditions);

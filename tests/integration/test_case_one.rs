@@ -9,44 +9,17 @@
 //!   the continuation routes to the robust plan agree;
 //! * a `Solution` round-trips through JSON and warm-starts the same problem in ≤ 1 iteration.
 
-use desens::cases::mass_spring::{self, FINAL_TIME, MassSpring};
+use crate::common::{TestCaseOnePlans, rel, test_case_one, test_case_one_plans};
+use desens::cases::mass_spring::{FINAL_TIME, MassSpring};
 use desens::integrate::{IntegratorOptions, VectorField, integrate};
 use desens::problem::{Problem, ProblemBuilder};
-use desens::robust::{RobustPlan, solve_robust};
 use desens::shooting::{Guess, MultipleShooting};
 use desens::simulate::{feed_forward, simulate};
 use desens::solution::Solution;
 use num_dual::Dual64;
-use std::sync::OnceLock;
 
-/// The three solves every test uses, done once per test binary.
-struct Plans {
-    nominal: Solution,
-    robust_direct: Solution,
-    chain: RobustPlan,
-}
-
-fn plans() -> &'static Plans {
-    static PLANS: OnceLock<Plans> = OnceLock::new();
-    PLANS.get_or_init(|| {
-        let solver = MultipleShooting::default();
-        let nominal = solver
-            .solve(&mass_spring::problem(false).unwrap(), &Guess::Default)
-            .unwrap();
-        let robust_problem = mass_spring::problem(true).unwrap();
-        let robust_direct = solver.solve(&robust_problem, &Guess::Default).unwrap();
-        let chain = solve_robust(&robust_problem, &solver, &Default::default()).unwrap();
-        assert!(nominal.converged() && robust_direct.converged() && chain.robust.converged());
-        Plans {
-            nominal,
-            robust_direct,
-            chain,
-        }
-    })
-}
-
-fn rel(a: f64, b: f64) -> f64 {
-    (a - b).abs() / b.abs()
+fn plans() -> &'static TestCaseOnePlans {
+    test_case_one_plans()
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -168,8 +141,8 @@ fn re_simulation_meets_the_boundary_conditions() {
         atol: 1e-12,
         ..IntegratorOptions::default()
     };
-    let nominal_problem = mass_spring::problem(false).unwrap();
-    let robust_problem = mass_spring::problem(true).unwrap();
+    let nominal_problem = test_case_one(false);
+    let robust_problem = test_case_one(true);
     for (name, problem, plan) in [
         ("nominal", &nominal_problem, &p.nominal),
         ("robust", &robust_problem, &p.chain.robust),
@@ -274,8 +247,8 @@ fn residual_vibration(problem: &Problem<MassSpring>, plan: &Solution, k: f64) ->
 #[test]
 fn robust_plan_reduces_residual_vibration() {
     let p = plans();
-    let nominal_problem = mass_spring::problem(false).unwrap();
-    let robust_problem = mass_spring::problem(true).unwrap();
+    let nominal_problem = test_case_one(false);
+    let robust_problem = test_case_one(true);
     let mut worst_amp = 0.0_f64;
     let mut worst_ratio = 0.0_f64;
     for i in 0..=28 {
@@ -321,8 +294,8 @@ fn robust_plan_reduces_residual_vibration() {
 #[test]
 fn pinned_numbers_of_test_case_one() {
     let p = plans();
-    let nominal_problem = mass_spring::problem(false).unwrap();
-    let robust_problem = mass_spring::problem(true).unwrap();
+    let nominal_problem = test_case_one(false);
+    let robust_problem = test_case_one(true);
     let u0n = p.nominal.control(&nominal_problem, 0.0).unwrap()[0];
     println!(
         "nominal J = {:.10}, u*(0) = {u0n:.10}; robust J = {:.10} (direct {:.10}), u*(0) = {:.10}",
@@ -377,12 +350,8 @@ fn solution_round_trips_through_json() {
     let p = plans();
     let solver = MultipleShooting::default();
     for (name, problem, plan) in [
-        ("nominal", mass_spring::problem(false).unwrap(), &p.nominal),
-        (
-            "robust",
-            mass_spring::problem(true).unwrap(),
-            &p.chain.robust,
-        ),
+        ("nominal", test_case_one(false), &p.nominal),
+        ("robust", test_case_one(true), &p.chain.robust),
     ] {
         let text = plan.to_json().unwrap();
         let back = Solution::from_json(&text).unwrap();

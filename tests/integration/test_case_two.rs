@@ -1,54 +1,20 @@
 //! Test case II with exact friction, and the machinery it needs: free-time arcs, linear
 //! sensitivity conditions and multi-arc shooting with junction conditions.
 
+use crate::common::{DoubleIntegrator, test_case_one};
+use approx::assert_abs_diff_eq;
 use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions};
 use desens::cases::event_sensitivity;
 use desens::cases::exact_friction::{self, ExactOptions};
 use desens::cases::flexible_link::FlexibleLink;
-use desens::cases::mass_spring;
 use desens::cases::stick_slip::Mode;
 use desens::cases::stick_slip::StickSlipOptions;
 use desens::free_time::{Duration, free_time_problem};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
-use desens::plant::{Plant, Scalar};
 use desens::problem::Boundary;
 use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use nalgebra::{DMatrix, DVector};
-
-/// A double integrator with a running cost `u²/2 + ρ` (time costs ρ per second).
-#[derive(Clone)]
-struct TimedDoubleIntegrator {
-    rho: f64,
-}
-
-impl Plant for TimedDoubleIntegrator {
-    fn state_names(&self) -> Vec<String> {
-        vec!["q".into(), "v".into()]
-    }
-    fn control_names(&self) -> Vec<String> {
-        vec!["u".into()]
-    }
-    fn parameter_names(&self) -> Vec<String> {
-        vec![]
-    }
-    fn nominal_parameters(&self) -> Vec<f64> {
-        vec![]
-    }
-    fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], _p: &[T], dx: &mut [T]) {
-        dx[0] = x[1];
-        dx[1] = u[0];
-    }
-    fn running_cost<T: Scalar>(&self, _t: f64, _x: &[T], u: &[T]) -> T {
-        u[0] * u[0] * 0.5 + self.rho
-    }
-    fn control_affine(&self) -> bool {
-        true
-    }
-    fn cost_quadratic_in_control(&self) -> bool {
-        true
-    }
-}
 
 /// Rest-to-rest over `d` with free time: `J(T) = 6 d²/T³ + ρ T`, minimal at
 /// `T* = (18 d²/ρ)^(1/4)` with `J* = (4/3) ρ T*`.
@@ -61,9 +27,9 @@ fn closed_form(d: f64, rho: f64) -> (f64, f64) {
 fn free_arc(
     d: f64,
     rho: f64,
-) -> desens::problem::Problem<desens::free_time::FreeTime<TimedDoubleIntegrator>> {
+) -> desens::problem::Problem<desens::free_time::FreeTime<DoubleIntegrator>> {
     free_time_problem(
-        TimedDoubleIntegrator { rho },
+        DoubleIntegrator { rho },
         0.0,
         Duration::Free,
         &[0.0, 0.0],
@@ -85,7 +51,7 @@ fn line_guess(d: f64, duration: f64) -> impl Fn(f64) -> DVector<f64> {
 #[test]
 fn free_time_matches_the_closed_form_optimal_duration() {
     let (d, rho) = (2.0, 0.3);
-    let plant = TimedDoubleIntegrator { rho };
+    let plant = DoubleIntegrator { rho };
     let problem =
         free_time_problem(plant, 0.0, Duration::Free, &[0.0, 0.0], &[d, 0.0], &[]).expect("valid");
     let guess = line_guess(d, 1.0);
@@ -108,7 +74,7 @@ fn free_time_matches_the_closed_form_optimal_duration() {
     }
     // A fixed duration gives the fixed-time cost 6 d²/T³ + ρ T.
     let fixed = free_time_problem(
-        TimedDoubleIntegrator { rho },
+        DoubleIntegrator { rho },
         0.0,
         Duration::Fixed(1.5),
         &[0.0, 0.0],
@@ -121,10 +87,10 @@ fn free_time_matches_the_closed_form_optimal_duration() {
         .solve(&fixed, &Guess::Function(&guess))
         .expect("solves");
     let expected = 6.0 * d * d / 1.5_f64.powi(3) + rho * 1.5;
-    assert!((s.cost - expected).abs() < 1e-9 * expected);
+    assert_abs_diff_eq!(s.cost, expected, epsilon = 1e-9 * expected);
     assert!(matches!(
         free_time_problem(
-            TimedDoubleIntegrator { rho },
+            DoubleIntegrator { rho },
             0.0,
             Duration::Fixed(-1.0),
             &[0.0, 0.0],
@@ -256,11 +222,11 @@ fn interior_point_constraints_split_the_motion() {
 #[test]
 fn a_linear_sensitivity_condition_equals_the_matching_fixed_and_free_conditions() {
     // A = [1 0] on (S_q, S_v): S_q(tf) = 0 and S_v(tf) free, written two ways.
-    let mut linear = mass_spring::problem(true).expect("valid");
+    let mut linear = test_case_one(true);
     linear
         .set_sensitivity_linear(&[0, 1], DMatrix::from_row_slice(1, 2, &[2.0, 0.0]))
         .expect("valid");
-    let mut split = mass_spring::problem(true).expect("valid");
+    let mut split = test_case_one(true);
     split
         .set_sensitivity_conditions(&[Boundary::Fixed(0.0), Boundary::Free])
         .expect("valid");
@@ -278,11 +244,11 @@ fn a_linear_sensitivity_condition_equals_the_matching_fixed_and_free_conditions(
     assert!((ya - yb).amax() < 1e-7);
     // And it is a real relaxation of S(tf) = 0.
     let full = solver
-        .solve(&mass_spring::problem(true).expect("valid"), &Guess::Default)
+        .solve(&test_case_one(true), &Guess::Default)
         .expect("solves");
     assert!(b.cost < full.cost);
     // Rank-deficient or badly shaped matrices are errors.
-    let mut p = mass_spring::problem(true).expect("valid");
+    let mut p = test_case_one(true);
     assert!(
         p.set_sensitivity_linear(&[0, 1], DMatrix::zeros(1, 2))
             .is_err()
@@ -324,7 +290,7 @@ fn exact_friction_nominal_plan_moves_then_rests() {
             s.cost
         })
         .collect();
-    assert!((costs[1] - plan.cost).abs() < 1e-9);
+    assert_abs_diff_eq!(costs[1], plan.cost, epsilon = 1e-9);
     assert!(costs[0] > plan.cost && costs[2] > plan.cost);
     let vertex =
         t_star - h * (costs[2] - costs[0]) / (2.0 * (costs[2] - 2.0 * costs[1] + costs[0]));
@@ -358,7 +324,7 @@ fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
         .iter()
         .find(|s| s.to == Mode::Stuck)
         .expect("sticks");
-    assert!((stick.time - plan.motion_end()).abs() < 1e-4);
+    assert_abs_diff_eq!(stick.time, plan.motion_end(), epsilon = 1e-4);
     // An off-nominal stiffness leaves a vibration that the plan does not remove.
     assert!(plan.peak_residual(4.0).expect("simulates") > 1e-2);
 }
@@ -517,9 +483,9 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     for k in 1..4 {
         let s = es.sensitivity[(k, 0)];
         assert!(s.abs() < 1e-7, "S_{k}(tf) by the jump maps = {s:e}");
-        assert!((s - si[k]).abs() < 1e-5);
+        assert_abs_diff_eq!(s, si[k], epsilon = 1e-5);
     }
-    assert!((es.sensitivity[(0, 0)] - si[0]).abs() < 1e-6);
+    assert_abs_diff_eq!(es.sensitivity[(0, 0)], si[0], epsilon = 1e-6);
     // Without the jump the link would keep a sensitivity c S_θm' in Γ'.
     let no_jump = es.sensitivity_without_jumps();
     assert!(no_jump[(3, 0)].abs() > 1e-2, "{}", no_jump[(3, 0)]);
