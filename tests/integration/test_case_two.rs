@@ -12,6 +12,7 @@ use desens::cases::stick_slip::StickSlipOptions;
 use desens::free_time::{Duration, free_time_problem};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
+use desens::plant::Plant;
 use desens::problem::Boundary;
 use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use nalgebra::{DMatrix, DVector};

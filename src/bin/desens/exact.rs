@@ -207,7 +207,7 @@ pub fn report(outcome: &Outcome) -> Value {
 pub fn trajectory_csv(plan: &ExactPlan) -> String {
     let link = FlexibleLink::default();
     let names = (link.state_names(), link.control_names());
-    plan_csv(names, plan.tf, plan.breakpoints(), |t| {
+    plan_csv(names, (0.0, plan.tf), plan.breakpoints(), |t| {
         plan.state(t)
             .iter()
             .copied()

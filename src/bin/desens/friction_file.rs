@@ -6,7 +6,7 @@
 use crate::Failure;
 use crate::args::{SimulateArgs, SolveArgs};
 use crate::commands::simulate::{
-    describe, perturbed, residual_window, trajectory_csv, write_results,
+    describe, perturbed, residual_window, simulation_csv, write_results,
 };
 use crate::commands::solve::{json_bytes, write_failed};
 use crate::commands::{input_cap, prepare_out, problem_file};
@@ -73,7 +73,7 @@ fn report(
 
 fn trajectory_csv(problem: &FrictionProblem, plan: &FrictionPlan<ExprFrictionPlant>) -> String {
     let names = (problem.plant.state_names(), problem.plant.control_names());
-    plan_csv(names, plan.tf, plan.breakpoints(), |t| {
+    plan_csv(names, (0.0, plan.tf), plan.breakpoints(), |t| {
         plan.state(t)
             .iter()
             .chain(plan.control(t).iter())
@@ -227,7 +227,7 @@ fn run_simulate(args: &SimulateArgs, spec: ProblemFile) -> Result<(), Failure> {
     );
     if let Some(target) = &target {
         let traj = &sim.trajectory;
-        let csv = trajectory_csv(&problem.plant.state_names(), traj);
+        let csv = simulation_csv(&problem.plant.state_names(), traj);
         let summary = json!({
             "case": "equations",
             "friction": "exact",

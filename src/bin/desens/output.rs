@@ -403,11 +403,11 @@ pub fn check_manifest(file: &Path) -> Result<Option<String>, FileError> {
 }
 
 /// A plan as CSV: `t`, the states and the controls (`names`: their names), with `values(t)` at
-/// 401 uniform times on `[0, tf]` and at the `breakpoints` before `tf` (in order, without
+/// 401 uniform times on `[t0, tf]` and at the `breakpoints` before `tf` (in order, without
 /// repeats).
 pub fn plan_csv(
     names: (Vec<String>, Vec<String>),
-    tf: f64,
+    (t0, tf): (f64, f64),
     breakpoints: Vec<f64>,
     values: impl Fn(f64) -> Vec<f64>,
 ) -> String {
@@ -419,7 +419,7 @@ pub fn plan_csv(
     text.push('\n');
     let samples = 400;
     let mut times: Vec<f64> = (0..=samples)
-        .map(|i| tf * i as f64 / samples as f64)
+        .map(|i| t0 + (tf - t0) * i as f64 / samples as f64)
         .chain(breakpoints.into_iter().filter(|t| *t < tf))
         .collect();
     times.sort_by(f64::total_cmp);

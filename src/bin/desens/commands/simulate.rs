@@ -66,7 +66,7 @@ pub(crate) fn simulate_command(args: &SimulateArgs) -> Result<(), Failure> {
         window.duration, residual.peak, residual.rms
     );
     if let Some(target) = &target {
-        let csv = trajectory_csv(&names, &trajectory);
+        let csv = simulation_csv(&names, &trajectory);
         let tf = plan.tf;
         let summary = json!({
             "case": case,
@@ -125,7 +125,7 @@ pub(crate) fn describe(desensitized: &[String], perturb: &[(String, f64)]) -> (S
 }
 
 /// `simulation.csv`: `t` and the states `names` at the trajectory's step times.
-pub(crate) fn trajectory_csv(names: &[String], trajectory: &Trajectory) -> String {
+pub(crate) fn simulation_csv(names: &[String], trajectory: &Trajectory) -> String {
     let mut csv = String::from("t");
     for name in names {
         let _ = write!(csv, ",{name}");

@@ -6,7 +6,7 @@ use crate::commands::{
     Progress, check_out, deadline, expired, load_plan, on_case, prepare_out, problem_file,
 };
 use crate::exact;
-use crate::output::Target;
+use crate::output::{Target, plan_csv};
 use desens::analysis::ResidualWindow;
 use desens::continuation::ContinuationRecord;
 use desens::error::Error;
@@ -172,25 +172,11 @@ pub(crate) fn report<P: Plant + Clone>(
 pub(crate) fn trajectory_csv<P: Plant + Clone>(problem: &Problem<P>, plan: &Solution) -> String {
     let plant = problem.plant();
     let problem = problem_of(problem, plan);
-    let mut text = String::from("t");
-    for name in plant.state_names().iter().chain(&plant.control_names()) {
-        let _ = write!(text, ",{name}");
-    }
-    text.push('\n');
-    let samples = 400;
-    for i in 0..=samples {
-        let t = plan.t0 + (plan.tf - plan.t0) * i as f64 / samples as f64;
-        let _ = write!(text, "{t}");
-        for v in plan
-            .state(t)
-            .iter()
-            .chain(&control_at(problem.as_deref(), plan, t))
-        {
-            let _ = write!(text, ",{v}");
-        }
-        text.push('\n');
-    }
-    text
+    let names = (plant.state_names(), plant.control_names());
+    plan_csv(names, (plan.t0, plan.tf), Vec::new(), |t| {
+        let control = control_at(problem.as_deref(), plan, t);
+        plan.state(t).iter().chain(&control).copied().collect()
+    })
 }
 
 pub(crate) fn json_bytes(value: &impl serde::Serialize) -> Vec<u8> {
