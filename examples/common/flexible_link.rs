@@ -94,7 +94,7 @@ fn direct_section(plan: &DirectPlan, arcs: &[PlannedArc], solve_ms: f64, runs: u
 
 /// A plan of either method, as the figures and sweeps see it.
 #[derive(Clone)]
-enum AnyPlan {
+pub(super) enum AnyPlan {
     /// An indirect (multi-arc PMP) plan.
     Exact(ExactPlan),
     /// A direct plan with its nominal trajectory and the two trajectories at `c (1 ± h)` that
@@ -109,7 +109,7 @@ enum AnyPlan {
 }
 
 impl AnyPlan {
-    fn direct(plan: DirectPlan) -> Result<Self, DirectError> {
+    pub(super) fn direct(plan: DirectPlan) -> Result<Self, DirectError> {
         let c = FlexibleLink::default().c;
         let h = 1e-3 * c;
         let nominal = plan.simulate(c)?.trajectory;
@@ -131,7 +131,7 @@ impl AnyPlan {
         }
     }
 
-    fn control(&self, t: f64) -> f64 {
+    pub(super) fn control(&self, t: f64) -> f64 {
         match self {
             AnyPlan::Exact(p) => p.control(t),
             AnyPlan::Direct { plan, .. } => plan.control(t),
@@ -179,7 +179,7 @@ fn evaluate(plan: &AnyPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), E
 
 /// Evaluates `plan` at every `c` in `values` on two threads (each with its own copy of the plan,
 /// whose AD caches are not shared).
-fn sweep_c(plan: &AnyPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+pub(super) fn sweep_c(plan: &AnyPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
     let half = values.len() / 2;
     let (a, b) = values.split_at(half);
     let run = |plan: AnyPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, ExactFrictionError> {
@@ -698,6 +698,17 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         summary["sweep"][name] = json!(peaks[i]);
         summary["dE_dc"][name] = json!(gradients[i]);
     }
+    // Robust over c ∈ [3, 7]: range plans on the exact plant.
+    eprintln!("  range plans over c in [3, 7] (direct method, copies on the exact plant)");
+    summary["range"] = super::flexible_link_range::run(
+        out,
+        &AnyPlan::Exact(nominal.clone()),
+        nominal.cost,
+        nominal.motion_end(),
+        &AnyPlan::Exact(robust.clone()),
+        robust.cost,
+        &direct_robust,
+    )?;
     summary["acceptance"] = json!({
         "nominal_peak_c5": at(&peaks[0], 5.0),
         "nominal_peak_c5_ok": at(&peaks[0], 5.0) <= 1e-4,

@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod flexible_link;
+pub mod flexible_link_range;
 pub mod mass_spring;
 pub mod mass_spring_range;
 

@@ -158,6 +158,10 @@ pub struct RangeOutcome {
     pub first_order: RangeResiduals,
     /// The range plan's control at 401 times over the horizon: `[t, u…]` rows.
     pub control: Vec<Vec<f64>>,
+    /// Terminal conditions dropped as redundant (identical to kept ones), by name: the
+    /// duplicate `∂x/∂η` block of the second-order plan ([`super::SecondOrderPlan::dropped`]);
+    /// empty for the penalty kinds.
+    pub dropped_conditions: Vec<String>,
 }
 
 impl RangeOutcome {
@@ -209,7 +213,7 @@ where
     let base = first_order_problem.nominal();
     let m = base.plant().control_names().len();
     let (t0, tf) = (base.t0(), base.tf());
-    let finish = |cost, weight, residuals, control| RangeOutcome {
+    let finish = |cost, weight, residuals, control, dropped_conditions| RangeOutcome {
         request: request.clone(),
         cost,
         weight,
@@ -217,6 +221,7 @@ where
         first_order_cost: first_order.cost,
         first_order: first.clone(),
         control,
+        dropped_conditions,
     };
     if request.kind == RangePlanKind::SecondOrder {
         let chain =
@@ -235,7 +240,13 @@ where
             },
             m,
         );
-        return Ok(finish(chain.cost(), None, residuals, control));
+        return Ok(finish(
+            chain.cost(),
+            None,
+            residuals,
+            control,
+            chain.dropped.clone(),
+        ));
     }
     let fixed = base
         .terminal_conditions()
@@ -292,5 +303,5 @@ where
         },
         m,
     );
-    Ok(finish(plan.cost, weight, residuals, control))
+    Ok(finish(plan.cost, weight, residuals, control, Vec::new()))
 }

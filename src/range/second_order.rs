@@ -175,6 +175,10 @@ pub struct SecondOrderPlan<P: Plant> {
     pub problem: Problem<SecondOrder<P>>,
     /// Its solution: `x, S, ∂²x/∂η²` and the costates.
     pub solution: Solution,
+    /// The terminal conditions left out as redundant: the `∂x/∂η` block of the wrapper's
+    /// sensitivities, identical to its states `S` whose `S(tf) = 0` is kept (`S[S[x/η]/η]` are
+    /// kept; `S[x/η]` of the wrapper are these), named `S[state/parameter]`.
+    pub dropped: Vec<String>,
 }
 
 impl<P: Plant + Clone> SecondOrderPlan<P> {
@@ -218,10 +222,15 @@ pub fn solve_second_order<P: Plant + Clone, S: BvpSolver<Error = crate::error::E
         options,
     )
     .map_err(solve_error("second-order σ-ramp"))?;
+    let dropped = problem.plant().state_names()[..n]
+        .iter()
+        .map(|s| format!("S[{s}/{parameter}]"))
+        .collect();
     Ok(SecondOrderPlan {
         first_order,
         problem,
         solution: chain.robust,
+        dropped,
     })
 }
 

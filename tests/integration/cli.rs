@@ -1096,3 +1096,71 @@ fn solve_with_a_range_plans_minimax_within_the_first_order_effort_and_reports_th
     let o = desens(&["solve", "--case", "mass-spring", "--points", "3"]);
     assert_input_error(&o, "need a range");
 }
+
+/// A plant with a rigid-body mode (two equal masses and a spring, the force on mass 1): the
+/// robust chain finds `S[x2/k]` and `S[v2/k]` redundant at the nominal plan, drops them, names
+/// them in report.json and on stdout, and the plan still has `S(tf) = 0`.
+#[test]
+fn solve_names_the_redundant_conditions_it_drops() {
+    let dir = scratch("redundant");
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("two_mass.json");
+    std::fs::write(
+        &file,
+        r#"{
+  "plant": {
+    "states": ["x1", "v1", "x2", "v2"],
+    "controls": ["u"],
+    "parameters": { "k": 1.0 },
+    "dynamics": ["v1", "u - k*(x1 - x2)", "v2", "k*(x1 - x2)"],
+    "running_cost": "u^2*0.5",
+    "output": "x2"
+  },
+  "tf": 4.0,
+  "initial": [0.0, 0.0, 0.0, 0.0],
+  "terminal": [1.0, 0.0, 1.0, 0.0],
+  "desensitize": ["k"]
+}"#,
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let o = desens(&[
+        "solve",
+        "--problem",
+        file.to_str().expect("utf-8"),
+        "--out",
+        out.to_str().expect("utf-8"),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("redundant terminal conditions dropped: S[x2/k], S[v2/k] (rank 6 of 8"),
+        "{}",
+        stdout(&o)
+    );
+    let report = json(&out.join("report.json"));
+    assert_eq!(report["converged"], true);
+    let r = &report["redundant_conditions"];
+    assert_eq!(r["checked"], true);
+    assert_eq!(r["dropped"], serde_json::json!(["S[x2/k]", "S[v2/k]"]));
+    assert_eq!((r["conditions"].as_u64(), r["rank"].as_u64()), (Some(8), Some(6)));
+    // The dropped conditions still hold: every S(tf) component of the plan vanishes.
+    let solution = json(&out.join("solution.json"));
+    let last = solution["knots"].as_array().unwrap().last().unwrap()["y"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect::<Vec<_>>();
+    let s_tf = &last[4..8];
+    assert!(s_tf.iter().all(|v| v.abs() < 1e-8), "{s_tf:?}");
+    // A plant without a rigid-body mode: checked, nothing dropped, nothing printed.
+    let ms = scratch("redundant-ms");
+    let o = desens(&["solve", "--case", "mass-spring", "--robust", "--out", ms.to_str().expect("utf-8")]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("redundant"), "{}", stdout(&o));
+    let r = &json(&ms.join("report.json"))["redundant_conditions"];
+    // x and S of the two states: four conditions, all independent.
+    assert_eq!((r["checked"].as_bool(), r["conditions"].as_u64()), (Some(true), Some(4)));
+    assert_eq!(r["rank"].as_u64(), Some(4));
+    assert_eq!(r["dropped"], serde_json::json!([]));
+}

@@ -56,6 +56,8 @@ fn second_order_plan_zeroes_two_derivatives_and_leaves_a_cubic_residual() {
     let chain = solve_second_order(&base, "k", &solver, &RobustOptions::default()).unwrap();
     // The first stage is the existing robust plan.
     assert!((chain.first_order.robust.cost - 69.982408).abs() < 1e-5);
+    // The duplicate ∂x/∂k block (∂x/∂k ≡ S, whose S(tf) = 0 is kept) is named as dropped.
+    assert_eq!(chain.dropped, ["S[q'/k]", "S[q/k]"]);
     let so = &chain.solution;
     assert!(so.converged());
     let z = so.state(2.0);
@@ -305,6 +307,11 @@ fn redundant_sensitivity_conditions_are_named_dropped_and_the_solve_converges_di
         let (a, b) = (plan.evaluate(t), hand.evaluate(t));
         assert!((a.rows(0, 8) - b.rows(0, 8)).amax() < 1e-6);
     }
+    // The full, rank-deficient problem (every condition kept) also converges directly from the
+    // default guess, to the same plan.
+    let full = solver.solve(&robust, &Guess::Default).unwrap();
+    assert!(full.converged(), "{}", full.termination);
+    assert!((full.cost - plan.cost).abs() < 1e-8 * plan.cost);
     // Without a rigid-body mode nothing is dropped.
     let ms = mass_spring::problem(true).unwrap();
     let (_, nom) = nominal();

@@ -13,8 +13,10 @@ use desens::error::Error;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::problem_file::{BuiltProblem, ProblemFile, Solver};
-use desens::range::{RangeOutcome, RangePlanKind, RangeRequest, plan_over_range};
-use desens::robust::{RobustOptions, solve_robust};
+use desens::range::{
+    RangeOutcome, RangePlanKind, RangeRequest, RedundancyReport, plan_over_range, reduce_redundant,
+};
+use desens::robust::{RobustOptions, ramp_from_nominal, solve_robust};
 use desens::shooting::Guess;
 use desens::solution::Solution;
 use serde_json::{Value, json};
@@ -41,7 +43,13 @@ pub(crate) struct Planned {
     /// Whether the time limit had passed when the solve ended (only reported when it did
     /// not converge).
     pub(crate) time_limited: bool,
+    /// The redundancy check of the robust chain's terminal conditions at the nominal plan:
+    /// the report (the dropped conditions were solved free), or why the check did not run.
+    pub(crate) redundancy: Option<Result<RedundancyReport, String>>,
 }
+
+/// The relative distance below which a normalised condition row counts as dependent.
+const REDUNDANCY_TOLERANCE: f64 = 1e-6;
 
 pub(crate) fn direct_solve<P: Plant>(
     problem: &Problem<P>,
@@ -109,6 +117,7 @@ pub(crate) fn plan<P: Plant + Clone>(
             route,
             seconds: start.elapsed().as_secs_f64(),
             time_limited: expired(deadline),
+            redundancy: None,
         }
     };
     if let Some(g) = guess {
@@ -133,8 +142,45 @@ pub(crate) fn plan<P: Plant + Clone>(
         "robust chain: nominal solve, then σ-continuation (w.r.t. {})",
         problem.desensitized_names().join(", ")
     ));
+    // The nominal solve, then the structurally redundant terminal conditions found at the
+    // nominal plan are dropped (solved free) before the σ-ramp. When the nominal solve fails,
+    // the library chain repeats it, so that the failing stage's own error is reported.
+    let nominal = shooting
+        .solve(&problem.nominal(), &Guess::Default)
+        .ok()
+        .filter(Solution::converged);
+    let mut redundancy = None;
+    let chain = match nominal {
+        Some(nominal) => {
+            let reduced = match reduce_redundant(problem, &nominal, REDUNDANCY_TOLERANCE) {
+                Ok((reduced, report)) => {
+                    if !report.dropped.is_empty() {
+                        progress.line(format_args!(
+                            "redundant terminal conditions dropped: {} (rank {} of {} conditions)",
+                            report
+                                .dropped
+                                .iter()
+                                .map(|d| d.name.as_str())
+                                .collect::<Vec<_>>()
+                                .join(", "),
+                            report.rank,
+                            report.conditions
+                        ));
+                    }
+                    redundancy = Some(Ok(report));
+                    Some(reduced)
+                }
+                Err(e) => {
+                    redundancy = Some(Err(e.to_string()));
+                    None
+                }
+            };
+            ramp_from_nominal(reduced.as_ref().unwrap_or(problem), nominal, shooting, robust)
+        }
+        None => solve_robust(problem, shooting, robust),
+    }
     // The failing stage's own error decides what is reported.
-    let chain = solve_robust(problem, shooting, robust).map_err(|e| match e {
+    .map_err(|e| match e {
         desens::Error::Robust(r) => r.into_stage_error(),
         e => e,
     });
@@ -156,6 +202,7 @@ pub(crate) fn plan<P: Plant + Clone>(
                 route,
                 seconds: start.elapsed().as_secs_f64(),
                 time_limited: expired(deadline),
+                redundancy,
             })
         }
         Err(Error::NotConverged {
@@ -174,6 +221,7 @@ pub(crate) fn plan<P: Plant + Clone>(
             route,
             seconds: start.elapsed().as_secs_f64(),
             time_limited: expired(deadline),
+            redundancy,
         }),
         Err(Error::Continuation(e)) => match e.last_good() {
             Some(last) => Ok(Planned {
@@ -185,6 +233,7 @@ pub(crate) fn plan<P: Plant + Clone>(
                 route,
                 seconds: start.elapsed().as_secs_f64(),
                 time_limited: expired(deadline),
+                redundancy,
             }),
             None => Err(Error::Continuation(e)),
         },
@@ -245,7 +294,31 @@ pub(crate) fn report<P: Plant + Clone>(
         "continuation": planned.path,
         "nominal_cost": planned.nominal.as_ref().map(|n| n.cost),
         "solve_seconds": planned.seconds,
+        "redundant_conditions": redundancy_report(planned.redundancy.as_ref()),
     })
+}
+
+/// The `redundant_conditions` object of report.json: the conditions analysed, the rank, the
+/// dropped ones (solved free; they still hold as combinations of the kept ones) and those
+/// dependent at one test point only; `null` for a solve without the check.
+fn redundancy_report(r: Option<&Result<RedundancyReport, String>>) -> Value {
+    match r {
+        None => Value::Null,
+        Some(Ok(report)) => json!({
+            "checked": true,
+            "conditions": report.conditions,
+            "rank": report.rank,
+            "dropped": report.dropped.iter().map(|d| d.name.as_str()).collect::<Vec<_>>(),
+            "dropped_details": report.dropped,
+            "near_dependent": report.near_dependent,
+            "tolerance": report.tolerance,
+        }),
+        Some(Err(e)) => json!({
+            "checked": false,
+            "error": e,
+            "dropped": [],
+        }),
+    }
 }
 
 /// The plan sampled at 401 times: `t`, the states, the controls.
@@ -298,6 +371,20 @@ pub(crate) fn print_summary(label: &str, planned: &Planned, u0: &[f64]) {
         plan.counters.newton_iterations,
         planned.seconds
     );
+    match &planned.redundancy {
+        Some(Ok(r)) if !r.dropped.is_empty() => println!(
+            "redundant terminal conditions dropped: {} (rank {} of {}; they hold as combinations of the kept ones)",
+            r.dropped
+                .iter()
+                .map(|d| d.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", "),
+            r.rank,
+            r.conditions
+        ),
+        Some(Err(e)) => println!("redundancy check of the terminal conditions not done: {e}"),
+        _ => {}
+    }
 }
 
 /// The report of a solve that ended with an error and no iterate (an integration failure,
@@ -496,6 +583,12 @@ fn range_plan<P: Plant + Clone + Send + Sync>(
         outcome.worst_case_ratio(),
         start.elapsed().as_secs_f64()
     );
+    if !outcome.dropped_conditions.is_empty() {
+        println!(
+            "range plan: redundant terminal conditions dropped: {} (duplicates of kept ones)",
+            outcome.dropped_conditions.join(", ")
+        );
+    }
     Ok(outcome)
 }
 
@@ -519,6 +612,7 @@ fn range_report(range: &Result<RangeOutcome, String>) -> Value {
                 "grid": r.residuals.grid,
                 "residuals": r.residuals.residuals,
                 "first_order_residuals": r.first_order.residuals,
+                "dropped_conditions": r.dropped_conditions,
             })
         }
         Err(e) => json!({ "error": e }),
