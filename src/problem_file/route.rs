@@ -6,8 +6,12 @@
 //! * A nominal problem, and any problem for [`Solver::Collocation`], is solved directly from
 //!   the default guess ([`Route::DefaultGuess`]).
 //! * A desensitized problem for [`Solver::Shooting`] goes through the chain nominal solve →
-//!   σ-continuation of `S(tf)` to 0 → robust solve ([`crate::robust::solve_robust`],
-//!   [`Route::RobustChain`]).
+//!   σ-continuation of `S(tf)` to 0 → robust solve ([`Route::RobustChain`]). After the nominal
+//!   solve, the terminal conditions that are structurally dependent at the nominal plan
+//!   ([`crate::range::reduce_redundant`], tolerance [`REDUNDANCY_TOLERANCE`]) are dropped
+//!   (solved free) before the σ-ramp, and [`RoutedPlan::redundancy`] names them. When the
+//!   nominal solve fails, the library chain ([`crate::robust::solve_robust`]) repeats it, so
+//!   that the failing stage's own error is reported.
 //!
 //! A stage that stops without converging gives its last iterate: a non-converged
 //! [`RoutedPlan`] that says what failed, not an error. Only a chain stage that has no iterate
@@ -19,7 +23,8 @@ use crate::continuation::ContinuationRecord;
 use crate::error::Error;
 use crate::plant::Plant;
 use crate::problem::Problem;
-use crate::robust::{RobustOptions, solve_robust};
+use crate::range::{RedundancyReport, reduce_redundant};
+use crate::robust::{RobustOptions, ramp_from_nominal, solve_robust};
 use crate::solution::Solution;
 
 /// How a plan is reached (see the [module docs](self)).
@@ -71,7 +76,15 @@ pub struct RoutedPlan {
     pub failure: Option<String>,
     /// The route taken.
     pub route: Route,
+    /// The redundancy check of the robust chain's terminal conditions at the nominal plan: the
+    /// report (its dropped conditions were solved free), or why the check could not run
+    /// (then the full problem was solved); `None` off the robust chain.
+    pub redundancy: Option<Result<RedundancyReport, String>>,
 }
+
+/// The relative distance below which a normalised terminal-condition row counts as dependent
+/// on the others ([`reduce_redundant`]).
+pub const REDUNDANCY_TOLERANCE: f64 = 1e-6;
 
 /// Solves `problem` with `solver` from `guess`, in one run.
 pub fn solve_direct<P: Plant>(
@@ -107,6 +120,7 @@ pub fn plan<P: Plant + Clone>(
             path: Vec::new(),
             converged,
             route,
+            redundancy: None,
         }
     };
     let shooting = match (route, solver, guess) {
@@ -116,16 +130,38 @@ pub fn plan<P: Plant + Clone>(
         (Route::RobustChain, Solver::Shooting(s), _) => s,
         _ => return Ok(single(solve_direct(problem, solver, &Guess::Default)?)),
     };
-    let failed = |solution: Solution, failure: String| RoutedPlan {
+    let nominal = shooting
+        .solve(&problem.nominal(), &Guess::Default)
+        .ok()
+        .filter(Solution::converged);
+    let mut redundancy = None;
+    let chain = match nominal {
+        Some(nominal) => {
+            let reduced = match reduce_redundant(problem, &nominal, REDUNDANCY_TOLERANCE) {
+                Ok((reduced, report)) => {
+                    redundancy = Some(Ok(report));
+                    Some(reduced)
+                }
+                Err(e) => {
+                    redundancy = Some(Err(e.to_string()));
+                    None
+                }
+            };
+            ramp_from_nominal(reduced.as_ref().unwrap_or(problem), nominal, shooting, robust)
+        }
+        None => solve_robust(problem, shooting, robust),
+    };
+    let failed = |solution: Solution, failure: String, redundancy| RoutedPlan {
         solution,
         nominal: None,
         path: Vec::new(),
         converged: false,
         failure: Some(failure),
         route,
+        redundancy,
     };
     // The failing stage's own error decides what is reported.
-    match solve_robust(problem, shooting, robust).map_err(|e| match e {
+    match chain.map_err(|e| match e {
         Error::Robust(r) => r.into_stage_error(),
         e => e,
     }) {
@@ -138,6 +174,7 @@ pub fn plan<P: Plant + Clone>(
                 path: chain.path,
                 converged,
                 route,
+                redundancy,
             })
         }
         Err(Error::NotConverged {
@@ -148,11 +185,13 @@ pub fn plan<P: Plant + Clone>(
         }) => Ok(failed(
             *last,
             format!("the {stage} did not converge: {termination} (residual {residual_norm:.3e})"),
+            redundancy,
         )),
         Err(Error::Continuation(e)) => match e.last_good() {
             Some(last) => Ok(failed(
                 last.clone(),
                 format!("the robust solve did not converge: {e}"),
+                redundancy,
             )),
             None => Err(Error::Continuation(e)),
         },

@@ -13,7 +13,7 @@ use desens::error::Error;
 use desens::plant::Plant;
 use desens::problem::Problem;
 use desens::problem_file::{BuiltProblem, ProblemFile, Route, Solver, route};
-use desens::range::{RangeOutcome, RangePlanKind, RangeRequest, plan_over_range};
+use desens::range::{RangeOutcome, RangePlanKind, RangeRequest, RedundancyReport, plan_over_range};
 use desens::robust::RobustOptions;
 use desens::shooting::Guess;
 use desens::solution::Solution;
@@ -41,6 +41,9 @@ pub(crate) struct Planned {
     /// Whether the time limit had passed when the solve ended (only reported when it did
     /// not converge).
     pub(crate) time_limited: bool,
+    /// The redundancy check of the robust chain's terminal conditions at the nominal plan:
+    /// the report (the dropped conditions were solved free), or why the check did not run.
+    pub(crate) redundancy: Option<Result<RedundancyReport, String>>,
 }
 
 /// Solves `problem` with `solver` from `guess`, in one run.
@@ -94,6 +97,21 @@ pub(crate) fn plan<P: Plant + Clone>(
         )),
     }
     let routed = route::plan(problem, solver, robust, guess)?;
+    if let Some(Ok(report)) = &routed.redundancy
+        && !report.dropped.is_empty()
+    {
+        progress.line(format_args!(
+            "redundant terminal conditions dropped: {} (rank {} of {} conditions)",
+            report
+                .dropped
+                .iter()
+                .map(|d| d.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", "),
+            report.rank,
+            report.conditions
+        ));
+    }
     for r in &routed.path {
         progress.line(format_args!(
             "σ-continuation: σ = {:.6}, {} Newton iterations, residual {:.3e}",
@@ -109,6 +127,7 @@ pub(crate) fn plan<P: Plant + Clone>(
         route: routed.route.describe(),
         seconds: start.elapsed().as_secs_f64(),
         time_limited: expired(deadline),
+        redundancy: routed.redundancy,
     })
 }
 
@@ -165,7 +184,31 @@ pub(crate) fn report<P: Plant + Clone>(
         "continuation": planned.path,
         "nominal_cost": planned.nominal.as_ref().map(|n| n.cost),
         "solve_seconds": planned.seconds,
+        "redundant_conditions": redundancy_report(planned.redundancy.as_ref()),
     })
+}
+
+/// The `redundant_conditions` object of report.json: the conditions analysed, the rank, the
+/// dropped ones (solved free; they still hold as combinations of the kept ones) and those
+/// dependent at one test point only; `null` for a solve without the check.
+fn redundancy_report(r: Option<&Result<RedundancyReport, String>>) -> Value {
+    match r {
+        None => Value::Null,
+        Some(Ok(report)) => json!({
+            "checked": true,
+            "conditions": report.conditions,
+            "rank": report.rank,
+            "dropped": report.dropped.iter().map(|d| d.name.as_str()).collect::<Vec<_>>(),
+            "dropped_details": report.dropped,
+            "near_dependent": report.near_dependent,
+            "tolerance": report.tolerance,
+        }),
+        Some(Err(e)) => json!({
+            "checked": false,
+            "error": e,
+            "dropped": [],
+        }),
+    }
 }
 
 /// The plan sampled at 401 times: `t`, the states, the controls.
@@ -204,6 +247,20 @@ pub(crate) fn print_summary(label: &str, planned: &Planned, u0: &[f64]) {
         plan.counters.newton_iterations,
         planned.seconds
     );
+    match &planned.redundancy {
+        Some(Ok(r)) if !r.dropped.is_empty() => println!(
+            "redundant terminal conditions dropped: {} (rank {} of {}; they hold as combinations of the kept ones)",
+            r.dropped
+                .iter()
+                .map(|d| d.name.as_str())
+                .collect::<Vec<_>>()
+                .join(", "),
+            r.rank,
+            r.conditions
+        ),
+        Some(Err(e)) => println!("redundancy check of the terminal conditions not done: {e}"),
+        _ => {}
+    }
 }
 
 /// The report of a solve that ended with an error and no iterate (an integration failure,
@@ -402,6 +459,12 @@ fn range_plan<P: Plant + Clone + Send + Sync>(
         outcome.worst_case_ratio(),
         start.elapsed().as_secs_f64()
     );
+    if !outcome.dropped_conditions.is_empty() {
+        println!(
+            "range plan: redundant terminal conditions dropped: {} (duplicates of kept ones)",
+            outcome.dropped_conditions.join(", ")
+        );
+    }
     Ok(outcome)
 }
 
@@ -425,6 +488,7 @@ fn range_report(range: &Result<RangeOutcome, String>) -> Value {
                 "grid": r.residuals.grid,
                 "residuals": r.residuals.residuals,
                 "first_order_residuals": r.first_order.residuals,
+                "dropped_conditions": r.dropped_conditions,
             })
         }
         Err(e) => json!({ "error": e }),
