@@ -20,6 +20,7 @@ use desens::analysis::{
 use desens::continuation::ContinuationRecord;
 use desens::error::{Error, FileError, ProblemError};
 use desens::integrate::IntegratorOptions;
+use desens::plant::Plant;
 use desens::problem_file::{
     BuiltProblem, Case, CaseProblem, ProblemFile, SolverMethod, check_solution, route,
 };

@@ -309,8 +309,8 @@ mod tests {
             Ok(())
         }
         fn evaluate_trial(&mut self, alpha: f64, step: &[f64]) -> bool {
-            for i in 0..self.x.len() {
-                self.trial_x[i] = self.x[i] + alpha * step[i];
+            for (i, &s) in step.iter().enumerate().take(self.x.len()) {
+                self.trial_x[i] = self.x[i] + alpha * s;
                 self.trial_r[i] = self.trial_x[i] * self.trial_x[i] - self.a[i];
             }
             true

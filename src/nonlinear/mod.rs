@@ -769,14 +769,17 @@ fn eval_jacobian<O: ResidualSystem>(
     Ok(j)
 }
 
-/// Reads and checks the initial guess from the state and evaluates `r(x₀)`.
 /// What one iteration starts from: its number (from 1), `(m, n)` from `init`, the iterate and
-/// its residual. `solver` names the solver in the error when `init` has not run.
+/// its residual.
+type IterationStart = (u64, (usize, usize), DVector<f64>, DVector<f64>);
+
+/// Reads the [`IterationStart`] from the state. `solver` names the solver in the error when
+/// `init` has not run.
 fn iteration_start(
     state: &NonlinearState,
     dims: Option<(usize, usize)>,
     solver: &str,
-) -> Result<(u64, (usize, usize), DVector<f64>, DVector<f64>), NonlinearError> {
+) -> Result<IterationStart, NonlinearError> {
     let dims = dims.ok_or_else(|| internal(&format!("{solver}::next_iter called before init")))?;
     let x = state
         .get_param()

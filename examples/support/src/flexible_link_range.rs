@@ -87,7 +87,7 @@ impl Copies {
         let mut q: [T; LINK_PARAMETERS] = std::array::from_fn(|i| p[i]);
         for (i, shift) in self.shifts.iter().enumerate() {
             if p[LINK_PARAMETERS + i].re() > 0.0 {
-                q[0] = q[0] + T::from(*shift);
+                q[0] += T::from(*shift);
             }
         }
         q
