@@ -10,7 +10,7 @@
 //! [`desens::friction::direct`] (piecewise-linear control on 60 intervals, every evaluation an
 //! event-driven simulation with stiction). That method imposes `x(tf; c₀) = x_f` and linear
 //! conditions `C S_j(tf) = 0` on central differences `S_j = (x(tf; η_j + h) − x(tf; η_j − h))/2h`
-//! of the plant's parameters. [`Copies`] gives the link one switch parameter `a_i` per copy,
+//! of the plant's parameters. `Copies` gives the link one switch parameter `a_i` per copy,
 //! nominal 0, with `c = c₀ + Δ_i` where `a_i > 0` and `c = c₀` otherwise. Its central difference is
 //! therefore exactly
 //!
