@@ -1157,7 +1157,12 @@ fn solve_names_the_redundant_conditions_it_drops() {
     let ms = scratch("redundant-ms");
     let o = desens(&["solve", "--case", "mass-spring", "--robust", "--out", ms.to_str().expect("utf-8")]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    assert!(!stdout(&o).contains("redundant"), "{}", stdout(&o));
+    // (The scratch directory's name, printed with the results, contains "redundant" too.)
+    assert!(
+        !stdout(&o).contains("redundant terminal conditions"),
+        "{}",
+        stdout(&o)
+    );
     let r = &json(&ms.join("report.json"))["redundant_conditions"];
     // x and S of the two states: four conditions, all independent.
     assert_eq!((r["checked"].as_bool(), r["conditions"].as_u64()), (Some(true), Some(4)));
