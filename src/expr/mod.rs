@@ -27,9 +27,10 @@
 //!    [`crate::plant::Plant::cost_quadratic_in_control`] (running cost of degree ≤ 2), so the
 //!    one-Newton-step `u*` path is used for plants like the pendulum, as for a Rust plant.
 //! 4. **Compile** ([`Tape`]): the `n` dynamics together, and each cost on its own, become one
-//!    flat three-address program over a register file: common subexpressions shared (also
+//!    flat program over a register file and an accumulator: common subexpressions shared (also
 //!    across the dynamics), constants carried in the instructions that use them, integer powers
-//!    up to 8 written as products (bitwise the `f64::powi` value), registers reused after a
+//!    up to 8 written as products (bitwise the `f64::powi` value), operands taken from the
+//!    previous instruction's result without a trip through memory, registers reused after a
 //!    value's last use. Evaluation copies the inputs into an array of registers on the call
 //!    stack and runs the instructions in one loop, without recursion or allocation (see
 //!    [`tape`] for the details).
@@ -40,8 +41,9 @@
 //! # Limits
 //!
 //! * Expressions nest at most [`parse::MAX_NESTING`] levels; deeper ones are rejected with
-//!   [`ExprErrorKind::TooDeep`]. A plant whose program keeps more than 64 values live at once
-//!   evaluates on a heap buffer allocated per call (correct, a little slower).
+//!   [`ExprErrorKind::TooDeep`]. A plant whose program keeps more than 256 values live at once
+//!   (more than 256 inputs and outputs) evaluates on a heap buffer allocated per call (correct,
+//!   a little slower); every smaller one on the call stack.
 //! * The costs see the parameters as constants (the `Plant` trait's `L(t, x, u)` and `φ(x)`
 //!   take no parameters), so a desensitized parameter should not appear in a cost: its
 //!   sensitivity would not reach it. The dynamics see the parameters as variables, so

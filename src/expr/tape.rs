@@ -1,6 +1,6 @@
 //! The evaluator of plant equations: the folded trees of one plant function (all `n` dynamics
-//! at once, or one cost) compiled to a flat three-address program over a register file, run
-//! without recursion and without allocating, generically over the AD scalar.
+//! at once, or one cost) compiled to a flat program over a register file and an accumulator,
+//! run without recursion and without allocating, generically over the AD scalar.
 //!
 //! # Compilation
 //!
@@ -12,25 +12,31 @@
 //!    products commute, and so do the dual numbers' componentwise sums and product rule).
 //! 2. **Constants** fold into the instruction that uses them: `a + c`, `a*c`, `a/c`, `c - a`,
 //!    `c/a` carry `c` in the instruction, so a constant is never loaded; `a - c` is `a + (-c)`
-//!    (the same IEEE operation).
+//!    (the same IEEE operation); `a*1`, `a/1` and `a - 0` are `a` (exactly, also for the dual
+//!    numbers).
 //! 3. **Integer powers** `a^n`, `|n| ≤ 8`, become products by binary exponentiation, the
 //!    algorithm of the `f64::powi` library routine (compiler-rt's `__powidf2`: `a^3 = a·(a·a)`,
 //!    `a^-n = 1/a^n`), so the `f64` value is bitwise that of `powi` and the powers `a²`, `a⁴`
 //!    are shared values too. Other constant exponents are one `powi`/`powf` instruction.
-//! 4. **Registers.** The inputs an expression reads (states, controls, parameters, `t`, the
-//!    friction force) are copied into registers once per evaluation; a linear scan then assigns
-//!    every value a register, reusing the register of a value after its last use, so the file
-//!    holds the largest number of simultaneously live values (the outputs stay live to the end).
+//! 4. **Operand forms.** Each arithmetic instruction says in its operation code where its
+//!    operands are: a register, the *accumulator* (the previous instruction's result, held in a
+//!    local variable, so a chain such as `((a·b)·c + u)/m` never goes through memory), or the
+//!    instruction's constant. One `match` on the code per instruction, no test per operand.
+//! 5. **Registers.** The inputs an expression reads (states, controls, parameters, `t`, the
+//!    friction force) are copied into registers once per evaluation. Every instruction writes
+//!    its result to its register; a linear scan assigns the registers, keeping a value's only as
+//!    long as a later instruction (or an output) reads it from there, so the file holds the
+//!    largest number of simultaneously live values (the outputs stay live to the end).
 //!
 //! # Evaluation
 //!
-//! The register file is an array on the call stack of 8, 16, 32 or 64 entries (the smallest
-//! that fits; a larger program, a plant with more than 64 live values, runs on a heap buffer
-//! allocated per call). Register indices are masked with the array's length (a no-op: the
-//! compiler checked them), which removes the bounds checks from the loop. The transcendental
-//! functions and general powers are called out of line, which keeps the loop over the
-//! arithmetic small at the deep dual levels, where one `Dual<Dual<Dual<f64>>>` sine expands to
-//! hundreds of instructions.
+//! The register file is an array on the call stack of 8, 16, 32, 64 or 256 entries (the
+//! smallest that fits; a plant with more than 256 live values, which needs more than 256
+//! inputs and outputs, runs on a heap buffer allocated per call). Register indices are masked
+//! with the array's length (a no-op: the compiler checked them), which removes the bounds
+//! checks from the loop without unsafe code. The transcendental functions and general powers
+//! are called out of line, which keeps the loop over the arithmetic small at the deep dual
+//! levels, where one `Dual<Dual<Dual<f64>>>` sine expands to hundreds of instructions.
 
 use std::collections::HashMap;
 
@@ -55,7 +61,7 @@ pub const MAX_REGISTERS: usize = u16::MAX as usize;
 /// Exponents up to this magnitude are expanded into products.
 const EXPANDED_POWER: u32 = 8;
 
-/// An arithmetic operation cheap enough to be fused with another (see [`Op::Fused`]).
+/// An arithmetic operation of one or two values, or of a value and a constant.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Simple {
     /// `-a`
@@ -80,24 +86,13 @@ enum Simple {
     RDivC(f64),
 }
 
-impl Simple {
-    /// Whether the operation reads a second register.
-    fn binary(self) -> bool {
-        matches!(self, Simple::Add | Simple::Sub | Simple::Mul | Simple::Div)
-    }
-}
-
-/// An operation of the program.
+/// An operation of the straight-line program.
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Op {
     /// `c`
     Const(f64),
     /// An arithmetic operation of `a` (and `b`).
     Simple(Simple),
-    /// `outer(inner(a, b), c)` when `left`, else `outer(c, inner(a, b))`: two operations in
-    /// one instruction, evaluated exactly as the two would be (the same IEEE or dual-number
-    /// operations in the same order), for an inner value that nothing else reads.
-    Fused(Simple, Simple, bool),
     /// `a^k` by `powi` (constant `k` beyond the expanded range)
     PowI(i32),
     /// `a^c` by `powf` (constant non-integer `c`)
@@ -131,44 +126,73 @@ impl Op {
             Op::Pow => (13, 0),
             Op::Call1(f) => (14, func(f)),
             Op::Call2(f) => (15, func(f)),
-            // Fused operations are made after the values are shared.
-            Op::Fused(..) => (16, 0),
         }
     }
 
-    /// How many of the registers `a`, `b`, `c` the operation reads.
+    /// How many operands the operation reads.
     fn arity(self) -> usize {
         match self {
             Op::Const(_) => 0,
-            Op::Simple(s) => 1 + usize::from(s.binary()),
-            // (`b` and `c` repeat `a` where the inner or outer operation is unary.)
-            Op::Fused(..) => 3,
+            Op::Simple(Simple::Add | Simple::Sub | Simple::Mul | Simple::Div) => 2,
             Op::Pow | Op::Call2(_) => 2,
-            Op::PowI(_) | Op::PowF(_) | Op::Call1(_) => 1,
+            Op::Simple(_) | Op::PowI(_) | Op::PowF(_) | Op::Call1(_) => 1,
         }
     }
 }
 
-/// One instruction: `r[d] = op(r[a], r[b], r[c])`, where an operand flagged in `flags` is
-/// instead the previous instruction's result (kept in a local variable, not read back from the
-/// register file), and the result is written to `r[d]` only when [`KEEP`] is set (a later
-/// instruction or an output reads it from there).
+/// The operation code of an instruction, naming where each operand is: `R` the register `a`
+/// (a second one: `b`), `A` the accumulator (the previous instruction's result), `K` the
+/// instruction's constant `k`. `AddAR` is `acc + r[b]`, `SubRA` is `r[a] - acc`, `RSubKA` is
+/// `k - acc`; the calls read registers.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Code {
+    AddRR,
+    AddAR,
+    AddAA,
+    SubRR,
+    SubAR,
+    SubRA,
+    MulRR,
+    MulAR,
+    MulAA,
+    DivRR,
+    DivAR,
+    DivRA,
+    NegR,
+    NegA,
+    AddKR,
+    AddKA,
+    MulKR,
+    MulKA,
+    DivKR,
+    DivKA,
+    RSubKR,
+    RSubKA,
+    RDivKR,
+    RDivKA,
+    /// `k`
+    Const,
+    /// `r[a]^k`, `k` an integer
+    PowI,
+    /// `r[a]^k`
+    PowF,
+    /// `r[a]^r[b]`
+    Pow,
+    /// `f(r[a])`
+    Call1(Func),
+    /// `f(r[a], r[b])`
+    Call2(Func),
+}
+
+/// One instruction: `acc = code(…)`, then `r[d] = acc` (16 bytes).
 #[derive(Clone, Copy, Debug, PartialEq)]
 struct Ins {
-    op: Op,
+    code: Code,
     d: u16,
     a: u16,
     b: u16,
-    c: u16,
-    flags: u8,
+    k: f64,
 }
-
-/// Operand `a` (`b`, `c`) is the previous instruction's result.
-const PREVIOUS_A: u8 = 1;
-const PREVIOUS_B: u8 = 2;
-const PREVIOUS_C: u8 = 4;
-/// The result is stored in its register.
-const KEEP: u8 = 8;
 
 /// How many states, controls and parameters a program's inputs hold: they are loaded into
 /// registers `0..states`, then the controls, then the parameters.
@@ -195,9 +219,55 @@ pub struct Tape {
 #[derive(Clone, Copy, Debug)]
 enum Value {
     Input(Var),
-    Op(Op, [u32; 3]),
-    /// Fused into the only value that reads it.
-    Merged,
+    Op(Op, [u32; 2]),
+}
+
+/// The code of an operation whose operands are the values `args`, when `previous` is the
+/// value the instruction before computed (in the accumulator), with the operands it reads from
+/// registers (as values, in the places `a`, `b`) and its constant.
+fn select(op: Op, [x, y]: [u32; 2], previous: Option<u32>) -> (Code, [Option<u32>; 2], f64) {
+    let acc = |v: u32| previous == Some(v);
+    // A one-operand form: from the accumulator or from register `a`.
+    let one = |from_acc: Code, from_reg: Code, k: f64| {
+        if acc(x) {
+            (from_acc, [None, None], k)
+        } else {
+            (from_reg, [Some(x), None], k)
+        }
+    };
+    // Two operands. `commutes`: `acc ∘ r` also serves `r ∘ acc` (bitwise the same).
+    let two = |rr: Code, ar: Code, aa: Option<Code>, ra: Option<Code>| match (acc(x), acc(y)) {
+        (true, true) => match aa {
+            Some(aa) => (aa, [None, None], 0.0),
+            None => (ar, [None, Some(y)], 0.0),
+        },
+        (true, false) => (ar, [None, Some(y)], 0.0),
+        (false, true) => match ra {
+            Some(ra) => (ra, [Some(x), None], 0.0),
+            None => (ar, [None, Some(x)], 0.0),
+        },
+        (false, false) => (rr, [Some(x), Some(y)], 0.0),
+    };
+    match op {
+        Op::Const(c) => (Code::Const, [None, None], c),
+        Op::Simple(s) => match s {
+            Simple::Add => two(Code::AddRR, Code::AddAR, Some(Code::AddAA), None),
+            Simple::Mul => two(Code::MulRR, Code::MulAR, Some(Code::MulAA), None),
+            Simple::Sub => two(Code::SubRR, Code::SubAR, None, Some(Code::SubRA)),
+            Simple::Div => two(Code::DivRR, Code::DivAR, None, Some(Code::DivRA)),
+            Simple::Neg => one(Code::NegA, Code::NegR, 0.0),
+            Simple::AddC(c) => one(Code::AddKA, Code::AddKR, c),
+            Simple::MulC(c) => one(Code::MulKA, Code::MulKR, c),
+            Simple::DivC(c) => one(Code::DivKA, Code::DivKR, c),
+            Simple::RSubC(c) => one(Code::RSubKA, Code::RSubKR, c),
+            Simple::RDivC(c) => one(Code::RDivKA, Code::RDivKR, c),
+        },
+        Op::PowI(n) => (Code::PowI, [Some(x), None], f64::from(n)),
+        Op::PowF(c) => (Code::PowF, [Some(x), None], c),
+        Op::Pow => (Code::Pow, [Some(x), Some(y)], 0.0),
+        Op::Call1(f) => (Code::Call1(f), [Some(x), None], 0.0),
+        Op::Call2(f) => (Code::Call2(f), [Some(x), Some(y)], 0.0),
+    }
 }
 
 /// Builds the values of a program from trees, sharing repeated ones.
@@ -236,6 +306,13 @@ impl Builder {
     }
 
     fn op(&mut self, op: Op, a: u32, b: u32) -> u32 {
+        // `a*1`, `a/1` and `a + (-0)` are `a` exactly (also for NaN and -0, and for the dual
+        // numbers, whose parts are scaled by 1 or have -0 added).
+        match op {
+            Op::Simple(Simple::MulC(c) | Simple::DivC(c)) if c == 1.0 => return a,
+            Op::Simple(Simple::AddC(c)) if c == 0.0 && c.is_sign_negative() => return a,
+            _ => {}
+        }
         let (a, b) = match op {
             Op::Simple(Simple::Add | Simple::Mul) => (a.min(b), a.max(b)),
             _ => (a, b),
@@ -245,7 +322,7 @@ impl Builder {
             return id;
         }
         let id = self.values.len() as u32;
-        self.values.push(Value::Op(op, [a, b, u32::MAX]));
+        self.values.push(Value::Op(op, [a, b]));
         self.ops.insert((tag, bits, a, b), id);
         id
     }
@@ -365,47 +442,6 @@ impl Builder {
             }
         }
     }
-
-    /// Fuses each simple operation whose only reader is a simple operation into that reader
-    /// (the reader's first operand preferred), in program order.
-    fn fuse(&mut self, outputs: &[u32]) {
-        let mut uses = vec![0usize; self.values.len()];
-        for v in &self.values {
-            if let Value::Op(op, args) = v {
-                for &a in &args[..op.arity()] {
-                    uses[a as usize] += 1;
-                }
-            }
-        }
-        for &o in outputs {
-            uses[o as usize] += 1;
-        }
-        for i in 0..self.values.len() {
-            let Value::Op(Op::Simple(outer), [x, y, _]) = self.values[i] else {
-                continue;
-            };
-            let candidates = if outer.binary() {
-                vec![(x, y, true), (y, x, false)]
-            } else {
-                vec![(x, x, true)]
-            };
-            for (inner_id, other, left) in candidates {
-                let Value::Op(Op::Simple(inner), [a, b, _]) = self.values[inner_id as usize] else {
-                    continue;
-                };
-                if uses[inner_id as usize] != 1 {
-                    continue;
-                }
-                // Fixed places (a, b, c), an operand the operation does not read repeating `a`.
-                let b = if inner.binary() { b } else { a };
-                let c = if outer.binary() { other } else { a };
-                let args = [a, b, c];
-                self.values[i] = Value::Op(Op::Fused(inner, outer, left), args);
-                self.values[inner_id as usize] = Value::Merged;
-                break;
-            }
-        }
-    }
 }
 
 impl Tape {
@@ -415,16 +451,36 @@ impl Tape {
     pub(crate) fn compile(trees: &[&Node], layout: Layout) -> Result<Self, ExprErrorKind> {
         let mut builder = Builder::new(layout);
         let outputs: Vec<u32> = trees.iter().map(|t| builder.node(t)).collect();
-        builder.fuse(&outputs);
         let values = builder.values;
-        // The last instruction (value index) that reads each value; outputs live to the end.
-        let end = values.len();
-        let mut last = vec![None::<usize>; values.len()];
-        for (i, v) in values.iter().enumerate() {
-            if let Value::Op(op, args) = v {
-                for &o in &args[..op.arity()] {
-                    last[o as usize] = Some(i);
+        // Only the operations an output depends on are computed.
+        let mut needed = vec![false; values.len()];
+        for &o in &outputs {
+            needed[o as usize] = true;
+        }
+        for i in (0..values.len()).rev() {
+            if let (true, Value::Op(op, args)) = (needed[i], values[i]) {
+                for &a in &args[..op.arity()] {
+                    needed[a as usize] = true;
                 }
+            }
+        }
+        // The instructions in value order, each with its operand form: (value, code, the
+        // values it reads from registers, constant).
+        let mut program: Vec<(usize, Code, [Option<u32>; 2], f64)> = Vec::new();
+        let mut previous = None;
+        for (i, v) in values.iter().enumerate() {
+            if let (true, Value::Op(op, args)) = (needed[i], *v) {
+                let (code, from, k) = select(op, args, previous);
+                program.push((i, code, from, k));
+                previous = Some(i as u32);
+            }
+        }
+        // The last instruction that reads each value from its register; outputs live to the end.
+        let end = program.len();
+        let mut last = vec![None::<usize>; values.len()];
+        for (j, (_, _, from, _)) in program.iter().enumerate() {
+            for &o in from.iter().flatten() {
+                last[o as usize] = Some(j);
             }
         }
         for &o in &outputs {
@@ -446,7 +502,7 @@ impl Tape {
             Ok((count - 1) as u16)
         };
         let mut tape = Tape {
-            code: Vec::new(),
+            code: Vec::with_capacity(program.len()),
             layout,
             time: None,
             force: None,
@@ -466,59 +522,36 @@ impl Tape {
                 }
             }
         }
-        // (value, instruction) in program order, and whether anything reads a value from its
-        // register (rather than as the previous result).
-        let mut emitted: Vec<(usize, usize)> = Vec::new();
-        let mut from_register = vec![false; values.len()];
         // The register of an input that nothing reads is free from the start.
         for (i, v) in values.iter().enumerate() {
             if matches!(v, Value::Input(_)) && last[i].is_none() {
                 free.push(reg[i]);
             }
         }
-        for (i, v) in values.iter().enumerate() {
-            let Value::Op(op, args) = *v else { continue };
-            let args = &args[..op.arity()];
-            // Operands whose last use this is give their registers back before the result is
-            // placed: the instruction reads its operands before it writes.
-            for (j, &o) in args.iter().enumerate() {
-                if last[o as usize] == Some(i) && !args[..j].contains(&o) {
-                    free.push(reg[o as usize]);
-                }
+        for (j, &(i, code, from, k)) in program.iter().enumerate() {
+            // Operands whose last register read this is give their registers back before the
+            // result is placed: the instruction reads its operands before it writes.
+            if let Some(a) = from[0].filter(|&a| last[a as usize] == Some(j)) {
+                free.push(reg[a as usize]);
+            }
+            if let Some(b) = from[1].filter(|&b| last[b as usize] == Some(j) && from[0] != Some(b)) {
+                free.push(reg[b as usize]);
             }
             let d = allocate(&mut free)?;
             reg[i] = d;
-            let r = |j: usize| args.get(j).map_or(0, |&o| reg[o as usize]);
-            // An operand that the previous instruction computed is taken from it directly.
-            let previous = emitted.last().map(|&(v, _)| v as u32);
-            let mut flags = 0;
-            for (j, bit) in [PREVIOUS_A, PREVIOUS_B, PREVIOUS_C].into_iter().enumerate() {
-                match args.get(j) {
-                    Some(&o) if Some(o) == previous => flags |= bit,
-                    Some(&o) => from_register[o as usize] = true,
-                    None => {}
-                }
-            }
-            emitted.push((i, tape.code.len()));
-            tape.code.push(Ins {
-                op,
-                d,
-                a: r(0),
-                b: r(1),
-                c: r(2),
-                flags,
-            });
+            // A result read only from the accumulator (or not at all) leaves its register free
+            // for the next instruction: writing it there is harmless.
             if last[i].is_none() {
                 free.push(d);
             }
-        }
-        for &o in &outputs {
-            from_register[o as usize] = true;
-        }
-        for &(v, k) in &emitted {
-            if from_register[v] {
-                tape.code[k].flags |= KEEP;
-            }
+            let at = |o: Option<u32>| o.map_or(0, |o| reg[o as usize]);
+            tape.code.push(Ins {
+                code,
+                d,
+                a: at(from[0]),
+                b: at(from[1]),
+                k,
+            });
         }
         tape.outputs = outputs.iter().map(|&o| reg[o as usize]).collect();
         tape.registers = count;
@@ -543,12 +576,14 @@ impl Tape {
     /// Evaluates the program into `out` (one entry per output; a shorter `out` receives the
     /// leading ones). A name whose index lies outside its slice reads NaN.
     pub(crate) fn eval<T: Scalar>(&self, env: &Env<'_, T>, out: &mut [T]) {
+        let zero = T::from(0.0);
         match self.registers {
-            0..=8 => self.run(env, &mut [T::from(0.0); 8], out),
-            9..=16 => self.run(env, &mut [T::from(0.0); 16], out),
-            17..=32 => self.run(env, &mut [T::from(0.0); 32], out),
-            33..=64 => self.run(env, &mut [T::from(0.0); 64], out),
-            n => self.run(env, &mut Heap(vec![T::from(0.0); n]), out),
+            0..=8 => self.run(env, &mut [zero; 8], out),
+            9..=16 => self.run(env, &mut [zero; 16], out),
+            17..=32 => self.run(env, &mut [zero; 32], out),
+            33..=64 => self.run(env, &mut [zero; 64], out),
+            65..=256 => self.run(env, &mut [zero; 256], out),
+            n => self.run(env, &mut Heap(vec![zero; n]), out),
         }
     }
 
@@ -575,55 +610,48 @@ impl Tape {
         if let Some(d) = self.force {
             r.set(d, env.f);
         }
-        // The previous instruction's result, read in place of a register where it is an
-        // operand (no store and reload through memory on a chain of operations).
-        let mut previous = T::from(0.0);
+        // The previous instruction's result, read in place of a register where the code says
+        // so (no store and reload through memory on a chain of operations).
+        let mut acc = T::from(0.0);
         for ins in &self.code {
-            let f = ins.flags;
-            let operand = |bit: u8, i: u16| if f & bit != 0 { previous } else { r.get(i) };
-            let a = operand(PREVIOUS_A, ins.a);
-            let v = match ins.op {
-                Op::Simple(s) => simple(s, a, operand(PREVIOUS_B, ins.b)),
-                Op::Fused(inner, outer, left) => {
-                    let t = simple(inner, a, operand(PREVIOUS_B, ins.b));
-                    let c = operand(PREVIOUS_C, ins.c);
-                    if left {
-                        simple(outer, t, c)
-                    } else {
-                        simple(outer, c, t)
-                    }
-                }
-                Op::Const(c) => T::from(c),
-                Op::PowI(k) => powi(a, k),
-                Op::PowF(c) => powf(a, c),
-                Op::Pow => pow(a, operand(PREVIOUS_B, ins.b)),
-                Op::Call1(f) => call1(f, a),
-                Op::Call2(f) => call2(f, a, operand(PREVIOUS_B, ins.b)),
+            let (a, b, k) = (ins.a, ins.b, ins.k);
+            acc = match ins.code {
+                Code::AddRR => r.get(a) + r.get(b),
+                Code::AddAR => acc + r.get(b),
+                Code::AddAA => acc + acc,
+                Code::SubRR => r.get(a) - r.get(b),
+                Code::SubAR => acc - r.get(b),
+                Code::SubRA => r.get(a) - acc,
+                Code::MulRR => r.get(a) * r.get(b),
+                Code::MulAR => acc * r.get(b),
+                Code::MulAA => acc * acc,
+                Code::DivRR => r.get(a) / r.get(b),
+                Code::DivAR => acc / r.get(b),
+                Code::DivRA => r.get(a) / acc,
+                Code::NegR => -r.get(a),
+                Code::NegA => -acc,
+                Code::AddKR => r.get(a) + k,
+                Code::AddKA => acc + k,
+                Code::MulKR => r.get(a) * k,
+                Code::MulKA => acc * k,
+                Code::DivKR => r.get(a) / k,
+                Code::DivKA => acc / k,
+                Code::RSubKR => T::from(k) - r.get(a),
+                Code::RSubKA => T::from(k) - acc,
+                Code::RDivKR => T::from(k) / r.get(a),
+                Code::RDivKA => T::from(k) / acc,
+                Code::Const => T::from(k),
+                Code::PowI => powi(r.get(a), k as i32),
+                Code::PowF => powf(r.get(a), k),
+                Code::Pow => pow(r.get(a), r.get(b)),
+                Code::Call1(f) => call1(f, r.get(a)),
+                Code::Call2(f) => call2(f, r.get(a), r.get(b)),
             };
-            if f & KEEP != 0 {
-                r.set(ins.d, v);
-            }
-            previous = v;
+            r.set(ins.d, acc);
         }
         for (o, &s) in out.iter_mut().zip(&self.outputs) {
             *o = r.get(s);
         }
-    }
-}
-
-#[inline(always)]
-fn simple<T: Scalar>(s: Simple, a: T, b: T) -> T {
-    match s {
-        Simple::Neg => -a,
-        Simple::Add => a + b,
-        Simple::Sub => a - b,
-        Simple::Mul => a * b,
-        Simple::Div => a / b,
-        Simple::AddC(c) => a + c,
-        Simple::MulC(c) => a * c,
-        Simple::DivC(c) => a / c,
-        Simple::RSubC(c) => T::from(c) - a,
-        Simple::RDivC(c) => T::from(c) / a,
     }
 }
 
@@ -700,17 +728,23 @@ impl<T: Scalar, const N: usize> Registers<T> for [T; N] {
     }
 }
 
-/// A file on the heap, for programs with more than 64 live values.
+/// A file on the heap, for programs with more than 256 live values (checked accesses; the
+/// compiler's indices are all in range).
 struct Heap<T>(Vec<T>);
 
 impl<T: Scalar> Registers<T> for Heap<T> {
     #[inline(always)]
     fn get(&self, i: u16) -> T {
-        self.0[i as usize]
+        self.0
+            .get(i as usize)
+            .copied()
+            .unwrap_or(T::from(f64::NAN))
     }
     #[inline(always)]
     fn set(&mut self, i: u16, v: T) {
-        self.0[i as usize] = v;
+        if let Some(r) = self.0.get_mut(i as usize) {
+            *r = v;
+        }
     }
     #[inline(always)]
     fn load(&mut self, first: usize, count: usize, src: &[T]) {
@@ -823,20 +857,30 @@ mod tests {
 
     #[test]
     fn shares_subexpressions_and_reuses_registers() {
-        // (-k*x - k*x^3 + u)/k: eight operations (Neg Mul | Mul Mul Mul | Sub Add Div) in
-        // four fused instructions: (-k)*x, (x*x)*x, a - k*b, (c + u)/k.
-        assert_eq!(tape(&["(-k*x - k*x^3 + u)/k"]).len(), 4);
-        // k*x and x*k are one value, read twice (so not fused).
-        assert_eq!(tape(&["k*x + x*k"]).len(), 2);
+        // (-k*x - k*x^3 + u)/k: eight operations (Neg Mul | Mul Mul Mul | Sub Add Div), every
+        // one but x*x and the subtraction reading the previous result from the accumulator.
+        let t = tape(&["(-k*x - k*x^3 + u)/k"]);
+        use Code::*;
+        let codes: Vec<Code> = t.code.iter().map(|i| i.code).collect();
+        assert_eq!(
+            codes,
+            [NegR, MulAR, MulRR, MulAR, MulAR, SubRA, AddAR, DivAR]
+        );
+        // k*x and x*k are one value, added to itself from the accumulator.
+        let t = tape(&["k*x + x*k"]);
+        assert_eq!(t.code.iter().map(|i| i.code).collect::<Vec<_>>(), [MulRR, AddAA]);
         // sin(x) once for both outputs, cos(x) once, their product once.
         let t = tape(&["sin(x) + cos(x)*sin(x)", "sin(x)*cos(x) - 1"]);
         assert_eq!(t.len(), 5);
-        // ((x + x) + x) + x: two instructions; the four inputs' registers, reused.
+        // ((x + x) + x) + x: three instructions; the four inputs' registers, reused.
         let sum = tape(&["x + x + x + x"]);
-        assert_eq!((sum.len(), sum.registers()), (2, 4));
-        // x^4 = (x*x)*(x*x), x^2 the shared x*x: x*x, then (x2*x2) + x2 fused.
-        assert_eq!(tape(&["x^4 + x^2"]).len(), 2);
+        assert_eq!((sum.len(), sum.registers()), (3, 4));
+        // x^4 = (x*x)*(x*x), x^2 the shared x*x: x*x, its square, the sum.
+        let t = tape(&["x^4 + x^2"]);
+        assert_eq!(t.code.iter().map(|i| i.code).collect::<Vec<_>>(), [MulRR, MulAA, AddAR]);
         assert_eq!(tape(&["2*3 + 4"]).len(), 1);
+        // Multiplying or dividing by 1 and subtracting 0 are no instructions.
+        assert_eq!(tape(&["(x*1)/1 - 0"]).len(), 0);
         // An output that is an input needs no instruction.
         assert!(tape(&["y"]).is_empty());
     }
@@ -851,12 +895,7 @@ mod tests {
         let v = value(&text, 0.7, 0.0);
         assert!(wide.registers() <= 6, "{}", wide.registers());
         assert!((v - expected).abs() < 1e-12);
-        // Many outputs are live to the end.
-        let outputs: Vec<String> = (1..=80).map(|i| format!("{i}*x")).collect();
-        let refs: Vec<&str> = outputs.iter().map(String::as_str).collect();
-        let many = tape(&refs);
-        assert!(many.registers() > 64);
-        let mut out = vec![0.0; 80];
+        // Many outputs are live to the end: 80 on the largest stack file, 300 on the heap.
         let env = Env {
             t: 0.0,
             x: &[0.5],
@@ -864,9 +903,16 @@ mod tests {
             p: &[],
             f: 0.0,
         };
-        many.eval(&env, &mut out);
-        for (i, o) in out.iter().enumerate() {
-            assert_eq!(*o, (i + 1) as f64 * 0.5);
+        for (n, registers) in [(80, 65..=256), (300, 257..=usize::MAX)] {
+            let outputs: Vec<String> = (1..=n).map(|i| format!("{i}*x")).collect();
+            let refs: Vec<&str> = outputs.iter().map(String::as_str).collect();
+            let many = tape(&refs);
+            assert!(registers.contains(&many.registers()), "{}", many.registers());
+            let mut out = vec![0.0; n];
+            many.eval(&env, &mut out);
+            for (i, o) in out.iter().enumerate() {
+                assert_eq!(*o, (i + 1) as f64 * 0.5);
+            }
         }
     }
 }
