@@ -458,6 +458,7 @@ fn coarse_solver(solver: &MultipleShooting) -> Option<MultipleShooting> {
             fast_path: Some(FastPath {
                 jacobian_tolerance: coarse.jacobian_tolerance,
                 coarse: None,
+                polish: false,
             }),
             ..options.clone()
         },

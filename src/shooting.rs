@@ -186,6 +186,11 @@ pub struct FastPath {
     pub jacobian_tolerance: f64,
     /// The coarse stage; `None` starts Newton at the full tolerances.
     pub coarse: Option<CoarseStage>,
+    /// After the fine stage converges, at most two more steps towards `1e-3 ×` the tolerance
+    /// (default `true`): with loose Jacobians the first iterate inside the tolerance sits
+    /// just inside it, and the polish restores the accuracy of exact Newton (see
+    /// `docs/performance.md`). The σ-steps of `solve_robust`'s coarse ramp run without it.
+    pub polish: bool,
 }
 
 impl Default for FastPath {
@@ -193,6 +198,7 @@ impl Default for FastPath {
         Self {
             jacobian_tolerance: 1e-6,
             coarse: Some(CoarseStage::default()),
+            polish: true,
         }
     }
 }
@@ -948,7 +954,7 @@ impl MultipleShooting {
             integrator.clone(),
             loose.then_some(jacobian),
         );
-        let outcome = if loose {
+        let outcome = if loose && fast.polish {
             polished_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear)
         } else {
             run_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear)
