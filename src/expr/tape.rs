@@ -534,7 +534,8 @@ impl Tape {
             if let Some(a) = from[0].filter(|&a| last[a as usize] == Some(j)) {
                 free.push(reg[a as usize]);
             }
-            if let Some(b) = from[1].filter(|&b| last[b as usize] == Some(j) && from[0] != Some(b)) {
+            if let Some(b) = from[1].filter(|&b| last[b as usize] == Some(j) && from[0] != Some(b))
+            {
                 free.push(reg[b as usize]);
             }
             let d = allocate(&mut free)?;
@@ -735,10 +736,7 @@ struct Heap<T>(Vec<T>);
 impl<T: Scalar> Registers<T> for Heap<T> {
     #[inline(always)]
     fn get(&self, i: u16) -> T {
-        self.0
-            .get(i as usize)
-            .copied()
-            .unwrap_or(T::from(f64::NAN))
+        self.0.get(i as usize).copied().unwrap_or(T::from(f64::NAN))
     }
     #[inline(always)]
     fn set(&mut self, i: u16, v: T) {
@@ -868,7 +866,10 @@ mod tests {
         );
         // k*x and x*k are one value, added to itself from the accumulator.
         let t = tape(&["k*x + x*k"]);
-        assert_eq!(t.code.iter().map(|i| i.code).collect::<Vec<_>>(), [MulRR, AddAA]);
+        assert_eq!(
+            t.code.iter().map(|i| i.code).collect::<Vec<_>>(),
+            [MulRR, AddAA]
+        );
         // sin(x) once for both outputs, cos(x) once, their product once.
         let t = tape(&["sin(x) + cos(x)*sin(x)", "sin(x)*cos(x) - 1"]);
         assert_eq!(t.len(), 5);
@@ -877,7 +878,10 @@ mod tests {
         assert_eq!((sum.len(), sum.registers()), (3, 4));
         // x^4 = (x*x)*(x*x), x^2 the shared x*x: x*x, its square, the sum.
         let t = tape(&["x^4 + x^2"]);
-        assert_eq!(t.code.iter().map(|i| i.code).collect::<Vec<_>>(), [MulRR, MulAA, AddAR]);
+        assert_eq!(
+            t.code.iter().map(|i| i.code).collect::<Vec<_>>(),
+            [MulRR, MulAA, AddAR]
+        );
         assert_eq!(tape(&["2*3 + 4"]).len(), 1);
         // Multiplying or dividing by 1 and subtracting 0 are no instructions.
         assert_eq!(tape(&["(x*1)/1 - 0"]).len(), 0);
@@ -907,7 +911,11 @@ mod tests {
             let outputs: Vec<String> = (1..=n).map(|i| format!("{i}*x")).collect();
             let refs: Vec<&str> = outputs.iter().map(String::as_str).collect();
             let many = tape(&refs);
-            assert!(registers.contains(&many.registers()), "{}", many.registers());
+            assert!(
+                registers.contains(&many.registers()),
+                "{}",
+                many.registers()
+            );
             let mut out = vec![0.0; n];
             many.eval(&env, &mut out);
             for (i, o) in out.iter().enumerate() {

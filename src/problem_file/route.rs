@@ -147,7 +147,12 @@ pub fn plan<P: Plant + Clone>(
                     None
                 }
             };
-            ramp_from_nominal(reduced.as_ref().unwrap_or(problem), nominal, shooting, robust)
+            ramp_from_nominal(
+                reduced.as_ref().unwrap_or(problem),
+                nominal,
+                shooting,
+                robust,
+            )
         }
         None => solve_robust(problem, shooting, robust),
     };

@@ -1142,7 +1142,10 @@ fn solve_names_the_redundant_conditions_it_drops() {
     let r = &report["redundant_conditions"];
     assert_eq!(r["checked"], true);
     assert_eq!(r["dropped"], serde_json::json!(["S[x2/k]", "S[v2/k]"]));
-    assert_eq!((r["conditions"].as_u64(), r["rank"].as_u64()), (Some(8), Some(6)));
+    assert_eq!(
+        (r["conditions"].as_u64(), r["rank"].as_u64()),
+        (Some(8), Some(6))
+    );
     // The dropped conditions still hold: every S(tf) component of the plan vanishes.
     let solution = json(&out.join("solution.json"));
     let last = solution["knots"].as_array().unwrap().last().unwrap()["y"]
@@ -1155,7 +1158,14 @@ fn solve_names_the_redundant_conditions_it_drops() {
     assert!(s_tf.iter().all(|v| v.abs() < 1e-8), "{s_tf:?}");
     // A plant without a rigid-body mode: checked, nothing dropped, nothing printed.
     let ms = scratch("redundant-ms");
-    let o = desens(&["solve", "--case", "mass-spring", "--robust", "--out", ms.to_str().expect("utf-8")]);
+    let o = desens(&[
+        "solve",
+        "--case",
+        "mass-spring",
+        "--robust",
+        "--out",
+        ms.to_str().expect("utf-8"),
+    ]);
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     // (The scratch directory's name, printed with the results, contains "redundant" too.)
     assert!(
@@ -1165,7 +1175,10 @@ fn solve_names_the_redundant_conditions_it_drops() {
     );
     let r = &json(&ms.join("report.json"))["redundant_conditions"];
     // x and S of the two states: four conditions, all independent.
-    assert_eq!((r["checked"].as_bool(), r["conditions"].as_u64()), (Some(true), Some(4)));
+    assert_eq!(
+        (r["checked"].as_bool(), r["conditions"].as_u64()),
+        (Some(true), Some(4))
+    );
     assert_eq!(r["rank"].as_u64(), Some(4));
     assert_eq!(r["dropped"], serde_json::json!([]));
 }

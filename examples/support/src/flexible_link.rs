@@ -179,7 +179,10 @@ fn evaluate(plan: &AnyPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), E
 
 /// Evaluates `plan` at every `c` in `values` on two threads (each with its own copy of the plan,
 /// whose AD caches are not shared).
-pub(super) fn sweep_c(plan: &AnyPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+pub(super) fn sweep_c(
+    plan: &AnyPlan,
+    values: &[f64],
+) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
     let half = values.len() / 2;
     let (a, b) = values.split_at(half);
     let run = |plan: AnyPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, ExactFrictionError> {

@@ -311,7 +311,11 @@ fn zv_shaper(nominal: &AnyPlan, motion_end: f64) -> Result<Entry, Box<dyn Error>
     let omega = (c0 / (link.m * link.length * link.length)).sqrt();
     let delay = std::f64::consts::PI / omega;
     let shaped = |t: f64| {
-        let a = if t <= FINAL_TIME { nominal.control(t) } else { 0.0 };
+        let a = if t <= FINAL_TIME {
+            nominal.control(t)
+        } else {
+            0.0
+        };
         let b = if t - delay >= 0.0 && t - delay <= FINAL_TIME {
             nominal.control(t - delay)
         } else {
@@ -418,14 +422,20 @@ pub(super) fn run(
     let mut guess: DirectPlan = direct_first_order.clone();
     for &d in &spreads {
         let g = guess.clone();
-        match member(d, &|t| g.control(t), &format!("copies_{d:.3}"), "multi_model") {
+        match member(
+            d,
+            &|t| g.control(t),
+            &format!("copies_{d:.3}"),
+            "multi_model",
+        ) {
             Ok(m) => {
                 guess = m.plan.clone();
                 family.push(m);
             }
             Err(e) => {
                 println!("range: copies at c0 ± {d:.4} failed: {e}");
-                omitted.push(json!({"plan": format!("copies at c0 ± {d}"), "reason": e.to_string()}));
+                omitted
+                    .push(json!({"plan": format!("copies at c0 ± {d}"), "reason": e.to_string()}));
             }
         }
     }
@@ -442,21 +452,24 @@ pub(super) fn run(
         })
         .collect();
     let take = |d: f64, name: &str, kind: &'static str, note: &str| {
-        family.iter().find(|m| (m.spread - d).abs() < 1e-12).map(|m| {
-            let mut e = Entry {
-                name: name.into(),
-                kind,
-                note: format!("{}; {note}", m.entry.note),
-                cost: m.entry.cost,
-                residuals: m.entry.residuals.clone(),
-                worst: m.entry.worst,
-                at: m.entry.at,
-                control: m.entry.control.clone(),
-                extra: m.entry.extra.clone(),
-            };
-            e.extra["spread"] = json!(d);
-            e
-        })
+        family
+            .iter()
+            .find(|m| (m.spread - d).abs() < 1e-12)
+            .map(|m| {
+                let mut e = Entry {
+                    name: name.into(),
+                    kind,
+                    note: format!("{}; {note}", m.entry.note),
+                    cost: m.entry.cost,
+                    residuals: m.entry.residuals.clone(),
+                    worst: m.entry.worst,
+                    at: m.entry.at,
+                    control: m.entry.control.clone(),
+                    extra: m.entry.extra.clone(),
+                };
+                e.extra["spread"] = json!(d);
+                e
+            })
     };
     omitted.push(json!({
         "kind": "second_order",
@@ -511,10 +524,13 @@ pub(super) fn run(
     // The ZV shaper fits the horizon (1.218 s of motion + pi/omega); ZVD does not.
     match zv_shaper(nominal, motion_end) {
         Ok(e) => entries.push(e),
-        Err(e) => omitted.push(json!({"kind": "shaper", "name": "zv_shaper", "reason": e.to_string()})),
+        Err(e) => {
+            omitted.push(json!({"kind": "shaper", "name": "zv_shaper", "reason": e.to_string()}))
+        }
     }
     let link = FlexibleLink::default();
-    let zvd = motion_end + 2.0 * std::f64::consts::PI / (link.c / (link.m * link.length * link.length)).sqrt();
+    let zvd = motion_end
+        + 2.0 * std::f64::consts::PI / (link.c / (link.m * link.length * link.length)).sqrt();
     omitted.push(json!({
         "kind": "shaper",
         "name": "zvd_shaper",
