@@ -456,54 +456,13 @@ impl<P: Plant, C: Command> FeedForward<P, C> {
             }
         };
         let p0: Vec<f64> = wrt.iter().map(|&j| parameters[j]).collect();
-        let run = || -> Result<(Vec<f64>, Vec<f64>), AnalysisError> {
-            let mut problem = OdeBuilder::<Mat>::new()
-                .t0(a)
-                .rtol(options.rtol)
-                .atol([options.atol])
-                .param_rtol(options.rtol)
-                .param_atol([options.atol])
-                .p(p0.clone())
-                .rhs_adjoint_implicit(rhs, jac, jac_adjoint, sens_adjoint)
-                .init_adjoint(
-                    |_p: &[f64], _t: f64, y: &mut [f64]| y.copy_from_slice(x_a),
-                    // x(a) does not depend on η.
-                    |_p: &[f64], _t: f64, _v: &[f64], y: &mut [f64]| y.fill(0.0),
-                    n,
-                )
-                .build()
-                .map_err(adjoint_error("build"))?;
-            problem.ode_options.max_number_timesteps = options.max_steps;
-            let dgdu = Mat::from_vec(n, 1, lambda_b.to_vec(), *problem.context());
-            macro_rules! backward {
-                ($forward:expr, $adjoint:ident $(, $ls:ty)?) => {{
-                    let mut solver = $forward.map_err(adjoint_error("forward solver"))?;
-                    let (checkpoints, _, _) = solver
-                        .solve_dense_with_checkpointing(&[b], None)
-                        .map_err(adjoint_error("forward pass"))?;
-                    let adjoint = problem
-                        .$adjoint $(::<$ls, _>)? (checkpoints, Some(solver), Some(1))
-                        .map_err(adjoint_error("adjoint solver"))?;
-                    let (state, _) = adjoint
-                        .solve_adjoint_backwards_pass(&[b], &[&dgdu])
-                        .map_err(adjoint_error("backward pass"))?;
-                    let st = state.as_ref();
-                    (
-                        st.s.inner().as_slice().to_vec(),
-                        st.sg.inner().as_slice().to_vec(),
-                    )
-                }};
-            }
-            let out = match options.method {
-                Method::Tsit45 => backward!(problem.tsit45(), tsit45_solver_adjoint),
-                Method::Bdf => backward!(problem.bdf::<Lu>(), bdf_solver_adjoint, Lu),
-                Method::Esdirk34 => {
-                    backward!(problem.esdirk34::<Lu>(), esdirk34_solver_adjoint, Lu)
-                }
-                Method::TrBdf2 => backward!(problem.tr_bdf2::<Lu>(), tr_bdf2_solver_adjoint, Lu),
-            };
-            Ok(out)
+        let callbacks = AdjointCallbacks {
+            rhs: &rhs,
+            jac: &jac,
+            jac_adjoint: &jac_adjoint,
+            sens_adjoint: &sens_adjoint,
         };
+        let run = || backward_pass(&callbacks, (a, b), x_a, lambda_b, p0, options);
         let outcome = catch_unwind(AssertUnwindSafe(run));
         if let Some(e) = failure.into_inner() {
             return Err(e);
@@ -534,4 +493,86 @@ impl<P: Plant, C: Command> FeedForward<P, C> {
         }
         Ok((lambda_a, integral, passes.get()))
     }
+}
+
+/// `f(x, p, t)` into `y`: the right-hand side as diffsol calls it.
+type Rhs<'a> = &'a dyn Fn(&[f64], &[f64], f64, &mut [f64]);
+/// A product `(·)(x, p, t) v` into `y`, as diffsol calls it.
+type Product<'a> = &'a dyn Fn(&[f64], &[f64], f64, &[f64], &mut [f64]);
+
+/// The closures of one adjoint piece, behind `dyn` so that diffsol's adjoint solvers are
+/// compiled once, not once per plant and control type.
+struct AdjointCallbacks<'a> {
+    rhs: Rhs<'a>,
+    jac: Product<'a>,
+    jac_adjoint: Product<'a>,
+    sens_adjoint: Product<'a>,
+}
+
+/// diffsol's forward pass with checkpoints and its adjoint backward pass on `[a, b]` from `x_a`
+/// for the functional `λ_bᵀ x(b)`: `λ(a)` and `∫_a^b λᵀ f_η dt`.
+fn backward_pass(
+    cb: &AdjointCallbacks<'_>,
+    (a, b): (f64, f64),
+    x_a: &[f64],
+    lambda_b: &[f64],
+    p0: Vec<f64>,
+    options: &IntegratorOptions,
+) -> Result<(Vec<f64>, Vec<f64>), AnalysisError> {
+    let n = x_a.len();
+    let mut problem = OdeBuilder::<Mat>::new()
+        .t0(a)
+        .rtol(options.rtol)
+        .atol([options.atol])
+        .param_rtol(options.rtol)
+        .param_atol([options.atol])
+        .p(p0)
+        .rhs_adjoint_implicit(
+            |x: &[f64], p: &[f64], t: f64, y: &mut [f64]| (cb.rhs)(x, p, t, y),
+            |x: &[f64], p: &[f64], t: f64, v: &[f64], y: &mut [f64]| (cb.jac)(x, p, t, v, y),
+            |x: &[f64], p: &[f64], t: f64, v: &[f64], y: &mut [f64]| {
+                (cb.jac_adjoint)(x, p, t, v, y)
+            },
+            |x: &[f64], p: &[f64], t: f64, v: &[f64], y: &mut [f64]| {
+                (cb.sens_adjoint)(x, p, t, v, y)
+            },
+        )
+        .init_adjoint(
+            |_p: &[f64], _t: f64, y: &mut [f64]| y.copy_from_slice(x_a),
+            // x(a) does not depend on η.
+            |_p: &[f64], _t: f64, _v: &[f64], y: &mut [f64]| y.fill(0.0),
+            n,
+        )
+        .build()
+        .map_err(adjoint_error("build"))?;
+    problem.ode_options.max_number_timesteps = options.max_steps;
+    let dgdu = Mat::from_vec(n, 1, lambda_b.to_vec(), *problem.context());
+    macro_rules! backward {
+            ($forward:expr, $adjoint:ident $(, $ls:ty)?) => {{
+                let mut solver = $forward.map_err(adjoint_error("forward solver"))?;
+                let (checkpoints, _, _) = solver
+                    .solve_dense_with_checkpointing(&[b], None)
+                    .map_err(adjoint_error("forward pass"))?;
+                let adjoint = problem
+                    .$adjoint $(::<$ls, _>)? (checkpoints, Some(solver), Some(1))
+                    .map_err(adjoint_error("adjoint solver"))?;
+                let (state, _) = adjoint
+                    .solve_adjoint_backwards_pass(&[b], &[&dgdu])
+                    .map_err(adjoint_error("backward pass"))?;
+                let st = state.as_ref();
+                (
+                    st.s.inner().as_slice().to_vec(),
+                    st.sg.inner().as_slice().to_vec(),
+                )
+            }};
+        }
+    let out = match options.method {
+        Method::Tsit45 => backward!(problem.tsit45(), tsit45_solver_adjoint),
+        Method::Bdf => backward!(problem.bdf::<Lu>(), bdf_solver_adjoint, Lu),
+        Method::Esdirk34 => {
+            backward!(problem.esdirk34::<Lu>(), esdirk34_solver_adjoint, Lu)
+        }
+        Method::TrBdf2 => backward!(problem.tr_bdf2::<Lu>(), tr_bdf2_solver_adjoint, Lu),
+    };
+    Ok(out)
 }

@@ -141,6 +141,8 @@ struct Shared<'a, P: HybridPlant, C> {
     parameters: &'a [f64],
     control: C,
     n: usize,
+    /// The modes met so far; the stepping loop (behind `dyn`) knows a mode by its index here.
+    modes: RefCell<Vec<P::Mode>>,
     mode: Cell<P::Mode>,
     /// The current piece `[a, b]` of the control.
     piece: Cell<(f64, f64)>,
@@ -299,6 +301,120 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Shared<'_, P, C> {
     }
 }
 
+/// What the stepping loop needs of [`Shared`], with the modes known by index (see
+/// [`Shared::modes`]): the loop and diffsol's solvers behind it are compiled once, not once per
+/// plant and control type.
+trait Callbacks {
+    fn n(&self) -> usize;
+    fn guards(&self) -> usize;
+    fn rhs(&self, t: f64, y: &[f64], dy: &mut [f64]);
+    fn jacobian_vector(&self, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]);
+    fn root(&self, t: f64, y: &[f64], g: &mut [f64]);
+    fn reset(&self, t: f64, y: &[f64], out: &mut [f64]);
+    /// The current mode's field and output rates.
+    fn field_now(&self, t: f64, y: &[f64], dy: &mut [f64]);
+    fn mode(&self) -> usize;
+    fn set_mode(&self, mode: usize);
+    /// The mode change the next reset applies (`None`: identity).
+    fn set_reset(&self, change: Option<(usize, usize)>);
+    fn piece(&self) -> (f64, f64);
+    fn set_piece(&self, piece: (f64, f64));
+    fn violated(&self, mode: usize, t: f64, x: &[f64]) -> Option<usize>;
+    fn next_mode(&self, from: usize, guard: usize, t: f64, x: &[f64]) -> usize;
+    fn classify(&self, current: usize, t: f64, x: &[f64]) -> usize;
+    fn first_nonfinite(&self) -> Option<f64>;
+    fn fail(
+        &self,
+        e: DiffsolError,
+        time: f64,
+        max_steps: usize,
+        interval: (f64, f64),
+    ) -> HybridError;
+}
+
+impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Shared<'_, P, C> {
+    /// The index of `mode` in the table (added when new).
+    fn index_of(&self, mode: P::Mode) -> usize {
+        let mut modes = self.modes.borrow_mut();
+        match modes.iter().position(|&m| m == mode) {
+            Some(i) => i,
+            None => {
+                modes.push(mode);
+                modes.len() - 1
+            }
+        }
+    }
+
+    /// The mode of index `i` (an index from [`Self::index_of`]).
+    fn mode_of(&self, i: usize) -> P::Mode {
+        let modes = self.modes.borrow();
+        modes.get(i).copied().unwrap_or(modes[0])
+    }
+}
+
+impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Callbacks for Shared<'_, P, C> {
+    fn n(&self) -> usize {
+        self.n
+    }
+    fn guards(&self) -> usize {
+        self.plant.guards()
+    }
+    fn rhs(&self, t: f64, y: &[f64], dy: &mut [f64]) {
+        Shared::rhs(self, t, y, dy)
+    }
+    fn jacobian_vector(&self, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
+        Shared::jacobian_vector(self, t, y, v, jv)
+    }
+    fn root(&self, t: f64, y: &[f64], g: &mut [f64]) {
+        Shared::root(self, t, y, g)
+    }
+    fn reset(&self, t: f64, y: &[f64], out: &mut [f64]) {
+        Shared::reset(self, t, y, out)
+    }
+    fn field_now(&self, t: f64, y: &[f64], dy: &mut [f64]) {
+        self.field_in(self.mode.get(), t, y, dy)
+    }
+    fn mode(&self) -> usize {
+        self.index_of(self.mode.get())
+    }
+    fn set_mode(&self, mode: usize) {
+        self.mode.set(self.mode_of(mode));
+    }
+    fn set_reset(&self, change: Option<(usize, usize)>) {
+        self.reset
+            .set(change.map(|(from, to)| (self.mode_of(from), self.mode_of(to))));
+    }
+    fn piece(&self) -> (f64, f64) {
+        self.piece.get()
+    }
+    fn set_piece(&self, piece: (f64, f64)) {
+        self.piece.set(piece);
+    }
+    fn violated(&self, mode: usize, t: f64, x: &[f64]) -> Option<usize> {
+        Shared::violated(self, self.mode_of(mode), t, x)
+    }
+    fn next_mode(&self, from: usize, guard: usize, t: f64, x: &[f64]) -> usize {
+        let to = Shared::next_mode(self, self.mode_of(from), guard, t, x);
+        self.index_of(to)
+    }
+    fn classify(&self, current: usize, t: f64, x: &[f64]) -> usize {
+        let to = Shared::classify(self, Some(self.mode_of(current)), t, x);
+        self.index_of(to)
+    }
+    fn first_nonfinite(&self) -> Option<f64> {
+        self.first_nonfinite.get()
+    }
+    fn fail(
+        &self,
+        e: DiffsolError,
+        time: f64,
+        max_steps: usize,
+        interval: (f64, f64),
+    ) -> HybridError {
+        map_error(e, time, self, max_steps, interval)
+    }
+}
+
 /// Events within the chattering window.
 struct ChatterGuard {
     window: f64,
@@ -415,6 +531,7 @@ where
         parameters,
         control,
         n,
+        modes: RefCell::new(vec![placeholder]),
         mode: Cell::new(placeholder),
         piece: Cell::new((t_start, stops[0])),
         reset: Cell::new(None),
@@ -442,6 +559,28 @@ where
     let outcome = catch_unwind(AssertUnwindSafe(|| {
         run_method(&shared, &y0, t_start, &stops, options)
     }));
+    // The loop's mode indices back to modes.
+    let outcome = outcome.map(|r| {
+        r.map(|sim| HybridSimulation {
+            trajectory: sim.trajectory,
+            outputs: sim.outputs,
+            initial_mode: shared.mode_of(sim.initial_mode),
+            final_mode: shared.mode_of(sim.final_mode),
+            transitions: sim
+                .transitions
+                .into_iter()
+                .map(|tr| Transition {
+                    time: tr.time,
+                    from: shared.mode_of(tr.from),
+                    to: shared.mode_of(tr.to),
+                    cause: tr.cause,
+                    jumped: tr.jumped,
+                })
+                .collect(),
+            events: sim.events,
+            counters: sim.counters,
+        })
+    });
     let result = match outcome {
         Ok(r) => r,
         Err(payload) => {
@@ -471,13 +610,13 @@ where
 }
 
 /// Builds the diffsol problem and runs the chosen method.
-fn run_method<P: HybridPlant, C: Fn(f64, &mut [f64])>(
-    shared: &Shared<'_, P, C>,
+fn run_method(
+    shared: &dyn Callbacks,
     y0: &[f64],
     t_start: f64,
     stops: &[f64],
     options: &HybridOptions,
-) -> Result<HybridSimulation<P::Mode>, HybridError> {
+) -> Result<HybridSimulation<usize>, HybridError> {
     let o = &options.integrator;
     let interval = (t_start, stops[stops.len() - 1]);
     let mut problem = OdeBuilder::<Mat>::new()
@@ -496,11 +635,11 @@ fn run_method<P: HybridPlant, C: Fn(f64, &mut [f64])>(
         )
         .root(
             |y: &[f64], _p: &[f64], t: f64, g: &mut [f64]| shared.root(t, y, g),
-            shared.plant.guards(),
+            shared.guards(),
         )
         .reset(|y: &[f64], _p: &[f64], t: f64, out: &mut [f64]| shared.reset(t, y, out))
         .build()
-        .map_err(|e| map_error(e, t_start, shared, o.max_steps, interval))?;
+        .map_err(|e| shared.fail(e, t_start, o.max_steps, interval))?;
     problem.ode_options.max_number_timesteps = o.max_steps;
     let problem = &problem;
     let run = Run {
@@ -526,8 +665,8 @@ fn run_method<P: HybridPlant, C: Fn(f64, &mut [f64])>(
 }
 
 /// The stepping loop's state.
-struct Run<'s, 'a, P: HybridPlant, C> {
-    shared: &'s Shared<'a, P, C>,
+struct Run<'s> {
+    shared: &'s dyn Callbacks,
     stops: &'s [f64],
     guard: ChatterGuard,
     max_steps: usize,
@@ -538,7 +677,7 @@ struct Run<'s, 'a, P: HybridPlant, C> {
     tolerances: (f64, f64),
     trajectory: Trajectory,
     outputs: Trajectory,
-    transitions: Vec<Transition<P::Mode>>,
+    transitions: Vec<Transition<usize>>,
     dy: Vec<f64>,
 }
 
@@ -559,7 +698,7 @@ fn map_error<P: HybridPlant, C>(
     map_diffsol_error(e, time, shared.first_nonfinite.get(), max_steps, interval).into()
 }
 
-impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
+impl Run<'_> {
     /// Whether a reset moved the state by more than the integration tolerance
     /// (`|x⁺ − x⁻| > atol + rtol |x⁻|` in some component).
     fn jumped(&self, before: &[f64], after: &[f64]) -> bool {
@@ -571,14 +710,14 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
     }
 
     fn fail(&self, e: DiffsolError, time: f64) -> HybridError {
-        map_error(e, time, self.shared, self.max_steps, self.interval)
+        self.shared.fail(e, time, self.max_steps, self.interval)
     }
 
     /// Appends the point `(t, y)` with the current mode's derivative.
     fn record(&mut self, t: f64, y: &[f64]) {
-        let n = self.shared.n;
+        let n = self.shared.n();
         let mut dy = std::mem::take(&mut self.dy);
-        self.shared.field_in(self.shared.mode.get(), t, y, &mut dy);
+        self.shared.field_now(t, y, &mut dy);
         self.trajectory.times.push(t);
         self.trajectory
             .states
@@ -618,20 +757,20 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
         S: OdeSolverMethod<'a, Eqn>,
     {
         let shared = self.shared;
-        let n = shared.n;
+        let n = shared.n();
         let t = solver.state().t;
         let y: Vec<f64> = as_slice(solver.state().y).to_vec();
         self.record(t, &y);
         self.guard.record(t)?;
-        let mut from = shared.mode.get();
+        let mut from = shared.mode();
         let mut guard = index;
         let mut x_before = y[..n].to_vec();
         for _ in 0..self.max_mode_changes {
             let to = shared.next_mode(from, guard, t, &x_before);
-            shared.mode.set(to);
-            shared.reset.set(Some((from, to)));
+            shared.set_mode(to);
+            shared.set_reset(Some((from, to)));
             solver.apply_reset().map_err(|e| self.fail(e, t))?;
-            shared.reset.set(None);
+            shared.set_reset(None);
             let x_after = &as_slice(solver.state().y)[..n];
             let jumped = self.jumped(&x_before, x_after);
             self.transitions.push(Transition {
@@ -676,7 +815,7 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
             }
             let y = solver.interpolate(mid).map_err(|e| self.fail(e, mid))?;
             if shared
-                .violated(shared.mode.get(), mid, &as_slice(&y)[..shared.n])
+                .violated(shared.mode(), mid, &as_slice(&y)[..shared.n()])
                 .is_none()
             {
                 lo = mid;
@@ -690,14 +829,14 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
     fn drive<'a, Eqn, S>(
         mut self,
         solver: Result<S, DiffsolError>,
-    ) -> Result<HybridSimulation<P::Mode>, HybridError>
+    ) -> Result<HybridSimulation<usize>, HybridError>
     where
         Eqn: OdeEquations<T = f64, V = NalgebraVec<f64>> + 'a,
         S: OdeSolverMethod<'a, Eqn>,
     {
         let shared = self.shared;
-        let n = shared.n;
-        let t_start = shared.piece.get().0;
+        let n = shared.n();
+        let t_start = shared.piece().0;
         let mut solver = solver.map_err(|e| self.fail(e, t_start))?;
         if !as_slice(solver.state().dy).iter().all(|v| v.is_finite()) {
             return Err(IntegrationError::NonFinite { time: t_start }.into());
@@ -736,14 +875,14 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
                 let t_prev = solver.state().t;
                 let reason = solver.step().map_err(|e| self.fail(e, solver.state().t))?;
                 if !as_slice(solver.state().y).iter().all(|v| v.is_finite()) {
-                    let time = shared.first_nonfinite.get().unwrap_or(solver.state().t);
+                    let time = shared.first_nonfinite().unwrap_or(solver.state().t);
                     return Err(IntegrationError::NonFinite { time }.into());
                 }
                 if let OdeSolverStopReason::InternalTimestep | OdeSolverStopReason::TstopReached =
                     reason
                 {
                     let t = solver.state().t;
-                    let mode = shared.mode.get();
+                    let mode = shared.mode();
                     if shared
                         .violated(mode, t, &as_slice(solver.state().y)[..n])
                         .is_some()
@@ -789,15 +928,15 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
                     }
                     // A breakpoint: the next piece of the control starts here.
                     stop_index += 1;
-                    shared.piece.set((t, self.stops[stop_index]));
-                    let from = shared.mode.get();
-                    let to = shared.classify(Some(from), t, &y[..n]);
+                    shared.set_piece((t, self.stops[stop_index]));
+                    let from = shared.mode();
+                    let to = shared.classify(from, t, &y[..n]);
                     if to != from {
-                        shared.mode.set(to);
-                        shared.reset.set(Some((from, to)));
+                        shared.set_mode(to);
+                        shared.set_reset(Some((from, to)));
                     }
                     solver.apply_reset().map_err(|e| self.fail(e, t))?;
-                    shared.reset.set(None);
+                    shared.set_reset(None);
                     let y_after: Vec<f64> = as_slice(solver.state().y).to_vec();
                     if to != from {
                         self.transitions.push(Transition {
@@ -817,8 +956,8 @@ impl<P: HybridPlant, C: Fn(f64, &mut [f64])> Run<'_, '_, P, C> {
         Ok(HybridSimulation {
             trajectory: self.trajectory,
             outputs: self.outputs,
-            initial_mode: shared.mode.get(),
-            final_mode: shared.mode.get(),
+            initial_mode: shared.mode(),
+            final_mode: shared.mode(),
             transitions: self.transitions,
             events: self.guard.total,
             counters: WorkCounters {

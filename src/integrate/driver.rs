@@ -44,7 +44,7 @@ impl Tally {
     }
 
     #[inline]
-    fn call_rhs<F: VectorField>(&self, field: &F, t: f64, y: &[f64], dy: &mut [f64]) {
+    fn call_rhs(&self, field: &dyn VectorField, t: f64, y: &[f64], dy: &mut [f64]) {
         self.rhs.set(self.rhs.get().wrapping_add(1));
         self.last_t.set(t);
         self.in_field.set(true);
@@ -54,7 +54,7 @@ impl Tally {
     }
 
     #[inline]
-    fn call_jac<F: VectorField>(&self, field: &F, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
+    fn call_jac(&self, field: &dyn VectorField, t: f64, y: &[f64], v: &[f64], jv: &mut [f64]) {
         self.jac.set(self.jac.get().wrapping_add(1));
         self.last_t.set(t);
         self.in_field.set(true);
@@ -83,8 +83,8 @@ pub(super) struct Job<'t> {
     pub(super) tally: &'t Tally,
 }
 /// Builds a problem without parameters and integrates it.
-pub(super) fn run_plain<F: VectorField>(
-    field: &F,
+pub(super) fn run_plain(
+    field: &dyn VectorField,
     y_start: &[f64],
     options: &IntegratorOptions,
     job: &Job<'_>,
@@ -114,8 +114,8 @@ pub(super) fn run_plain<F: VectorField>(
 
 /// Builds the problem with the directions as parameters and integrates it with forward
 /// sensitivities.
-pub(super) fn run_sens<F: VectorField>(
-    field: &F,
+pub(super) fn run_sens(
+    field: &dyn VectorField,
     y_start: &[f64],
     d: &DMatrix<f64>,
     options: &IntegratorOptions,

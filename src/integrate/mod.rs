@@ -381,6 +381,31 @@ pub fn integrate<F: VectorField>(
     record_steps: bool,
     options: &IntegratorOptions,
 ) -> Result<Flow, IntegrationError> {
+    integrate_dyn(
+        field,
+        t_start,
+        t_end,
+        y_start,
+        directions,
+        record_steps,
+        options,
+    )
+}
+
+/// [`integrate`] behind one `dyn` boundary: diffsol's solvers are generic over the problem's
+/// closures, and through a `&dyn VectorField` those closures are one type for every field, so
+/// each solver is compiled once (in this crate) instead of once per field type and per
+/// downstream crate. The virtual call costs nothing next to a field evaluation.
+#[inline(never)]
+fn integrate_dyn(
+    field: &dyn VectorField,
+    t_start: f64,
+    t_end: f64,
+    y_start: &[f64],
+    directions: Option<&DMatrix<f64>>,
+    record_steps: bool,
+    options: &IntegratorOptions,
+) -> Result<Flow, IntegrationError> {
     options.validate()?;
     if !(t_start.is_finite() && t_end.is_finite() && t_end > t_start) {
         return Err(IntegrationError::InvalidInterval { t_start, t_end });
