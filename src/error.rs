@@ -4,6 +4,8 @@
 //! whose [`crate::solution::Termination`] says so. Errors are reserved for invalid input and
 //! numerical breakdown, and every variant carries the context needed to act on it.
 
+use serde::{Deserialize, Serialize};
+
 pub use crate::collocation::CollocationError;
 pub use crate::continuation::ContinuationError;
 pub use crate::format::num;
@@ -103,9 +105,12 @@ pub enum Error {
     /// Continuation.
     #[error(transparent)]
     Continuation(#[from] Box<ContinuationError>),
-    /// A stage of the robust chain failed ([`crate::robust::RobustError`] names it).
+    /// Invalid plant equations (a plant given as equations in a problem file).
     #[error(transparent)]
-    Robust(#[from] crate::robust::RobustError),
+    Equations(#[from] crate::expr::ExprError),
+    /// A stage of the robust chain failed ([`RobustError`] names it).
+    #[error(transparent)]
+    Robust(#[from] RobustError),
     /// Robustness analysis (simulation of a plan, sweeps).
     #[error(transparent)]
     Analysis(#[from] crate::analysis::AnalysisError),
@@ -169,6 +174,7 @@ impl Error {
         use crate::analysis::AnalysisError;
         match self {
             Error::Problem(_)
+            | Error::Equations(_)
             | Error::File(_)
             | Error::Solution(_)
             | Error::Io { .. }
@@ -198,6 +204,85 @@ impl Error {
                     | AnalysisError::StateIndex { .. }
             ),
             _ => false,
+        }
+    }
+}
+
+// The robust chain's errors live here, not in `crate::robust`: they wrap an [`Error`] of the
+// failing stage, and `robust` (which returns `Error`) sits above this module.
+
+/// The stage of the robust chain in which a failure happened.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[non_exhaustive]
+pub enum RobustStage {
+    /// Solving the nominal problem (or checking a given nominal plan).
+    NominalSolve,
+    /// Embedding the nominal plan in the augmented problem (integrating `S` along it).
+    Embedding,
+    /// The σ-ramp of the sensitivity end target (the continuation).
+    SigmaRamp,
+}
+
+impl std::fmt::Display for RobustStage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            RobustStage::NominalSolve => "nominal solve",
+            RobustStage::Embedding => "embedding of the nominal plan",
+            RobustStage::SigmaRamp => "σ-ramp",
+        })
+    }
+}
+
+/// Errors of the robust chain ([`crate::robust::solve_robust`],
+/// [`crate::robust::solve_robust_with`], [`crate::robust::ramp_from_nominal`],
+/// [`crate::robust::ramp_from_nominal_with`]): the failure of one stage, with the
+/// stage named. Invalid continuation options are reported before any stage runs, as
+/// [`Error::Continuation`].
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RobustError {
+    /// A stage of the chain failed; `source` is that stage's own error (for the σ-ramp a
+    /// [`Error::Continuation`] carrying the last good solution, for a nominal solve that did
+    /// not converge an [`Error::NotConverged`] carrying its last iterate).
+    #[error("robust chain, {stage}: {source}")]
+    Stage {
+        /// Which stage failed.
+        stage: RobustStage,
+        /// Its error.
+        #[source]
+        source: Box<Error>,
+    },
+}
+
+impl RobustError {
+    /// Wraps the error of `stage` (as [`Error::Robust`]).
+    pub(crate) fn at(stage: RobustStage) -> impl FnOnce(Error) -> Error {
+        move |e| {
+            Error::Robust(RobustError::Stage {
+                stage,
+                source: Box::new(e),
+            })
+        }
+    }
+
+    /// The stage that failed.
+    pub fn stage(&self) -> RobustStage {
+        match self {
+            RobustError::Stage { stage, .. } => *stage,
+        }
+    }
+
+    /// The failing stage's own error.
+    pub fn stage_error(&self) -> &Error {
+        match self {
+            RobustError::Stage { source, .. } => source,
+        }
+    }
+
+    /// The failing stage's own error, by value.
+    pub fn into_stage_error(self) -> Error {
+        match self {
+            RobustError::Stage { source, .. } => *source,
         }
     }
 }

@@ -34,8 +34,8 @@
 //! the arcs of [`crate::friction::plan`] ([`crate::friction::plan::TimedArc`], whose module
 //! docs give the costate equations). The plant is then evaluated at the real part of `e`.
 
-use crate::error::ProblemError;
 use crate::plant::{Plant, Scalar};
+use crate::problem::ProblemError;
 use crate::problem::{Boundary, Problem, ProblemBuilder};
 
 /// Where the wrapped plant of a [`FreeTime`] reads its time from.

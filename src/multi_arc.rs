@@ -30,10 +30,10 @@
 //! place of a continuity block, so the Jacobian keeps its almost-block-diagonal structure and the
 //! same banded LU solves it.
 
-use crate::error::ShootingError;
 use crate::nonlinear::{self, Termination};
 use crate::plant::Plant;
 use crate::problem::Problem;
+use crate::shooting::ShootingError;
 use crate::shooting::{BandedSolve, Guess, ShootingOptions, ShootingSystem};
 use crate::solution::{Solution, SolveCounters};
 use nalgebra::{DMatrix, DVector};

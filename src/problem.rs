@@ -79,9 +79,6 @@ pub enum ProblemError {
         /// The repeated name.
         name: String,
     },
-    /// Invalid plant equations (a plant given as equations in a problem file).
-    #[error(transparent)]
-    Equations(#[from] crate::expr::ExprError),
     /// A setting was given that the chosen plant does not have (e.g. a friction model for the
     /// spring–mass case).
     #[error("{setting} does not apply to the {case} case")]

@@ -46,9 +46,8 @@ use crate::cases::mass_spring::{self, MassSpring};
 use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
 use crate::continuation::ContinuationOptions;
 use crate::error::{Error, FileError, ProblemError};
-use crate::expr::{
-    Equations, ExprError, ExprPlant, FrictionEquations, FrictionLevel, linear_output,
-};
+use crate::expr::{Equations, ExprError, ExprPlant, linear_output};
+use crate::friction::{FrictionEquations, FrictionLevel};
 use crate::integrate::{IntegratorOptions, Method};
 use crate::nonlinear::NonlinearOptions;
 use crate::plant::Plant;
@@ -274,7 +273,7 @@ impl schemars::JsonSchema for LevelSpec {
 }
 
 /// Exact Coulomb friction with stiction in a plant given as equations (see
-/// [`crate::expr::ExprFrictionPlant`]): the dynamics name the friction force `force`; the
+/// [`crate::friction::ExprFrictionPlant`]): the dynamics name the friction force `force`; the
 /// library applies `±Fc` while the slip velocity is nonzero and the holding force (up to `Fs`)
 /// while it is zero. With it `desens solve` plans with exact friction
 /// ([`crate::friction::plan`]) and `desens simulate` evaluates plans on the event-driven
@@ -1094,10 +1093,10 @@ impl ProblemFile {
     }
 
     /// The validated problem alone.
-    pub fn problem(&self) -> Result<CaseProblem, ProblemError> {
+    pub fn problem(&self) -> Result<CaseProblem, Error> {
         if self.plant.case.is_none() && self.plant.exact_friction().is_some() {
             // Checks the plant and the task first, so that their errors come before this one.
-            if let Err(Error::Problem(e)) = self.friction_problem() {
+            if let Err(e @ (Error::Problem(_) | Error::Equations(_))) = self.friction_problem() {
                 return Err(e);
             }
             return Err(ExprError::NotApplicable {
@@ -1118,7 +1117,8 @@ impl ProblemFile {
                     return Err(ProblemError::NotApplicable {
                         setting: "friction",
                         case: Case::MassSpring.name(),
-                    });
+                    }
+                    .into());
                 }
                 let plant = MassSpring { k: p[0], m: p[1] };
                 Ok(CaseProblem::MassSpring(self.builder(plant).build()?))

@@ -23,11 +23,13 @@ use crate::collocation::Collocation;
 use crate::continuation::{
     ContinuationError, ContinuationOptions, ContinuationRecord, continuation,
 };
-use crate::error::{Error, ShootingError};
+use crate::error::Error;
+pub use crate::error::{RobustError, RobustStage};
 use crate::integrate::{IntegratorOptions, integrate};
 use crate::nonlinear::NonlinearOptions;
 use crate::plant::Plant;
 use crate::problem::Problem;
+use crate::shooting::ShootingError;
 use crate::shooting::{
     FastPath, Guess, HamiltonianField, MultipleShooting, ShootingOptions, ShootingSystem,
 };
@@ -119,80 +121,6 @@ fn stage(options: &RobustOptions, name: &'static str) {
 pub struct RobustOptions {
     /// Step control of the σ-ramp.
     pub continuation: ContinuationOptions,
-}
-
-/// The stage of the robust chain in which a failure happened.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[non_exhaustive]
-pub enum RobustStage {
-    /// Solving the nominal problem (or checking a given nominal plan).
-    NominalSolve,
-    /// Embedding the nominal plan in the augmented problem (integrating `S` along it).
-    Embedding,
-    /// The σ-ramp of the sensitivity end target (the continuation).
-    SigmaRamp,
-}
-
-impl std::fmt::Display for RobustStage {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            RobustStage::NominalSolve => "nominal solve",
-            RobustStage::Embedding => "embedding of the nominal plan",
-            RobustStage::SigmaRamp => "σ-ramp",
-        })
-    }
-}
-
-/// Errors of the robust chain ([`solve_robust`], [`solve_robust_with`],
-/// [`ramp_from_nominal`], [`ramp_from_nominal_with`]): the failure of one stage, with the
-/// stage named. Invalid continuation options are reported before any stage runs, as
-/// [`Error::Continuation`].
-#[derive(Debug, thiserror::Error)]
-#[non_exhaustive]
-pub enum RobustError {
-    /// A stage of the chain failed; `source` is that stage's own error (for the σ-ramp a
-    /// [`Error::Continuation`] carrying the last good solution, for a nominal solve that did
-    /// not converge an [`Error::NotConverged`] carrying its last iterate).
-    #[error("robust chain, {stage}: {source}")]
-    Stage {
-        /// Which stage failed.
-        stage: RobustStage,
-        /// Its error.
-        #[source]
-        source: Box<Error>,
-    },
-}
-
-impl RobustError {
-    fn at(stage: RobustStage) -> impl FnOnce(Error) -> Error {
-        move |e| {
-            Error::Robust(RobustError::Stage {
-                stage,
-                source: Box::new(e),
-            })
-        }
-    }
-
-    /// The stage that failed.
-    pub fn stage(&self) -> RobustStage {
-        match self {
-            RobustError::Stage { stage, .. } => *stage,
-        }
-    }
-
-    /// The failing stage's own error.
-    pub fn stage_error(&self) -> &Error {
-        match self {
-            RobustError::Stage { source, .. } => source,
-        }
-    }
-
-    /// The failing stage's own error, by value.
-    pub fn into_stage_error(self) -> Error {
-        match self {
-            RobustError::Stage { source, .. } => *source,
-        }
-    }
 }
 
 /// The nominal and the robust plan with the continuation path between them.

@@ -385,7 +385,7 @@ struct PyPlan {
 
 impl PyPlan {
     fn problem_typed(&self) -> PyResult<CaseProblem> {
-        self.state.problem.problem().map_err(problem_error)
+        self.state.problem.problem().map_err(py_error)
     }
 
     fn grid(&self) -> Vec<f64> {
@@ -469,7 +469,7 @@ impl PyPlan {
                 .state
                 .problem
                 .response_output()
-                .map_err(|e| problem_error(e.into()))?,
+                .map_err(|e| py_error(e.into()))?,
             duration,
         })
     }
@@ -783,7 +783,7 @@ fn _plan_from_json(text: &str) -> PyResult<PyPlan> {
     check_solution(&state.solution).map_err(|(knot, defect)| {
         value_error(format!("not a pickled plan: knot {knot}: {defect}"))
     })?;
-    let problem = state.problem.problem().map_err(problem_error)?;
+    let problem = state.problem.problem().map_err(py_error)?;
     let (n, m) = on_case!(&problem, p => (p.plant().states(), p.plant().controls()));
     if state.solution.states != n || state.solution.controls != m {
         return Err(value_error(

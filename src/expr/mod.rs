@@ -50,13 +50,11 @@
 //!   perturbed simulations and sweeps use the perturbed values.
 //! * `terminal_cost` is a function of the states only (no `t`, no controls).
 
-mod compile;
-mod friction;
+pub(crate) mod compile;
 pub mod parse;
 mod plant;
 pub mod tape;
 
-pub use friction::{ExprFrictionPlant, FrictionEquations, FrictionLevel};
 pub use parse::{BinOp, Node, parse};
 pub use plant::{Equations, ExprPlant, linear_output};
 pub use tape::{MAX_REGISTERS, Tape};
@@ -74,7 +72,7 @@ pub enum Var {
     Param(usize),
     /// The time `t`.
     Time,
-    /// The friction force `F` of a plant with exact friction ([`ExprFrictionPlant`]).
+    /// The friction force `F` of a plant with exact friction ([`crate::friction::ExprFrictionPlant`]).
     Friction,
 }
 
@@ -335,7 +333,7 @@ pub enum ExprError {
         /// The declared parameters.
         declared: Vec<String>,
     },
-    /// A friction block that does not fit the equations (see [`ExprFrictionPlant`]).
+    /// A friction block that does not fit the equations (see [`crate::friction::ExprFrictionPlant`]).
     #[error("{field}: {reason}")]
     Friction {
         /// The field, e.g. `plant.friction.stiction`.

@@ -179,7 +179,7 @@ impl ExprPlant {
         self.dynamics.eval(&env, dx);
     }
 
-    /// The folded trees of the dynamics (kept for the analyses of [`super::ExprFrictionPlant`]).
+    /// The folded trees of the dynamics (kept for the analyses of [`crate::friction::ExprFrictionPlant`]).
     pub(crate) fn trees(&self) -> &[Node] {
         &self.trees
     }

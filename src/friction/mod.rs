@@ -84,14 +84,16 @@
 
 use num_dual::Dual;
 
+mod equations;
 mod events;
 pub mod hybrid;
 
+pub use equations::{ExprFrictionPlant, FrictionEquations, FrictionLevel};
 pub use events::{apply_plan, feed_forward, sensitivities, simulate};
 pub use hybrid::{Mode, StickSlip};
 
-use crate::error::ProblemError;
 use crate::plant::{Plant, Scalar};
+use crate::problem::ProblemError;
 
 pub mod direct;
 pub mod plan;

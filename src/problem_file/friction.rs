@@ -21,9 +21,10 @@ use serde::{Deserialize, Serialize};
 
 use super::{ProblemFile, ShootingSpec, SolverMethod};
 use crate::analysis::{AnalysisError, ResidualVibration, ResidualWindow, residual_vibration};
-use crate::error::{Error, NonlinearError, ProblemError, ShootingError};
-use crate::expr::{ExprError, ExprFrictionPlant};
+use crate::error::{Error, NonlinearError, ShootingError};
+use crate::expr::ExprError;
 use crate::free_time::Duration;
+use crate::friction::ExprFrictionPlant;
 use crate::friction::plan::{
     AfterStick, ArcMode, FrictionPlan, FrictionPlanError, FrictionTask, PlanOptions, PlannedArc,
     plan_nominal, plan_robust, timed_arc_problem,
@@ -88,10 +89,10 @@ impl FrictionFileError {
 }
 
 fn bad(field: &str, reason: String) -> Error {
-    Error::Problem(ProblemError::from(ExprError::Friction {
+    Error::Equations(ExprError::Friction {
         field: field.to_string(),
         reason,
-    }))
+    })
 }
 
 impl ProblemFile {
@@ -122,7 +123,7 @@ impl ProblemFile {
     /// The plan problem of a file with exact friction (`None` without a `friction` block in
     /// the plant equations), checked as the module docs say.
     pub fn friction_problem(&self) -> Result<Option<FrictionProblem>, Error> {
-        let Some(plant) = self.friction_plant().map_err(ProblemError::from)? else {
+        let Some(plant) = self.friction_plant()? else {
             return Ok(None);
         };
         if self.t0 != 0.0 {
@@ -150,15 +151,13 @@ impl ProblemFile {
         let w = plant.slip_velocity();
         let fixed = |name: &str, given: Option<&Vec<super::BoundarySpec>>| {
             let Some(given) = given else {
-                return Err(Error::Problem(ProblemError::from(
-                    ExprError::MissingField {
-                        field: if name == "initial" {
-                            "initial"
-                        } else {
-                            "terminal"
-                        },
+                return Err(Error::Equations(ExprError::MissingField {
+                    field: if name == "initial" {
+                        "initial"
+                    } else {
+                        "terminal"
                     },
-                )));
+                }));
             };
             if given.len() != n {
                 return Err(bad(

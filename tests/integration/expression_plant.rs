@@ -2,7 +2,6 @@
 //! against the built-in Rust plants, the pendulum of the problem-file docs, AD against finite
 //! differences, a table of bad files, random expressions that must never panic, and the CLI.
 
-use desens::error::ProblemError;
 use desens::expr::{Equations, ExprError, ExprErrorKind, ExprPlant};
 use desens::plant::Plant;
 use desens::problem_file::{CaseProblem, ProblemFile, Solver};
@@ -301,13 +300,7 @@ fn bad_plant_equations_are_typed_errors_that_name_the_field_and_position() {
                 "{field} = {value}: {needle:?} not in {message:?}"
             );
         }
-        assert!(
-            matches!(
-                err,
-                desens::error::Error::Problem(ProblemError::Equations(_))
-            ),
-            "{err:?}"
-        );
+        assert!(matches!(err, desens::error::Error::Equations(_)), "{err:?}");
     }
     // Positions: byte offset and 1-based column, counted in characters.
     let err = ExprPlant::new(
@@ -553,7 +546,7 @@ fn cart_problem() -> desens::problem_file::FrictionProblem {
 /// Peak spring deflection `|x_c - x_p|` over 10 s after tf on the event-driven plant with `k`.
 fn cart_peak(
     problem: &desens::problem_file::FrictionProblem,
-    plan: &desens::friction::plan::FrictionPlan<desens::expr::ExprFrictionPlant>,
+    plan: &desens::friction::plan::FrictionPlan<desens::friction::ExprFrictionPlant>,
     k: f64,
 ) -> f64 {
     use desens::analysis::{Output, ResidualWindow};

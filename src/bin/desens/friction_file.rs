@@ -11,7 +11,7 @@ use crate::commands::simulate::{
 use crate::commands::solve::{json_bytes, write_failed};
 use crate::commands::{input_cap, prepare_out, problem_file};
 use crate::output::{check_manifest, plan_csv};
-use desens::expr::ExprFrictionPlant;
+use desens::friction::ExprFrictionPlant;
 use desens::friction::FrictionPlant;
 use desens::friction::plan::{ArcMode, FrictionPlan};
 use desens::problem_file::{FrictionFileError, FrictionProblem, ProblemFile, SavedFrictionPlan};

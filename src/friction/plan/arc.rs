@@ -23,10 +23,10 @@
 //! switching times are unknowns of the optimisation, not functions of `η`); they are left free at
 //! the end so that the robust boundary conditions stay independent.
 
-use crate::error::ProblemError;
 use crate::free_time::{Duration, FreeTime, scaled_time_problem};
 use crate::plant::Plant;
 use crate::problem::Problem;
+use crate::problem::ProblemError;
 
 /// A plant on scaled time with its duration `T` and the real time `e` appended to the state
 /// (`[x, T, e]`): the [`FreeTime`] wrapper with [`crate::free_time::Clock::State`].

@@ -53,12 +53,13 @@ pub mod structure;
 use nalgebra::DVector;
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ProblemError, ShootingError};
 use crate::friction::{FrictionModel, FrictionPlant, WithFriction, holding_force};
 use crate::hybrid::saltation::SaltationError;
 use crate::multi_arc::Junction;
 use crate::problem::Problem;
+use crate::problem::ProblemError;
 use crate::robust::RobustOptions;
+use crate::shooting::ShootingError;
 use crate::shooting::{Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
 

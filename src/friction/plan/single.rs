@@ -388,7 +388,7 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
         });
     };
     let u_end = last.solution.control(&last.problem, 1.0).map_err(|e| {
-        FrictionPlanError::Shooting(crate::error::ShootingError::Pmp {
+        FrictionPlanError::Shooting(crate::shooting::ShootingError::Pmp {
             interval: 0,
             source: e,
         })

@@ -33,7 +33,7 @@ const SKIPPED: &str = "not evaluated: the time limit passed";
 /// The output whose residual vibration is measured ([`ProblemFile::response_output`]).
 pub(crate) fn response_output(spec: &ProblemFile) -> Result<ResponseOutput, Failure> {
     spec.response_output()
-        .map_err(|e| Failure::from(ProblemError::from(e)))
+        .map_err(|e| Failure::from(desens::error::Error::from(e)))
 }
 
 pub(crate) fn window_length(spec: &ProblemFile, window: Option<f64>) -> Result<f64, Failure> {

@@ -17,11 +17,12 @@
 //!   values (the stiction level defaults to the Coulomb level);
 //! * `t` appears nowhere (the planner's arcs run on scaled time) and the force not in the costs.
 
-use super::compile::degree;
-use super::parse::Node;
-use super::plant::{Equations, ExprPlant};
-use super::{ExprError, ExprErrorKind, Var, is_identifier, is_reserved};
-use crate::friction::FrictionPlant;
+use super::FrictionPlant;
+use crate::expr::compile::degree;
+use crate::expr::parse::Node;
+use crate::expr::{
+    Equations, ExprError, ExprErrorKind, ExprPlant, Var, is_identifier, is_reserved,
+};
 use crate::plant::{Plant, Scalar};
 
 /// A friction level: a number, or the name of a parameter (so that it may be uncertain).
@@ -65,8 +66,8 @@ impl Level {
 /// Plant equations with exact Coulomb friction and stiction (see the module docs).
 ///
 /// ```
-/// use desens::expr::{Equations, ExprFrictionPlant, FrictionEquations, FrictionLevel};
-/// use desens::friction::{self, FrictionPlant, Mode};
+/// use desens::expr::Equations;
+/// use desens::friction::{self, ExprFrictionPlant, FrictionEquations, FrictionLevel, FrictionPlant, Mode};
 /// use desens::hybrid::HybridOptions;
 ///
 /// // A block on a rail, pushed by u, with Coulomb friction 0.4 and stiction 0.5.
