@@ -3,6 +3,7 @@
 //! Each module is one area: run one with `cargo test --release --test integration -- <module>::`.
 
 mod analysis;
+mod architecture;
 mod bad_input;
 mod cart_friction;
 mod cli;
