@@ -84,10 +84,25 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
     solver: &S,
     options: &RobustOptions,
 ) -> Result<RobustPlan, Error> {
-    options
-        .continuation
-        .validate()
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
+    let (nominal, stages) = nominal_stage(robust, solver, options)?;
+    ramp(
+        robust,
+        nominal,
+        &MultipleShooting::default(),
+        solver,
+        options,
+        stages,
+    )
+}
+
+/// Step 1 of every chain: the options checked, then the nominal problem solved from the default
+/// guess on `solver` (it must converge), with its work as the first stage's.
+fn nominal_stage<P: Plant + Clone, S: BvpSolver<Error = Error>>(
+    robust: &Problem<P>,
+    solver: &S,
+    options: &RobustOptions,
+) -> Result<(Solution, StageCounters), Error> {
+    check_options(options)?;
     stage(options, "nominal solve");
     let nominal = solver
         .solve_bvp(&robust.nominal(), &Guess::Default)
@@ -97,14 +112,22 @@ pub fn solve_robust_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
         nominal: nominal.counters,
         ..Default::default()
     };
-    ramp(
-        robust,
-        nominal,
-        &MultipleShooting::default(),
-        solver,
-        options,
-        stages,
-    )
+    Ok((nominal, stages))
+}
+
+/// The continuation options checked, and a given nominal plan required to be converged (the
+/// start of [`ramp_from_nominal`] and [`ramp_from_nominal_with`]).
+fn given_nominal(nominal: Solution, options: &RobustOptions) -> Result<Solution, Error> {
+    check_options(options)?;
+    require_converged("nominal plan", nominal).map_err(RobustError::at(RobustStage::NominalSolve))
+}
+
+/// Invalid continuation options, reported before any stage runs.
+fn check_options(options: &RobustOptions) -> Result<(), Error> {
+    options
+        .continuation
+        .validate()
+        .map_err(|e| Error::Continuation(Box::new(e)))
 }
 
 /// Tells the progress hook of `options`, if any, that a stage begins.
@@ -256,21 +279,7 @@ pub fn solve_robust<P: Plant + Clone>(
     solver: &MultipleShooting,
     options: &RobustOptions,
 ) -> Result<RobustPlan, Error> {
-    options
-        .continuation
-        .validate()
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
-    let nominal_problem = robust.nominal();
-    stage(options, "nominal solve");
-    let nominal = solver
-        .solve(&nominal_problem, &Guess::Default)
-        .map_err(Error::from)
-        .and_then(|s| require_converged("nominal solve", s))
-        .map_err(RobustError::at(RobustStage::NominalSolve))?;
-    let stages = StageCounters {
-        nominal: nominal.counters,
-        ..Default::default()
-    };
+    let (nominal, stages) = nominal_stage(robust, solver, options)?;
     fast_ramp(robust, nominal, solver, options, stages)
 }
 
@@ -282,12 +291,7 @@ pub fn ramp_from_nominal<P: Plant + Clone>(
     solver: &MultipleShooting,
     options: &RobustOptions,
 ) -> Result<RobustPlan, Error> {
-    options
-        .continuation
-        .validate()
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
-    let nominal = require_converged("nominal plan", nominal)
-        .map_err(RobustError::at(RobustStage::NominalSolve))?;
+    let nominal = given_nominal(nominal, options)?;
     fast_ramp(robust, nominal, solver, options, StageCounters::default())
 }
 
@@ -412,12 +416,7 @@ pub fn ramp_from_nominal_with<P: Plant + Clone, S: BvpSolver<Error = Error>>(
     solver: &S,
     options: &RobustOptions,
 ) -> Result<RobustPlan, Error> {
-    options
-        .continuation
-        .validate()
-        .map_err(|e| Error::Continuation(Box::new(e)))?;
-    let nominal = require_converged("nominal plan", nominal)
-        .map_err(RobustError::at(RobustStage::NominalSolve))?;
+    let nominal = given_nominal(nominal, options)?;
     ramp(
         robust,
         nominal,
