@@ -1,6 +1,7 @@
 //! The command-line tool, run as a real binary: exit statuses, one-line errors, output files,
 //! warm starts from saved solutions, and the help text.
 
+use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -1181,4 +1182,158 @@ fn solve_names_the_redundant_conditions_it_drops() {
     );
     assert_eq!(r["rank"].as_u64(), Some(4));
     assert_eq!(r["dropped"], serde_json::json!([]));
+}
+
+/// A check of `value` against the subset of JSON Schema that schemars writes for the problem
+/// file (`$ref`, `type`, `properties`, `required`, `additionalProperties`, `items`, `anyOf`,
+/// `oneOf`, `enum`, `const`); the first violation, with its path.
+fn violation(schema: &Value, root: &Value, value: &Value, path: &str) -> Option<String> {
+    if let Some(r) = schema.get("$ref").and_then(Value::as_str) {
+        let name = r.trim_start_matches("#/$defs/");
+        let target = &root["$defs"][name];
+        assert!(!target.is_null(), "dangling $ref {r}");
+        return violation(target, root, value, path);
+    }
+    for key in ["anyOf", "oneOf"] {
+        if let Some(branches) = schema.get(key).and_then(Value::as_array) {
+            let fits = branches
+                .iter()
+                .filter(|b| violation(b, root, value, path).is_none())
+                .count();
+            if fits == 0 || (key == "oneOf" && fits > 1) {
+                return Some(format!("{path}: fits {fits} branches of {key}"));
+            }
+        }
+    }
+    if let Some(options) = schema.get("enum").and_then(Value::as_array) {
+        if !options.contains(value) {
+            return Some(format!("{path}: {value} is not one of {options:?}"));
+        }
+    }
+    if let Some(c) = schema.get("const") {
+        if c != value {
+            return Some(format!("{path}: {value} is not {c}"));
+        }
+    }
+    if let Some(types) = schema.get("type") {
+        let types: Vec<&str> = match types {
+            Value::String(t) => vec![t.as_str()],
+            Value::Array(ts) => ts.iter().filter_map(Value::as_str).collect(),
+            _ => vec![],
+        };
+        let is = |t: &str| match t {
+            "object" => value.is_object(),
+            "array" => value.is_array(),
+            "string" => value.is_string(),
+            "number" => value.is_number(),
+            "integer" => value.is_u64() || value.is_i64(),
+            "boolean" => value.is_boolean(),
+            "null" => value.is_null(),
+            _ => false,
+        };
+        if !types.iter().any(|t| is(t)) {
+            return Some(format!("{path}: {value} is not of type {types:?}"));
+        }
+    }
+    if let (Some(object), Some(properties)) = (value.as_object(), schema.get("properties")) {
+        for required in schema["required"].as_array().into_iter().flatten() {
+            let name = required.as_str().unwrap_or_default();
+            if !object.contains_key(name) {
+                return Some(format!("{path}: missing field `{name}`"));
+            }
+        }
+        for (key, v) in object {
+            match properties.get(key) {
+                Some(s) => {
+                    if let Some(e) = violation(s, root, v, &format!("{path}.{key}")) {
+                        return Some(e);
+                    }
+                }
+                None if schema.get("additionalProperties") == Some(&Value::Bool(false)) => {
+                    return Some(format!("{path}: unknown field `{key}`"));
+                }
+                None => {}
+            }
+        }
+    }
+    if let (Some(items), Some(schema_items)) = (value.as_array(), schema.get("items")) {
+        for (i, v) in items.iter().enumerate() {
+            if let Some(e) = violation(schema_items, root, v, &format!("{path}[{i}]")) {
+                return Some(e);
+            }
+        }
+    }
+    None
+}
+
+#[test]
+fn schema_describes_the_problem_files_the_tool_reads() {
+    let out = desens(&["schema"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let schema: Value = serde_json::from_slice(&out.stdout).expect("the schema is JSON");
+    for field in [
+        "plant",
+        "t0",
+        "tf",
+        "initial",
+        "terminal",
+        "desensitize",
+        "solver",
+    ] {
+        assert!(
+            !schema["properties"][field].is_null(),
+            "no `{field}` in the schema"
+        );
+    }
+    // Every shipped problem file (built-in cases, equations, exact friction) fits the schema.
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/problems");
+    let mut files = 0;
+    for entry in std::fs::read_dir(&dir).expect("examples/problems") {
+        let path = entry.expect("entry").path();
+        let file: Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).expect("readable")).expect("JSON");
+        if let Some(e) = violation(&schema, &schema, &file, "") {
+            panic!("{} does not fit the schema: {e}", path.display());
+        }
+        files += 1;
+    }
+    assert!(files >= 4, "only {files} problem files");
+    // And files the tool rejects do not fit it: a misspelt field, a wrong type, a case that
+    // does not exist.
+    let pendulum: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("pendulum.json")).expect("pendulum.json"),
+    )
+    .expect("JSON");
+    let bad = |edit: &dyn Fn(&mut Value)| {
+        let mut v = pendulum.clone();
+        edit(&mut v);
+        v
+    };
+    let cases = [
+        (
+            bad(&|v| v["plnt"] = v["plant"].clone()),
+            "unknown field `plnt`",
+        ),
+        (bad(&|v| v["tf"] = Value::from("two")), ".tf"),
+        (bad(&|v| v["plant"]["states"] = Value::from(3)), ".plant"),
+        (
+            bad(&|v| v["solver"] = serde_json::json!({"method": "euler"})),
+            ".solver",
+        ),
+    ];
+    let scratch = std::env::temp_dir().join(format!("desens-schema-{}", std::process::id()));
+    std::fs::create_dir_all(&scratch).expect("scratch dir");
+    for (i, (file, expected)) in cases.iter().enumerate() {
+        let e = violation(&schema, &schema, file, "").expect("the schema rejects it");
+        assert!(e.contains(expected), "{e} (expected {expected})");
+        let path = scratch.join(format!("bad{i}.json"));
+        std::fs::write(&path, serde_json::to_vec(file).expect("JSON")).expect("write");
+        let out = desens(&["solve", path.to_str().expect("utf-8 path")]);
+        assert_eq!(out.status.code(), Some(2), "the tool rejects it too: {e}");
+    }
+    std::fs::remove_dir_all(&scratch).ok();
 }
