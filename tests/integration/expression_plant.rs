@@ -81,10 +81,56 @@ fn the_pendulum_converges_nominal_and_robust_from_the_default_guess() {
     assert_eq!(plant.parameter_names(), ["b", "g", "l"]);
     let robust = solve(&file);
     assert_eq!(robust.desensitized, ["l"]);
-    // S(tf) = 0: the terminal state does not move to first order with l. Check by re-simulating
-    // the plan's control on plants with l = 1 ± 1e-3: the end state changes by O(δ²).
+    let CaseProblem::Equations(robust_problem) = file.problem().expect("valid") else {
+        unreachable!()
+    };
     file.desensitize.clear();
     let nominal = solve(&file);
+    // S(tf) = 0: the terminal state does not move to first order with l. Check by re-simulating
+    // each plan's control on pendulums with l = 1 + δ: the nominal plan's end state moves by
+    // O(δ), the robust plan's by O(δ²) (halving δ quarters it).
+    let CaseProblem::Equations(nominal_problem) = file.problem().expect("valid") else {
+        unreachable!()
+    };
+    let options = desens::integrate::IntegratorOptions {
+        rtol: 1e-12,
+        atol: 1e-12,
+        ..Default::default()
+    };
+    let target = [std::f64::consts::FRAC_PI_2, 0.0];
+    let miss = |problem: &desens::problem::Problem<ExprPlant>, plan: &Solution, delta: f64| {
+        let mut p = plant.nominal_parameters();
+        p[2] *= 1.0 + delta;
+        let tr = desens::simulate::feed_forward(problem, plan, &p, plan.tf, &options)
+            .expect("re-simulates");
+        let xf = tr.last_state().expect("has a last state").clone();
+        (xf[0] - target[0]).hypot(xf[1] - target[1])
+    };
+    let (delta, half) = (1e-3, 5e-4);
+    let (n1, n2) = (
+        miss(&nominal_problem, &nominal, delta),
+        miss(&nominal_problem, &nominal, half),
+    );
+    let (r1, r2) = (
+        miss(&robust_problem, &robust, delta),
+        miss(&robust_problem, &robust, half),
+    );
+    println!(
+        "pendulum, end-state miss at δl = 1e-3 / 5e-4: nominal {n1:.3e} / {n2:.3e}, robust {r1:.3e} / {r2:.3e}"
+    );
+    assert!(
+        miss(&robust_problem, &robust, 0.0) < 1e-8,
+        "the plan arrives"
+    );
+    assert!(
+        (n1 / n2 - 2.0).abs() < 0.1,
+        "nominal: first order, {n1:e} / {n2:e}"
+    );
+    assert!(
+        (r1 / r2 - 4.0).abs() < 0.4,
+        "robust: second order, {r1:e} / {r2:e}"
+    );
+    assert!(r1 < 0.05 * n1, "robust miss {r1:e} vs nominal {n1:e}");
     assert!(
         nominal.cost < robust.cost,
         "{} {}",
@@ -93,10 +139,7 @@ fn the_pendulum_converges_nominal_and_robust_from_the_default_guess() {
     );
     // u* = -λ_w for L = u²/2 and f affine in u with unit gain.
     let lambda = nominal.initial_costate();
-    let CaseProblem::Equations(p) = file.problem().expect("valid") else {
-        unreachable!()
-    };
-    let u0 = nominal.control(&p, nominal.t0).expect("u*");
+    let u0 = nominal.control(&nominal_problem, nominal.t0).expect("u*");
     assert!((u0[0] + lambda[1]).abs() < 1e-9, "{u0} {lambda}");
 }
 
