@@ -1205,15 +1205,15 @@ fn violation(schema: &Value, root: &Value, value: &Value, path: &str) -> Option<
             }
         }
     }
-    if let Some(options) = schema.get("enum").and_then(Value::as_array) {
-        if !options.contains(value) {
-            return Some(format!("{path}: {value} is not one of {options:?}"));
-        }
+    if let Some(options) = schema.get("enum").and_then(Value::as_array)
+        && !options.contains(value)
+    {
+        return Some(format!("{path}: {value} is not one of {options:?}"));
     }
-    if let Some(c) = schema.get("const") {
-        if c != value {
-            return Some(format!("{path}: {value} is not {c}"));
-        }
+    if let Some(c) = schema.get("const")
+        && c != value
+    {
+        return Some(format!("{path}: {value} is not {c}"));
     }
     if let Some(types) = schema.get("type") {
         let types: Vec<&str> = match types {
