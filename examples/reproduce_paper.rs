@@ -11,7 +11,8 @@ use desens_examples as common;
 use std::time::Instant;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let root = common::out_dir("results");
+    let run = common::options("results");
+    let root = run.out;
     let start = Instant::now();
     println!(
         "[1/2] test case I: Duffing spring-mass (plans, sweeps over k and m, spectra, dE/dk, shapers, Monte Carlo)"
@@ -25,7 +26,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "[2/2] test case II: flexible link with Coulomb friction (exact-friction plans, sweep over c on the stick-slip plant, dE/dc, spectra)"
     );
-    common::flexible_link::run(&root.join("flexible_link"))?;
+    common::flexible_link::run(&root.join("flexible_link"), &run.link)?;
     println!(
         "      test case II done in {:.1} s",
         second.elapsed().as_secs_f64()

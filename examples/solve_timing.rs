@@ -4,7 +4,7 @@
 //! test case I, the README
 //! oscillator and a 4-state two-mass plant, nominal and robust chain (`solve_robust`).
 //!
-//! `cargo run --release --example solve_timing -- [repeats] [--scipy]`: with `--scipy` it also
+//! `cargo run --release --example solve_timing -- [REPEATS] [--scipy] [--only CASE]`: with `--scipy` it also
 //! runs `benches/scipy_reference.py` (scipy `solve_bvp` at tol 1e-8 on robust test case I) and
 //! prints the ratio of its median to desens's robust chain, measured in the same run.
 use desens::cases::mass_spring;
@@ -96,14 +96,28 @@ fn only(case: &str, repeats: usize, exact: &MultipleShooting, fast: &MultipleSho
     }
 }
 
+/// The command line.
+#[derive(Debug, clap::Parser)]
+struct Args {
+    /// Solves per median.
+    #[arg(default_value_t = 11, value_parser = clap::value_parser!(u64).range(1..))]
+    repeats: u64,
+    /// Also run scipy `solve_bvp` on robust test case I and print the ratio.
+    #[arg(long)]
+    scipy: bool,
+    /// Only repeat one solve of test case I (for profilers): `nominal`, `nominal-fast`,
+    /// `robust` or `robust-fast`.
+    #[arg(long, value_name = "CASE")]
+    only: Option<String>,
+}
+
 fn main() {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    let repeats: usize = args
-        .iter()
-        .find_map(|a| a.parse().ok())
-        .unwrap_or(11)
-        .max(1);
-    let scipy = args.iter().any(|a| a == "--scipy");
+    let Args {
+        repeats,
+        scipy,
+        only: only_case,
+    } = clap::Parser::parse();
+    let repeats = usize::try_from(repeats).unwrap_or(usize::MAX);
     // Newton at the full tolerances with exact Jacobians, and the default options (the
     // coarse-to-fine fast path).
     let exact = MultipleShooting::new(ShootingOptions {
@@ -112,9 +126,8 @@ fn main() {
     })
     .expect("valid");
     let fast = MultipleShooting::default();
-    if let Some(i) = args.iter().position(|a| a == "--only") {
-        let case = args.get(i + 1).map(String::as_str).unwrap_or("robust");
-        only(case, repeats, &exact, &fast);
+    if let Some(case) = only_case {
+        only(&case, repeats, &exact, &fast);
         return;
     }
     let case_one = mass_spring::problem(true).expect("valid");

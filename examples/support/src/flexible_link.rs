@@ -232,8 +232,26 @@ fn write_plan_csv(path: &Path, plan: &AnyPlan) -> Result<(), Box<dyn Error>> {
     Ok(())
 }
 
+/// What test case II's run includes beyond the default plans, sweeps and figures.
+#[derive(Clone, Copy, Debug)]
+pub struct LinkOptions {
+    /// The robust smoothed-friction ε-chain (several minutes on 2 cores).
+    pub smoothed_robust: bool,
+    /// The range study over `c ∈ [3, 7]` ([`super::flexible_link_range`], about 40 s).
+    pub range: bool,
+}
+
+impl Default for LinkOptions {
+    fn default() -> Self {
+        Self {
+            smoothed_robust: false,
+            range: true,
+        }
+    }
+}
+
 /// Runs test case II and writes everything into `out`.
-pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
+pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     std::fs::create_dir_all(out)?;
     let options = ExactOptions::default();
     let runs = 5;
@@ -415,7 +433,7 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     }
     // The robust smoothed chain (vibration desensitized, S_θm(tf) free, as the exact robust
     // plan) is slow: opt in with --smoothed-robust.
-    if std::env::args().any(|a| a == "--smoothed-robust") {
+    if link.smoothed_robust {
         eprintln!(
             "  smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)"
         );
@@ -701,10 +719,9 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
         summary["sweep"][name] = json!(peaks[i]);
         summary["dE_dc"][name] = json!(gradients[i]);
     }
-    // Robust over c ∈ [3, 7]: range plans on the exact plant. Opt-in (`DESENS_LINK_RANGE=1`):
-    // each member is a direct solve of several copies of the link on the event-driven plant,
-    // whose run time in release has not been measured yet (docs/robustness.md).
-    summary["range"] = if std::env::var_os("DESENS_LINK_RANGE").is_some_and(|v| v == "1") {
+    // Robust over c ∈ [3, 7]: range plans on the exact plant (docs/robustness.md), unless the
+    // run leaves them out (`--no-link-range`).
+    summary["range"] = if link.range {
         eprintln!("  range plans over c in [3, 7] (direct method, copies on the exact plant)");
         super::flexible_link_range::run(
             out,
@@ -718,7 +735,7 @@ pub fn run(out: &Path) -> Result<Value, Box<dyn Error>> {
     } else {
         json!({
             "interval": [3.0, 7.0],
-            "skipped": "the range study of test case II is opt-in: run with DESENS_LINK_RANGE=1 (see docs/robustness.md)",
+            "skipped": "left out by --no-link-range (see docs/robustness.md)",
         })
     };
     summary["acceptance"] = json!({

@@ -19,14 +19,40 @@ struct ExampleArgs {
     /// Directory for the CSV files and figures.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// Test case II: also run the robust smoothed-friction ε-chain (slow: several minutes).
+    #[arg(long)]
+    smoothed_robust: bool,
+    /// Test case II: leave out the range study over c ∈ [3, 7] (copies of the link planned on
+    /// the exact plant; about 40 s of the run).
+    #[arg(long)]
+    no_link_range: bool,
 }
 
-/// The `--out DIR` argument, or `default`. `--help` prints the usage; an unknown argument is
-/// an error (status 2).
+/// What an example run is asked for: the output directory and test case II's options.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// Where the results go.
+    pub out: PathBuf,
+    /// Test case II's options.
+    pub link: flexible_link::LinkOptions,
+}
+
+/// The command line, with `default` as the output directory when `--out` is not given.
+/// `--help` prints the usage; an unknown argument is an error (status 2).
+pub fn options(default: &str) -> RunOptions {
+    let args = <ExampleArgs as clap::Parser>::parse();
+    RunOptions {
+        out: args.out.unwrap_or_else(|| PathBuf::from(default)),
+        link: flexible_link::LinkOptions {
+            smoothed_robust: args.smoothed_robust,
+            range: !args.no_link_range,
+        },
+    }
+}
+
+/// The `--out DIR` argument, or `default` (see [`options`]).
 pub fn out_dir(default: &str) -> PathBuf {
-    <ExampleArgs as clap::Parser>::parse()
-        .out
-        .unwrap_or_else(|| PathBuf::from(default))
+    options(default).out
 }
 
 /// Writes columns of a sweep as CSV.
