@@ -301,6 +301,7 @@ fn generic_options(options: &DirectOptions) -> direct::DirectOptions {
             integrator: options.integrator.clone(),
             ..defaults.simulation
         },
+        soft_conditions: None,
     }
 }
 

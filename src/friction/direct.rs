@@ -196,6 +196,12 @@ pub struct DirectOptions {
     /// The event-driven simulator (default: tsit45, `rtol = atol = 1e-11`); the grid nodes are
     /// added to its breakpoints.
     pub simulation: HybridOptions,
+    /// `Some(w)`: the sensitivity conditions are not imposed but penalised, `½ w Σ_j |C S_j(tf)|²`
+    /// added to the objective (the reported [`DirectPlan::cost`] stays `J`); only
+    /// `x(tf; η₀) = x_f` is a constraint. `w → ∞` gives the hard conditions back, `w = 0` the
+    /// nominal plan: a family that trades effort against the conditions continuously (default
+    /// `None`, the hard conditions).
+    pub soft_conditions: Option<f64>,
 }
 
 impl Default for DirectOptions {
@@ -219,6 +225,7 @@ impl Default for DirectOptions {
                 },
                 ..HybridOptions::default()
             },
+            soft_conditions: None,
         }
     }
 }
@@ -255,6 +262,11 @@ impl DirectOptions {
         }
         if !(self.merit_tolerance.is_finite() && (0.0..1.0).contains(&self.merit_tolerance)) {
             return bad("merit_tolerance", self.merit_tolerance.to_string());
+        }
+        if let Some(w) = self.soft_conditions
+            && !(w.is_finite() && w >= 0.0)
+        {
+            return bad("soft_conditions", w.to_string());
         }
         self.simulation
             .validate()
@@ -505,6 +517,8 @@ struct Outputs {
     rest_cost: f64,
     /// `S(tf)`, `n × q` (empty without conditions).
     sensitivity: DMatrix<f64>,
+    /// `√w vec(C S)` for penalised conditions (empty when they are imposed).
+    soft: DVector<f64>,
     /// The nominal simulation (kept only when asked).
     simulation: Option<HybridSimulation<Mode>>,
 }
@@ -527,11 +541,32 @@ struct Evaluator<'a, P> {
     residual_count: usize,
     weights: Vec<f64>,
     simulations: AtomicUsize,
+    /// `Some(w)`: the conditions are penalised ([`DirectOptions::soft_conditions`]).
+    soft: Option<f64>,
 }
 
 impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
     fn constraint_count(&self) -> usize {
-        self.xf.len() + self.conditions.nrows() * self.desensitize.len()
+        self.xf.len() + self.hard_conditions()
+    }
+
+    /// Rows of `vec(C S)`.
+    fn condition_count(&self) -> usize {
+        self.conditions.nrows() * self.desensitize.len()
+    }
+
+    /// Rows of `vec(C S)` among the constraints.
+    fn hard_conditions(&self) -> usize {
+        if self.soft.is_some() {
+            0
+        } else {
+            self.condition_count()
+        }
+    }
+
+    /// Rows of `√w vec(C S)` in the objective.
+    fn soft_conditions(&self) -> usize {
+        self.condition_count() - self.hard_conditions()
     }
 
     fn simulate(&self, u: &[f64], p: &[f64]) -> Result<HybridSimulation<Mode>, HybridError> {
@@ -589,11 +624,17 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
         for i in 0..n {
             constraints[i] = x[i] - self.xf[i];
         }
+        let mut soft = DVector::zeros(self.soft_conditions());
         if with_s {
             let cs = &self.conditions * &sensitivity;
+            let root_w = self.soft.map(f64::sqrt);
             for c in 0..cs.ncols() {
                 for r in 0..cs.nrows() {
-                    constraints[n + c * cs.nrows() + r] = cs[(r, c)];
+                    let k = c * cs.nrows() + r;
+                    match root_w {
+                        None => constraints[n + k] = cs[(r, c)],
+                        Some(rw) => soft[k] = rw * cs[(r, c)],
+                    }
                 }
             }
         }
@@ -630,6 +671,7 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
             cost,
             rest_cost,
             sensitivity,
+            soft,
             simulation: keep.then_some(nominal),
         })
     }
@@ -651,6 +693,7 @@ impl<P: FrictionPlant + Sync> Inner<'_, '_, P> {
         self.eval.constraint_count()
             + self.r_mass.nrows()
             + self.root_w.len() * self.eval.residual_count
+            + self.eval.soft_conditions()
     }
 
     fn residual(&self, out: &Outputs, x: &DVector<f64>) -> DVector<f64> {
@@ -668,6 +711,8 @@ impl<P: FrictionPlant + Sync> Inner<'_, '_, P> {
                 r[nc + nx + k * m + c] = w * out.cost[k * m + c];
             }
         }
+        let first_soft = nc + nx + self.root_w.len() * m;
+        r.rows_mut(first_soft, out.soft.len()).copy_from(&out.soft);
         r
     }
 
@@ -714,14 +759,16 @@ impl<P: FrictionPlant + Sync> Jacobian for Inner<'_, '_, P> {
                 Ok((
                     (&o.constraints - &base.constraints) / self.delta,
                     (&o.cost - &base.cost) / self.delta,
+                    (&o.soft - &base.soft) / self.delta,
                 ))
             })
-            .collect::<Result<Vec<(DVector<f64>, DVector<f64>)>, DirectError>>()?;
+            .collect::<Result<Vec<(DVector<f64>, DVector<f64>, DVector<f64>)>, DirectError>>()?;
         let nc = self.eval.constraint_count();
         let sr = self.rho.sqrt();
         let m = self.eval.residual_count;
         let mut jac = DMatrix::zeros(self.rows(), nx);
-        for (i, (dg, dc)) in columns.iter().enumerate() {
+        let first_soft = nc + nx + self.root_w.len() * m;
+        for (i, (dg, dc, ds)) in columns.iter().enumerate() {
             for k in 0..nc {
                 jac[(k, i)] = sr * dg[k];
             }
@@ -729,6 +776,9 @@ impl<P: FrictionPlant + Sync> Jacobian for Inner<'_, '_, P> {
                 for c in 0..m {
                     jac[(nc + nx + k * m + c, i)] = w * dc[k * m + c];
                 }
+            }
+            for (k, d) in ds.iter().enumerate() {
+                jac[(first_soft + k, i)] = *d;
             }
         }
         jac.view_mut((nc, 0), (nx, nx)).copy_from(self.r_mass);
@@ -884,6 +934,7 @@ where
         residual_count,
         weights,
         simulations: AtomicUsize::new(0),
+        soft: options.soft_conditions,
     };
     let violation = |out: &Outputs| out.constraints.amax();
     let finish = |x: &DVector<f64>, iterations: u64| -> Result<DirectPlan, DirectError> {

@@ -243,3 +243,70 @@ fn direct_method_confirms_the_cart_nominal_plan() {
         "{gaps:?}"
     );
 }
+
+/// Penalised sensitivity conditions (`DirectOptions::soft_conditions`): `w = 0` gives the
+/// nominal plan back, and a larger weight buys a smaller `|S(tf)|` with more effort, on the
+/// event-driven cart (15 intervals: w = 0, 1, 10, 100 give J = 0.9193, 0.9211, 1.0107, 1.9786 and
+/// |S_k(tf)| = 0.392, 0.382, 0.329, 0.241). Test case II's `multi_model_penalty` range plan is
+/// made this way.
+#[test]
+fn soft_sensitivity_conditions_trade_effort_against_sensitivity() {
+    use desens::friction::direct::{self, DirectError, DirectOptions, SensitivityConditions};
+    let cart = CartFriction::default();
+    let indirect = plan_nominal(&cart, &task(), &PlanOptions::default()).expect("nominal");
+    let solve = |soft: Option<f64>, conditions: &SensitivityConditions| {
+        let options = DirectOptions {
+            intervals: 15,
+            tolerance: 1e-7,
+            soft_conditions: soft,
+            ..DirectOptions::default()
+        };
+        direct::plan(
+            &cart,
+            &task(),
+            conditions,
+            |t, u| u[0] = indirect.control(t)[0],
+            &options,
+        )
+    };
+    let nominal = solve(None, &SensitivityConditions::None).expect("direct nominal");
+    let s_norm =
+        |p: &direct::DirectPlan| p.sensitivity[0].iter().map(|v| v * v).sum::<f64>().sqrt();
+    let mut last: Option<(f64, f64)> = None;
+    for w in [0.0, 1.0, 10.0, 100.0] {
+        let plan = solve(Some(w), &SensitivityConditions::Full).expect("soft plan");
+        let (j, s) = (plan.cost, s_norm(&plan));
+        eprintln!(
+            "w = {w}: J = {j:.8}, |S(tf)| = {s:.4e}, violation {:.1e}",
+            plan.violation
+        );
+        // Only x(tf) = x_f is a constraint.
+        assert!(plan.violation <= 1e-7, "violation {:e}", plan.violation);
+        match last {
+            None => assert!(
+                ((j - nominal.cost) / nominal.cost).abs() < 1e-7,
+                "w = 0: J = {j} vs nominal {}",
+                nominal.cost
+            ),
+            Some((j0, s0)) => {
+                assert!(j > j0 * (1.0 + 1e-6), "w = {w}: J = {j} not above {j0}");
+                assert!(
+                    s < s0 * (1.0 - 1e-3),
+                    "w = {w}: |S| = {s:e} not below {s0:e}"
+                );
+            }
+        }
+        last = Some((j, s));
+    }
+    let bad = DirectOptions {
+        soft_conditions: Some(-1.0),
+        ..DirectOptions::default()
+    };
+    assert!(matches!(
+        bad.validate(),
+        Err(DirectError::InvalidOption {
+            name: "soft_conditions",
+            ..
+        })
+    ));
+}

@@ -27,6 +27,11 @@
 //! (`d → 0`) to copies at the ends of the interval (`d = 2`); the vibration-limited plan is the
 //! least-effort member whose worst case meets `V`, the minimax plan the member with the least
 //! worst case.
+//!
+//! The penalty multi-model plan (`multi_model_penalty`) penalises one copy, at `c = 3.5`,
+//! instead of imposing its rest (`DirectOptions::soft_conditions`, `½ w |C S|²` in the
+//! objective), with the weight `w` chosen by secant steps so that its cost equals the
+//! first-order plan's: the range plan to compare at equal effort.
 
 use super::flexible_link::{AnyPlan, sweep_c};
 use super::{line_plot, line_plot_log};
@@ -56,6 +61,11 @@ const SWITCH_STEP: f64 = 0.25;
 /// Control intervals of the copies' direct plans (the direct robust check uses 60; 20 keeps
 /// each solve to a few seconds, and every plan is evaluated as it is, on the exact plant).
 const COPY_INTERVALS: usize = 20;
+/// The penalised copy of the penalty multi-model plan: at `c₀ − 1.5 = 3.5`.
+const PENALTY_SHIFT: f64 = -1.5;
+/// Control intervals of the penalty plans (the cost is matched to the first-order plan's, so the
+/// grid's own cost error, 3e-4 at 20 intervals, matters there).
+const PENALTY_INTERVALS: usize = 60;
 /// Largest violation of the copies' conditions accepted (their residual after `tf` is of order
 /// 1e-2 rad away from the copies, so 1e-8 is far below anything measured).
 const COPY_TOLERANCE: f64 = 1e-8;
@@ -135,8 +145,15 @@ impl FrictionPlant for Copies {
     }
 }
 
-/// A direct plan whose copies at `c₀ + shifts[i]` all arrive at rest, from the control `guess`.
-fn plan_copies(shifts: &[f64], guess: &dyn Fn(f64) -> f64) -> Result<DirectPlan, Box<dyn Error>> {
+/// A direct plan whose copies at `c₀ + shifts[i]` arrive at rest (`soft: None`) or are
+/// penalised with weight `w` (`soft: Some(w)`, [`direct::DirectOptions::soft_conditions`]), on
+/// `intervals` control intervals, from the control `guess`.
+fn plan_copies(
+    shifts: &[f64],
+    soft: Option<f64>,
+    intervals: usize,
+    guess: &dyn Fn(f64) -> f64,
+) -> Result<DirectPlan, Box<dyn Error>> {
     let copies = Copies::new(shifts.to_vec())?;
     let c0 = copies.link.c;
     let task = FrictionTask {
@@ -151,8 +168,9 @@ fn plan_copies(shifts: &[f64], guess: &dyn Fn(f64) -> f64) -> Result<DirectPlan,
     };
     let options = direct::DirectOptions {
         parameter_step: SWITCH_STEP,
-        intervals: COPY_INTERVALS,
+        intervals,
         tolerance: COPY_TOLERANCE,
+        soft_conditions: soft,
         ..direct::DirectOptions::default()
     };
     let plan = direct::plan_with_residuals(
@@ -176,6 +194,42 @@ fn plan_copies(shifts: &[f64], guess: &dyn Fn(f64) -> f64) -> Result<DirectPlan,
         iterations: plan.iterations as usize,
         simulations: plan.simulations,
     })
+}
+
+/// The penalty plan (copy at `c₀ + PENALTY_SHIFT`) whose cost is `target` (within 2e-4
+/// relative, and not above it): secant steps on `log w` from `w = 0.05, 0.07`, at most eight
+/// solves. Returns the plan, its weight and the number of solves.
+fn penalty_at_cost(
+    target: f64,
+    guess: &DirectPlan,
+) -> Result<(DirectPlan, f64, usize), Box<dyn Error>> {
+    let solve = |w: f64| {
+        plan_copies(&[PENALTY_SHIFT], Some(w), PENALTY_INTERVALS, &|t| {
+            guess.control(t)
+        })
+    };
+    let (mut a, mut b) = (0.05f64.ln(), 0.07f64.ln());
+    let (mut ja, mut jb) = (solve(a.exp())?.cost - target, solve(b.exp())?.cost - target);
+    let mut solves = 2;
+    let mut best: Option<(DirectPlan, f64)> = None;
+    while solves < 8 {
+        if jb == ja {
+            break;
+        }
+        let c = b - jb * (b - a) / (jb - ja);
+        let plan = solve(c.exp())?;
+        solves += 1;
+        let jc = plan.cost - target;
+        if jc <= 0.0 && jc >= -2e-4 * target {
+            return Ok((plan, c.exp(), solves));
+        }
+        if jc <= 0.0 && best.as_ref().is_none_or(|(p, _)| plan.cost > p.cost) {
+            best = Some((plan, c.exp()));
+        }
+        (a, ja, b, jb) = (b, jb, c, jc);
+    }
+    best.map(|(p, w)| (p, w, solves))
+        .ok_or_else(|| format!("no weight found with J <= {target} in {solves} solves").into())
 }
 
 /// Peak residuals of `plan` on the grid, and the worst case with where it is.
@@ -267,7 +321,7 @@ fn member(
     kind: &'static str,
 ) -> Result<Member, Box<dyn Error>> {
     let start = Instant::now();
-    let plan = plan_copies(&[spread, -spread], guess)?;
+    let plan = plan_copies(&[spread, -spread], None, COPY_INTERVALS, guess)?;
     let seconds = start.elapsed().as_secs_f64();
     let c0 = FlexibleLink::default().c;
     let any = AnyPlan::direct(plan.clone())?;
@@ -417,6 +471,46 @@ pub(super) fn run(
     let mut omitted: Vec<Value> = Vec::new();
 
     // The spread family, each member warm-started from the previous one.
+    // The penalty multi-model plan at the first-order plan's cost: one copy at c = 3.5 (on the
+    // side where the first-order plan's residual is worst) penalised, ½ w |C S_copy|², with w
+    // found by the secant method on log w so that J(w) = J_first-order (J rises with w).
+    match penalty_at_cost(first_order_cost, direct_first_order) {
+        Ok((plan, w, solves)) => {
+            let any = AnyPlan::direct(plan.clone())?;
+            let c0 = FlexibleLink::default().c;
+            let e = entry(
+                "multi_model_penalty",
+                "multi_model",
+                plan.cost,
+                &any,
+                format!(
+                    "direct method on the exact plant ({PENALTY_INTERVALS} intervals): the nominal copy at the target, the copy at c = {:.2} penalised with weight w = {w:.5} (its C S, theta_m', Gamma, Gamma' at tf, in the cost as w/2 |C S|^2), w chosen so that J equals the first-order plan's",
+                    c0 + PENALTY_SHIFT
+                ),
+                json!({
+                    "copies": [c0, c0 + PENALTY_SHIFT],
+                    "weight": w,
+                    "solves": solves,
+                    "planned_with": "exact friction (direct method, event-driven plant)",
+                    "violation": plan.violation,
+                    "iterations": plan.iterations,
+                }),
+            )?;
+            println!(
+                "range: penalty copy at c = {:.2}, w = {w:.5}: J = {:.6} (first order {first_order_cost:.6}), worst case {:.4e} at c = {:.2} ({:.3} x first order), {solves} solves",
+                c0 + PENALTY_SHIFT,
+                plan.cost,
+                e.worst,
+                e.at,
+                e.worst / first_worst
+            );
+            entries.push(e);
+        }
+        Err(e) => {
+            println!("range: penalty multi-model plan failed: {e}");
+            omitted.push(json!({"plan": "multi_model_penalty", "reason": e.to_string()}));
+        }
+    }
     let spreads = [1.0, 3f64.sqrt(), 2.0];
     let mut family: Vec<Member> = Vec::new();
     let mut guess: DirectPlan = direct_first_order.clone();
