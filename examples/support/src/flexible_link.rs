@@ -237,7 +237,7 @@ fn write_plan_csv(path: &Path, plan: &AnyPlan) -> Result<(), Box<dyn Error>> {
 pub struct LinkOptions {
     /// The robust smoothed-friction ε-chain (several minutes on 2 cores).
     pub smoothed_robust: bool,
-    /// The range study over `c ∈ [3, 7]` ([`super::flexible_link_range`], about 40 s).
+    /// The range study over `c ∈ [3, 7]` ([`super::flexible_link_range`], about 30 s).
     pub range: bool,
 }
 

@@ -470,7 +470,9 @@ pub(super) fn run(
     let first_worst = entries[1].worst;
     let mut omitted: Vec<Value> = Vec::new();
 
-    // The spread family, each member warm-started from the previous one.
+    // The spread family, each member warm-started from the previous one: √3 first (from the
+    // first-order plan), then 1 and 2 from it (d = 1 from the first-order plan does not converge
+    // on 20 intervals: violation 0.115 after 720 iterations).
     // The penalty multi-model plan at the first-order plan's cost: one copy at c = 3.5 (on the
     // side where the first-order plan's residual is worst) penalised, ½ w |C S_copy|², with w
     // found by the secant method on log w so that J(w) = J_first-order (J rises with w).
@@ -511,7 +513,7 @@ pub(super) fn run(
             omitted.push(json!({"plan": "multi_model_penalty", "reason": e.to_string()}));
         }
     }
-    let spreads = [1.0, 3f64.sqrt(), 2.0];
+    let spreads = [3f64.sqrt(), 1.0, 2.0];
     let mut family: Vec<Member> = Vec::new();
     let mut guess: DirectPlan = direct_first_order.clone();
     for &d in &spreads {

@@ -23,7 +23,7 @@ struct ExampleArgs {
     #[arg(long)]
     smoothed_robust: bool,
     /// Test case II: leave out the range study over c ∈ [3, 7] (copies of the link planned on
-    /// the exact plant; about 40 s of the run).
+    /// the exact plant; about 30 s of the run).
     #[arg(long)]
     no_link_range: bool,
 }
