@@ -2,9 +2,13 @@
 //! and as equations (`examples/problems/mass_spring_equations.json`, an
 //! [`desens::expr::ExprPlant`]), in the same run:
 //!
-//! * `dynamics_{f64,dual1,dual2,dual3}/{rust,expr}`: one evaluation of `f` at `f64`, `Dual<f64>`,
-//!   `Dual<Dual<f64>>` and `Dual<Dual<Dual<f64>>>` (the deepest scalar the shooting Jacobian
-//!   uses), with `x`, `u` and `p` behind `black_box` (no constant propagation into either plant);
+//! * `dynamics_{f64,dual1,dual2,dual3}/{rust,expr}`: 64 evaluations of `f` at `f64`,
+//!   `Dual<f64>`, `Dual<Dual<f64>>` and `Dual<Dual<Dual<f64>>>`, along a chain of explicit
+//!   Euler steps (each evaluation reads the state the previous one produced, as in an
+//!   integrator: the latency of an evaluation). Independent calls measure something else: the
+//!   Rust plant, inlined, overlaps consecutive calls in the processor, and `black_box(&x)` on
+//!   a slice costs the plant that copies it (the equation plant's environment) a
+//!   store-forwarding stall that the indexing Rust plant does not pay (docs/problem-files.md);
 //! * `nominal/{rust,expr}`: the nominal plan by multiple shooting from the default guess;
 //! * `robust/{rust,expr}`: the robust plan (nominal solve and σ-ramp).
 
@@ -25,6 +29,25 @@ fn expression_file() -> ProblemFile {
     ProblemFile::load(std::path::Path::new(path)).expect("the example file parses")
 }
 
+/// Evaluations per `dynamics_*` iteration.
+const STEPS: usize = 64;
+
+/// `f` along `STEPS` explicit Euler steps from `(x, u, p)` (`x ← x + h f(x, u, p)`): each
+/// evaluation reads the state the previous one produced, as in an integrator, so the time is
+/// the latency of an evaluation, not the throughput of independent ones; the start goes
+/// through `black_box` (no constant propagation).
+fn along<P: Plant, T: desens::plant::Scalar>(plant: &P, start: &([T; 2], [T; 1], [T; 2])) -> T {
+    let (x0, u, p) = black_box(start);
+    let mut x = *x0;
+    for _ in 0..STEPS {
+        let mut dx = [T::from(0.0); 2];
+        plant.dynamics(0.0, &x, u, p, &mut dx);
+        x[0] += dx[0] * 1e-3;
+        x[1] += dx[1] * 1e-3;
+    }
+    black_box(x[0])
+}
+
 fn bench(c: &mut Criterion) {
     let solver = MultipleShooting::default();
     let mut file = expression_file();
@@ -42,63 +65,33 @@ fn bench(c: &mut Criterion) {
 
     let mut group = c.benchmark_group("expression_plant");
     group.sample_size(20);
-    let (x, u, p) = ([0.3, -0.7], [0.2], [1.0, 1.0]);
-    group.bench_function("dynamics_f64/rust", |b| {
-        b.iter(|| {
-            let mut dx = [0.0; 2];
-            rust_plant.dynamics(0.0, black_box(&x), black_box(&u), black_box(&p), &mut dx);
-            black_box(dx)
-        })
-    });
-    group.bench_function("dynamics_f64/expr", |b| {
-        b.iter(|| {
-            let mut dx = [0.0; 2];
-            expr_plant.dynamics(0.0, black_box(&x), black_box(&u), black_box(&p), &mut dx);
-            black_box(dx)
-        })
-    });
-    // The nested dual levels the solver evaluates the plant at: `Dual<f64>` (sensitivities,
-    // Jacobian–vector products), `Dual<Dual<f64>>` (∂H/∂z of a desensitized problem) and
-    // `Dual<Dual<Dual<f64>>>` (its Hessian, in the shooting Jacobian).
+    // `f` along 64 Euler steps (`dynamics_*` times the chain: divide by 64).
     type D1 = Dual<f64>;
     type D2 = Dual<D1>;
     type D3 = Dual<D2>;
+    let lift0 = |v: f64, _d: f64| v;
     let lift1 = |v: f64, d: f64| D1::new(v, d);
     let lift2 = |v: f64, d: f64| D2::new(D1::new(v, d), D1::new(d, 0.5));
     let lift3 = |v: f64, d: f64| D3::new(lift2(v, d), D2::new(D1::new(0.1, d), D1::new(0.2, 0.3)));
     macro_rules! at_level {
         ($name:literal, $t:ty, $lift:expr) => {{
-            let xd = [$lift(0.3, 1.0), $lift(-0.7, 0.0)];
-            let ud = [$lift(0.2, 0.0)];
-            let pd = [$lift(1.0, 0.0), $lift(1.0, 0.0)];
+            let start: ([$t; 2], [$t; 1], [$t; 2]) = (
+                [$lift(0.3, 1.0), $lift(-0.7, 0.0)],
+                [$lift(0.2, 0.0)],
+                [$lift(1.0, 0.0), $lift(1.0, 0.0)],
+            );
             group.bench_function(concat!($name, "/rust"), |b| {
-                b.iter(|| {
-                    let mut dx = [<$t>::from(0.0); 2];
-                    rust_plant.dynamics(
-                        0.0,
-                        black_box(&xd),
-                        black_box(&ud),
-                        black_box(&pd),
-                        &mut dx,
-                    );
-                    black_box(dx)
-                })
+                b.iter(|| along(&rust_plant, &start))
             });
             group.bench_function(concat!($name, "/expr"), |b| {
-                b.iter(|| {
-                    let mut dx = [<$t>::from(0.0); 2];
-                    expr_plant.dynamics(
-                        0.0,
-                        black_box(&xd),
-                        black_box(&ud),
-                        black_box(&pd),
-                        &mut dx,
-                    );
-                    black_box(dx)
-                })
+                b.iter(|| along(&expr_plant, &start))
             });
         }};
     }
+    // `f64` (simulation, the direct method) and the nested dual levels: `Dual<f64>`
+    // (sensitivities, Jacobian–vector products), `Dual<Dual<f64>>` (∂H/∂z of a desensitized
+    // problem) and `Dual<Dual<Dual<f64>>>` (its Hessian).
+    at_level!("dynamics_f64", f64, lift0);
     at_level!("dynamics_dual1", D1, lift1);
     at_level!("dynamics_dual2", D2, lift2);
     at_level!("dynamics_dual3", D3, lift3);

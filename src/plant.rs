@@ -34,8 +34,8 @@
 use num_dual::DualNum;
 
 /// The scalar type a plant is evaluated with: `f64` or any (nested) `num-dual` number over `f64`.
-pub trait Scalar: DualNum<Primitive = f64> + Copy {}
-impl<T: DualNum<Primitive = f64> + Copy> Scalar for T {}
+pub trait Scalar: DualNum<Primitive = f64> + Copy + 'static {}
+impl<T: DualNum<Primitive = f64> + Copy + 'static> Scalar for T {}
 
 /// A controlled plant `x' = f(t, x, u, p)` with a Bolza cost.
 ///

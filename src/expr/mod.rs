@@ -50,6 +50,7 @@
 //!   perturbed simulations and sweeps use the perturbed values.
 //! * `terminal_cost` is a function of the states only (no `t`, no controls).
 
+mod closure;
 pub(crate) mod compile;
 pub mod parse;
 mod plant;
