@@ -34,6 +34,12 @@
 //!    value's last use. Evaluation copies the inputs into an array of registers on the call
 //!    stack and runs the instructions in one loop, without recursion or allocation (see
 //!    [`tape`] for the details).
+//! 5. **Compile to closures** (`closure.rs`), for `f64`, `Dual<f64>` to `Dual<Dual<Dual<f64>>>`
+//!    and the one- and two-slot vector duals of the field passes, on each type's first use:
+//!    each operation a closure calling its operands' closures, the names read where they are
+//!    used, with no interpreter loop, register file or input copy. The closures compute the
+//!    tape's values bitwise; every other scalar type, and trees whose subexpressions are shared
+//!    much (which the closures would recompute), run on the tape.
 //!
 //! Measured (`benches/expression_plant.rs`, test case I written both ways, median of criterion
 //! runs on the shared 2-core machine): see `docs/problem-files.md` for the numbers.
