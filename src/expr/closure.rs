@@ -15,8 +15,9 @@
 //! copy of the inputs (a leaf reads `x[i]`, `u[i]` or `p[i]` where it is used) and no dispatch
 //! table. An operand that is a name is read inside its parent's closure, by code of its own
 //! kind (a state, a control, a parameter); an operation of two names, one of them negated,
-//! squared or cubed (`-k*q`, `k*q^3`), is one closure; an output that is a name is copied. So
-//! `(-k*q - k*q^3 + u)/m` is five calls and `v` none. The price is that a subexpression used twice is
+//! squared or cubed (`-k*q`, `k*q^3`), is one closure, and so are two operations of a subtree
+//! and two names (`(… + u)/m`); an output that is a name is copied. So `(-k*q - k*q^3 + u)/m`
+//! is four calls and `v` none. The price is that a subexpression used twice is
 //! computed twice, so [`Fast::new`] only takes trees with little sharing (the tape stays the
 //! evaluator of the others), and the closures are built per scalar type, on first use, for
 //! the types in [`Fast::program`]: `f64`, the nested duals `Dual<f64>` to
@@ -217,6 +218,13 @@ fn binary_op<T: Scalar>(
     match (Leaf::of(a), Leaf::of(b)) {
         (Some(la), Some(lb)) => pair(la, lb, body),
         (None, Some(lb)) => {
+            // `(f ∘ c) ∘ b` with `c` and `b` names (`(… + u)/m`): both operations in one closure.
+            if let Node::Bin(inner, a2, c) = a
+                && let (None, Some(lc)) = (Leaf::of(a2), Leaf::of(c))
+                && *inner != BinOp::Pow
+            {
+                return chain(a2, *inner, lc, lb, body);
+            }
             let fa = build(a);
             match lb {
                 Leaf::X(i) => Box::new(move |e| body(fa(e), Leaf::X(i).read(e))),
@@ -238,6 +246,24 @@ fn binary_op<T: Scalar>(
             let (fa, fb) = (build(a), build(b));
             Box::new(move |e| body(fa(e), fb(e)))
         }
+    }
+}
+
+/// `body(inner(f, c), b)` for a tree `f` and names `c`, `b`: one closure for two operations.
+fn chain<T: Scalar>(
+    a: &Node,
+    inner: BinOp,
+    lc: Leaf,
+    lb: Leaf,
+    body: impl Fn(T, T) -> T + Copy + Send + Sync + 'static,
+) -> Closure<T> {
+    let fa = build(a);
+    match inner {
+        BinOp::Add => Box::new(move |e| body(fa(e) + lc.read(e), lb.read(e))),
+        BinOp::Sub => Box::new(move |e| body(fa(e) - lc.read(e), lb.read(e))),
+        BinOp::Mul => Box::new(move |e| body(fa(e) * lc.read(e), lb.read(e))),
+        BinOp::Div => Box::new(move |e| body(fa(e) / lc.read(e), lb.read(e))),
+        BinOp::Pow => Box::new(move |e| body(power(fa(e), lc.read(e)), lb.read(e))),
     }
 }
 
@@ -518,7 +544,7 @@ mod tests {
         parameters: 1,
     };
 
-    const EXPRESSIONS: [&str; 21] = [
+    const EXPRESSIONS: [&str; 23] = [
         "-(k/2)*sin(x) - 0.1*x + u",
         "x^2 + x^3 + x^0.5 + 2^x",
         "(-k*x - k*x^3 + u)/k",
@@ -540,6 +566,8 @@ mod tests {
         "y",
         "u",
         "k*t",
+        "(sin(x) - u)*y + (exp(x)/u)/y",
+        "((x + y)*u) - k + (x*y)^u",
     ];
 
     /// The tape and the closures at `T`, on the same inputs: every output bitwise equal.
