@@ -514,7 +514,6 @@ impl Shared {
 
 #[cfg(test)]
 mod tests {
-    use super::super::ExprErrorKind;
     use super::super::compile::fold;
     use super::super::parse::parse;
     use super::super::tape::{Layout, Tape};
@@ -522,21 +521,7 @@ mod tests {
     use nalgebra::SVector;
     use num_dual::Derivative;
 
-    fn vars(name: &str) -> Result<Var, ExprErrorKind> {
-        match name {
-            "x" => Ok(Var::State(0)),
-            "y" => Ok(Var::State(1)),
-            "z" => Ok(Var::State(5)),
-            "u" => Ok(Var::Control(0)),
-            "k" => Ok(Var::Param(0)),
-            "t" => Ok(Var::Time),
-            "F" => Ok(Var::Friction),
-            _ => Err(ExprErrorKind::UnknownName {
-                name: name.into(),
-                available: vec![],
-            }),
-        }
-    }
+    use super::super::test_names as vars;
 
     const LAYOUT: Layout = Layout {
         states: 2,

@@ -177,22 +177,10 @@ fn power_degree(base: u32, exponent: u32, exponent_node: &Node) -> Option<u32> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::ExprErrorKind;
     use super::super::parse::parse;
     use super::*;
 
-    fn vars(name: &str) -> Result<Var, ExprErrorKind> {
-        match name {
-            "x" => Ok(Var::State(0)),
-            "u" => Ok(Var::Control(0)),
-            "k" => Ok(Var::Param(0)),
-            "t" => Ok(Var::Time),
-            _ => Err(ExprErrorKind::UnknownName {
-                name: name.into(),
-                available: vec![],
-            }),
-        }
-    }
+    use super::super::test_names as vars;
 
     #[test]
     fn control_degree_is_structural() {

@@ -392,3 +392,22 @@ impl fmt::Display for Var {
         }
     }
 }
+
+/// The names the expression tests resolve: `x`, `y` (states 0 and 1), `z` (state 5, outside a
+/// two-state slice), `u` (control 0), `k` (parameter 0), `t` and the friction force `F`.
+#[cfg(test)]
+pub(crate) fn test_names(name: &str) -> Result<Var, ExprErrorKind> {
+    match name {
+        "x" => Ok(Var::State(0)),
+        "y" => Ok(Var::State(1)),
+        "z" => Ok(Var::State(5)),
+        "u" => Ok(Var::Control(0)),
+        "k" => Ok(Var::Param(0)),
+        "t" => Ok(Var::Time),
+        "F" => Ok(Var::Friction),
+        _ => Err(ExprErrorKind::UnknownName {
+            name: name.into(),
+            available: vec![],
+        }),
+    }
+}

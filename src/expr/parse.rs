@@ -301,17 +301,7 @@ impl Parser<'_> {
 mod tests {
     use super::*;
 
-    fn vars(name: &str) -> Result<Var, ExprErrorKind> {
-        match name {
-            "x" => Ok(Var::State(0)),
-            "y" => Ok(Var::State(1)),
-            "t" => Ok(Var::Time),
-            _ => Err(ExprErrorKind::UnknownName {
-                name: name.to_string(),
-                available: vec![],
-            }),
-        }
-    }
+    use super::super::test_names as vars;
 
     #[test]
     fn precedence_and_associativity() {

@@ -758,19 +758,7 @@ mod tests {
     use super::super::parse::parse;
     use super::*;
 
-    fn vars(name: &str) -> Result<Var, ExprErrorKind> {
-        match name {
-            "x" => Ok(Var::State(0)),
-            "y" => Ok(Var::State(1)),
-            "u" => Ok(Var::Control(0)),
-            "k" => Ok(Var::Param(0)),
-            "t" => Ok(Var::Time),
-            _ => Err(ExprErrorKind::UnknownName {
-                name: name.into(),
-                available: vec![],
-            }),
-        }
-    }
+    use super::super::test_names as vars;
 
     fn tape(texts: &[&str]) -> Tape {
         let trees: Vec<Node> = texts
