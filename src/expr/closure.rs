@@ -40,7 +40,7 @@ use std::sync::{Arc, OnceLock};
 use nalgebra::Const;
 use num_dual::{Dual, DualVec};
 
-use super::compile::{binary, power, unary};
+use super::compile::{binary, binary_power, power, unary};
 use super::parse::{BinOp, Node};
 use super::tape::Env;
 use super::{Func, Var};
@@ -102,23 +102,7 @@ fn product_power<T: Scalar>(a: T, n: i32) -> T {
             a2 * a2
         }
         _ => {
-            let mut b = n.unsigned_abs();
-            let mut base = a;
-            let mut r: Option<T> = None;
-            loop {
-                if b & 1 == 1 {
-                    r = Some(match r {
-                        None => base,
-                        Some(r) => r * base,
-                    });
-                }
-                b >>= 1;
-                if b == 0 {
-                    break;
-                }
-                base = base * base;
-            }
-            let r = r.unwrap_or(base);
+            let r = binary_power(a, n.unsigned_abs(), |x, y| x * y);
             if n < 0 { T::from(1.0) / r } else { r }
         }
     }

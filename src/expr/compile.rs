@@ -75,6 +75,30 @@ pub(super) fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
     }
 }
 
+/// `a^n`, `n ≥ 1`, by the products of compiler-rt's `__powidf2` (the algorithm of the
+/// `f64::powi` library routine): `r = 1; loop { if n odd: r *= a; n /= 2; if n == 0 break;
+/// a *= a }`, with the first `1 * a` written as `a` (exact). `mul` multiplies two of the
+/// caller's values (numbers, or the tape's values), so the tape and the closures expand powers
+/// into the same products.
+pub(super) fn binary_power<V: Copy>(a: V, n: u32, mut mul: impl FnMut(V, V) -> V) -> V {
+    let (mut b, mut base) = (n, a);
+    let mut r: Option<V> = None;
+    loop {
+        if b & 1 == 1 {
+            r = Some(match r {
+                None => base,
+                Some(r) => mul(r, base),
+            });
+        }
+        b >>= 1;
+        if b == 0 {
+            break;
+        }
+        base = mul(base, base);
+    }
+    r.unwrap_or(base)
+}
+
 /// `a^b` for a variable exponent: `exp(b ln a)`, with the real power's value. A negative base
 /// with an integer exponent is `a^n` (as `f64::powf` gives it), so that the AD value equals the
 /// plain value; its derivative in the exponent is taken as 0 there (the power is not real

@@ -40,7 +40,7 @@
 
 use std::collections::HashMap;
 
-use super::compile::{binary, power, unary};
+use super::compile::{binary, binary_power, power, unary};
 use super::parse::{BinOp, Node};
 use super::{ExprErrorKind, Func, Var};
 use crate::plant::Scalar;
@@ -344,25 +344,7 @@ impl Builder {
         if n.unsigned_abs() > EXPANDED_POWER {
             return self.unary(Op::PowI(n), a);
         }
-        // compiler-rt's __powidf2: r = 1; loop { if b odd: r *= a; b /= 2; if b == 0 break;
-        // a *= a }; return n < 0 ? 1/r : r (with r = 1 * a written as a, which is exact).
-        let mut b = n.unsigned_abs();
-        let mut base = a;
-        let mut r: Option<u32> = None;
-        loop {
-            if b & 1 == 1 {
-                r = Some(match r {
-                    None => base,
-                    Some(r) => self.simple(Simple::Mul, r, base),
-                });
-            }
-            b >>= 1;
-            if b == 0 {
-                break;
-            }
-            base = self.simple(Simple::Mul, base, base);
-        }
-        let r = r.unwrap_or(base);
+        let r = binary_power(a, n.unsigned_abs(), |x, y| self.simple(Simple::Mul, x, y));
         if n < 0 {
             self.unary(Op::Simple(Simple::RDivC(1.0)), r)
         } else {
