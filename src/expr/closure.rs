@@ -40,9 +40,9 @@ use std::sync::{Arc, OnceLock};
 use nalgebra::Const;
 use num_dual::{Dual, DualVec};
 
-use super::compile::{binary, binary_power, power, unary};
+use super::compile::{WithConstant, binary, binary_power, power, unary, with_constant};
 use super::parse::{BinOp, Node};
-use super::tape::Env;
+use super::tape::{EXPANDED_POWER, Env, Tape};
 use super::{Func, Var};
 use crate::plant::Scalar;
 
@@ -90,22 +90,11 @@ impl Leaf {
     }
 }
 
-/// `a^n` by the products of compiler-rt's `__powidf2` (the tape's expansion), `|n| ≤ 8`.
+/// `a^n`, `2 ≤ |n| ≤ 8`, by the products of compiler-rt's `__powidf2` (the tape's expansion).
 #[inline(always)]
 fn product_power<T: Scalar>(a: T, n: i32) -> T {
-    match n {
-        1 => a,
-        2 => a * a,
-        3 => a * (a * a),
-        4 => {
-            let a2 = a * a;
-            a2 * a2
-        }
-        _ => {
-            let r = binary_power(a, n.unsigned_abs(), |x, y| x * y);
-            if n < 0 { T::from(1.0) / r } else { r }
-        }
-    }
+    let r = binary_power(a, n.unsigned_abs(), |x, y| x * y);
+    if n < 0 { T::from(1.0) / r } else { r }
 }
 
 /// A closure of one operand `a`: `body(a, env)`, with `a` read in place when it is a name.
@@ -284,56 +273,28 @@ fn build<T: Scalar>(node: &Node) -> Closure<T> {
 }
 
 fn build_binary<T: Scalar>(op: BinOp, a: &Node, b: &Node) -> Closure<T> {
+    if let Some((form, x)) = with_constant(op, a, b) {
+        return match form {
+            WithConstant::Add(c) => unary_op(x, move |a: T| a + c),
+            WithConstant::RSub(c) => unary_op(x, move |a: T| T::from(c) - a),
+            // `a·1` and `a/1` are `a` exactly (the tape folds them too).
+            WithConstant::Mul(c) | WithConstant::Div(c) if c == 1.0 => build(x),
+            WithConstant::Mul(c) => unary_op(x, move |a: T| a * c),
+            WithConstant::Div(c) => unary_op(x, move |a: T| a / c),
+            WithConstant::RDiv(c) => unary_op(x, move |a: T| T::from(c) / a),
+            // powi(a, 0) is 1 for every a (also NaN), and so is num-dual's.
+            WithConstant::IntegerPower(0) => Box::new(|_| T::from(1.0)),
+            WithConstant::IntegerPower(1) => build(x),
+            WithConstant::IntegerPower(2) => unary_op(x, |a: T| a * a),
+            WithConstant::IntegerPower(3) => unary_op(x, |a: T| a * (a * a)),
+            WithConstant::IntegerPower(k) if k.unsigned_abs() <= EXPANDED_POWER => {
+                unary_op(x, move |a: T| product_power(a, k))
+            }
+            WithConstant::IntegerPower(k) => unary_op(x, move |a: T| a.powi(k)),
+            WithConstant::PowF(c) => unary_op(x, move |a: T| a.powf(c)),
+        };
+    }
     match (op, a, b) {
-        (BinOp::Add, x, Node::Num(c)) | (BinOp::Add, Node::Num(c), x) => {
-            let c = *c;
-            unary_op(x, move |a: T| a + c)
-        }
-        (BinOp::Sub, x, Node::Num(c)) => {
-            let c = -*c;
-            unary_op(x, move |a: T| a + c)
-        }
-        (BinOp::Sub, Node::Num(c), x) => {
-            let c = *c;
-            unary_op(x, move |a: T| T::from(c) - a)
-        }
-        (BinOp::Mul, x, Node::Num(c)) | (BinOp::Mul, Node::Num(c), x) => {
-            let c = *c;
-            if c == 1.0 {
-                build(x)
-            } else {
-                unary_op(x, move |a: T| a * c)
-            }
-        }
-        (BinOp::Div, x, Node::Num(c)) => {
-            let c = *c;
-            if c == 1.0 {
-                build(x)
-            } else {
-                unary_op(x, move |a: T| a / c)
-            }
-        }
-        (BinOp::Div, Node::Num(c), x) => {
-            let c = *c;
-            unary_op(x, move |a: T| T::from(c) / a)
-        }
-        (BinOp::Pow, x, Node::Num(n)) => {
-            let n = *n;
-            if n.fract() == 0.0 && n.abs() <= 64.0 {
-                let k = n as i32;
-                match k {
-                    // powi(a, 0) is 1 for every a (also NaN), and so is num-dual's.
-                    0 => Box::new(|_| T::from(1.0)),
-                    1 => build(x),
-                    2 => unary_op(x, |a: T| a * a),
-                    3 => unary_op(x, |a: T| a * (a * a)),
-                    k if k.unsigned_abs() <= 8 => unary_op(x, move |a: T| product_power(a, k)),
-                    k => unary_op(x, move |a: T| a.powi(k)),
-                }
-            } else {
-                unary_op(x, move |a: T| a.powf(n))
-            }
-        }
         (BinOp::Add, a, b) => binary_op(a, b, |a: T, b: T| a + b),
         (BinOp::Sub, a, b) => binary_op(a, b, |a: T, b: T| a - b),
         (BinOp::Mul, a, b) => binary_op(a, b, |a: T, b: T| a * b),
@@ -475,7 +436,7 @@ impl Fast {
 /// The closures of a plant function, when it has them, shared by the plant's clones. Equal
 /// whenever the trees they were compiled from are (which the plant compares).
 #[derive(Clone, Debug, Default)]
-pub(crate) struct Shared(Option<Arc<Fast>>);
+struct Shared(Option<Arc<Fast>>);
 
 impl PartialEq for Shared {
     fn eq(&self, _: &Self) -> bool {
@@ -485,14 +446,46 @@ impl PartialEq for Shared {
 
 impl Shared {
     /// [`Fast::new`], shared.
-    pub(crate) fn new(trees: &[&Node], operations: usize) -> Self {
+    fn new(trees: &[&Node], operations: usize) -> Self {
         Shared(Fast::new(trees, operations).map(Arc::new))
     }
 
     /// [`Fast::eval`]; `false` without closures.
     #[inline]
-    pub(crate) fn eval<T: Scalar>(&self, env: &Env<'_, T>, out: &mut [T]) -> bool {
+    fn eval<T: Scalar>(&self, env: &Env<'_, T>, out: &mut [T]) -> bool {
         self.0.as_ref().is_some_and(|f| f.eval(env, out))
+    }
+}
+
+/// One plant function compiled both ways: its closures where they exist for the scalar type,
+/// its tape otherwise.
+#[derive(Clone, Debug, PartialEq)]
+pub(crate) struct Compiled {
+    pub tape: Tape,
+    fast: Shared,
+}
+
+impl Compiled {
+    /// The closures of `trees` next to their compiled `tape`.
+    pub(crate) fn new(tape: Tape, trees: &[&Node]) -> Self {
+        let fast = Shared::new(trees, tape.len());
+        Compiled { tape, fast }
+    }
+
+    /// Evaluates the function into `out` (see [`Tape::eval`]).
+    #[inline]
+    pub(crate) fn eval<T: Scalar>(&self, env: &Env<'_, T>, out: &mut [T]) {
+        if !self.fast.eval(env, out) {
+            self.tape.eval(env, out);
+        }
+    }
+
+    /// Evaluates a function with one output.
+    #[inline]
+    pub(crate) fn eval_one<T: Scalar>(&self, env: &Env<'_, T>) -> T {
+        let mut out = [T::from(0.0)];
+        self.eval(env, &mut out);
+        out[0]
     }
 }
 

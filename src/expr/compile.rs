@@ -75,6 +75,49 @@ pub(super) fn binary<T: Scalar>(f: Func, a: T, b: T) -> T {
     }
 }
 
+/// A binary operation with a constant operand, as both evaluators apply it: the constant is
+/// carried by the operation (`a − c` as `a + (−c)`, the same IEEE operation), an integral
+/// exponent `|n| ≤ 64` is an integer power, any other constant exponent a `powf`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(super) enum WithConstant {
+    /// `a + c`
+    Add(f64),
+    /// `c − a`
+    RSub(f64),
+    /// `a · c`
+    Mul(f64),
+    /// `a / c`
+    Div(f64),
+    /// `c / a`
+    RDiv(f64),
+    /// `a^n`, an integer
+    IntegerPower(i32),
+    /// `a^c`
+    PowF(f64),
+}
+
+/// `a op b` as an operation of one tree with a constant, or `None` when neither operand is a
+/// number (the number on either side of `+` and `·`, on the right of `^`).
+pub(super) fn with_constant<'a>(
+    op: BinOp,
+    a: &'a Node,
+    b: &'a Node,
+) -> Option<(WithConstant, &'a Node)> {
+    Some(match (op, a, b) {
+        (BinOp::Add, x, Node::Num(c)) | (BinOp::Add, Node::Num(c), x) => (WithConstant::Add(*c), x),
+        (BinOp::Sub, x, Node::Num(c)) => (WithConstant::Add(-*c), x),
+        (BinOp::Sub, Node::Num(c), x) => (WithConstant::RSub(*c), x),
+        (BinOp::Mul, x, Node::Num(c)) | (BinOp::Mul, Node::Num(c), x) => (WithConstant::Mul(*c), x),
+        (BinOp::Div, x, Node::Num(c)) => (WithConstant::Div(*c), x),
+        (BinOp::Div, Node::Num(c), x) => (WithConstant::RDiv(*c), x),
+        (BinOp::Pow, x, Node::Num(n)) if n.fract() == 0.0 && n.abs() <= 64.0 => {
+            (WithConstant::IntegerPower(*n as i32), x)
+        }
+        (BinOp::Pow, x, Node::Num(n)) => (WithConstant::PowF(*n), x),
+        _ => return None,
+    })
+}
+
 /// `a^n`, `n ≥ 1`, by the products of compiler-rt's `__powidf2` (the algorithm of the
 /// `f64::powi` library routine): `r = 1; loop { if n odd: r *= a; n /= 2; if n == 0 break;
 /// a *= a }`, with the first `1 * a` written as `a` (exact). `mul` multiplies two of the

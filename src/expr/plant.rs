@@ -1,6 +1,6 @@
 //! [`ExprPlant`]: a [`Plant`] compiled from [`Equations`].
 
-use super::closure::Shared;
+use super::closure::Compiled;
 use super::compile::{control_degree, fold};
 use super::parse::{Node, parse};
 use super::tape::{Env, Layout, Tape};
@@ -49,13 +49,12 @@ pub struct Equations {
 #[derive(Clone, Debug, PartialEq)]
 pub struct ExprPlant {
     equations: Equations,
-    dynamics: Tape,
+    /// Each function as a tape and, for the common scalar types, as closures
+    /// ([`super::closure`]), the evaluator used where they exist.
+    dynamics: Compiled,
     trees: Vec<Node>,
-    running_cost: Tape,
-    terminal_cost: Option<Tape>,
-    /// The same three functions compiled to closures, for the common scalar types
-    /// ([`super::closure`]): the evaluator used where they exist.
-    fast: [Shared; 3],
+    running_cost: Compiled,
+    terminal_cost: Option<Compiled>,
     control_affine: bool,
     cost_quadratic: bool,
 }
@@ -106,8 +105,7 @@ impl ExprPlant {
         let tape = |field: String, text: &str, trees: &[&Node], layout: Layout| {
             let tape = Tape::compile(trees, layout)
                 .map_err(|cause| ExprError::at(&field, text, 0, cause))?;
-            let fast = Shared::new(trees, tape.len());
-            Ok::<_, ExprError>((tape, fast))
+            Ok::<_, ExprError>(Compiled::new(tape, trees))
         };
         let (states, controls) = (equations.states.len(), equations.controls.len());
         let layout = |controls, parameters| Layout {
@@ -122,7 +120,7 @@ impl ExprPlant {
             control_affine &= degree.is_some_and(|d| d <= 1);
             trees.push(tree);
         }
-        let (dynamics, fast_dynamics) = tape(
+        let dynamics = tape(
             format!("{prefix}.dynamics"),
             &equations.dynamics.join(", "),
             &trees.iter().collect::<Vec<_>>(),
@@ -130,20 +128,19 @@ impl ExprPlant {
         )?;
         let field = format!("{prefix}.running_cost");
         let (cost, degree) = compile(Site::RunningCost, field.clone(), &equations.running_cost)?;
-        let (running_cost, fast_running) = tape(
+        let running_cost = tape(
             field,
             &equations.running_cost,
             &[&cost],
             layout(controls, 0),
         )?;
-        let (terminal_cost, fast_terminal) = match &equations.terminal_cost {
+        let terminal_cost = match &equations.terminal_cost {
             Some(text) => {
                 let field = format!("{prefix}.terminal_cost");
                 let (tree, _) = compile(Site::TerminalCost, field.clone(), text)?;
-                let (tape, fast) = tape(field, text, &[&tree], layout(0, 0))?;
-                (Some(tape), fast)
+                Some(tape(field, text, &[&tree], layout(0, 0))?)
             }
-            None => (None, Shared::default()),
+            None => None,
         };
         Ok(Self {
             equations: equations.clone(),
@@ -151,7 +148,6 @@ impl ExprPlant {
             trees,
             running_cost,
             terminal_cost,
-            fast: [fast_dynamics, fast_running, fast_terminal],
             control_affine,
             cost_quadratic: degree.is_some_and(|d| d <= 2),
         })
@@ -164,7 +160,7 @@ impl ExprPlant {
 
     /// The compiled dynamics: one program with one output per state.
     pub fn tape(&self) -> &Tape {
-        &self.dynamics
+        &self.dynamics.tape
     }
 
     /// The dynamics with the friction force `force` (read by the programs of a plant compiled
@@ -185,9 +181,7 @@ impl ExprPlant {
             p,
             f: force,
         };
-        if !self.fast[0].eval(&env, dx) {
-            self.dynamics.eval(&env, dx);
-        }
+        self.dynamics.eval(&env, dx);
     }
 
     /// The folded trees of the dynamics (kept for the analyses of [`crate::friction::ExprFrictionPlant`]).
@@ -344,35 +338,23 @@ impl Plant for ExprPlant {
         self.dynamics_with_force(t, x, u, p, T::from(0.0), dx);
     }
     fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
-        let env = Env {
+        self.running_cost.eval_one(&Env {
             t,
             x,
             u,
             p: &[],
             f: T::from(0.0),
-        };
-        let mut out = [T::from(0.0)];
-        if self.fast[1].eval(&env, &mut out) {
-            return out[0];
-        }
-        self.running_cost.eval_one(&env)
+        })
     }
     fn terminal_cost<T: Scalar>(&self, x: &[T]) -> T {
         match &self.terminal_cost {
-            Some(program) => {
-                let env = Env {
-                    t: 0.0,
-                    x,
-                    u: &[],
-                    p: &[],
-                    f: T::from(0.0),
-                };
-                let mut out = [T::from(0.0)];
-                if self.fast[2].eval(&env, &mut out) {
-                    return out[0];
-                }
-                program.eval_one(&env)
-            }
+            Some(program) => program.eval_one(&Env {
+                t: 0.0,
+                x,
+                u: &[],
+                p: &[],
+                f: T::from(0.0),
+            }),
             None => T::from(0.0),
         }
     }

@@ -40,7 +40,7 @@
 
 use std::collections::HashMap;
 
-use super::compile::{binary, binary_power, power, unary};
+use super::compile::{WithConstant, binary, binary_power, power, unary, with_constant};
 use super::parse::{BinOp, Node};
 use super::{ExprErrorKind, Func, Var};
 use crate::plant::Scalar;
@@ -59,7 +59,7 @@ pub(crate) struct Env<'a, T> {
 pub const MAX_REGISTERS: usize = u16::MAX as usize;
 
 /// Exponents up to this magnitude are expanded into products.
-const EXPANDED_POWER: u32 = 8;
+pub(super) const EXPANDED_POWER: u32 = 8;
 
 /// An arithmetic operation of one or two values, or of a value and a constant.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -388,41 +388,28 @@ impl Builder {
     }
 
     fn binary(&mut self, op: BinOp, a: &Node, b: &Node) -> u32 {
-        let immediate = |s: Simple, this: &mut Self, x: &Node| {
-            let x = this.node(x);
-            this.unary(Op::Simple(s), x)
-        };
-        match (op, a, b) {
-            (BinOp::Add, x, Node::Num(c)) | (BinOp::Add, Node::Num(c), x) => {
-                immediate(Simple::AddC(*c), self, x)
-            }
-            (BinOp::Sub, x, Node::Num(c)) => immediate(Simple::AddC(-*c), self, x),
-            (BinOp::Sub, Node::Num(c), x) => immediate(Simple::RSubC(*c), self, x),
-            (BinOp::Mul, x, Node::Num(c)) | (BinOp::Mul, Node::Num(c), x) => {
-                immediate(Simple::MulC(*c), self, x)
-            }
-            (BinOp::Div, x, Node::Num(c)) => immediate(Simple::DivC(*c), self, x),
-            (BinOp::Div, Node::Num(c), x) => immediate(Simple::RDivC(*c), self, x),
-            (BinOp::Pow, x, Node::Num(n)) => {
-                let x = self.node(x);
-                if n.fract() == 0.0 && n.abs() <= 64.0 {
-                    self.integer_power(x, *n as i32)
-                } else {
-                    self.unary(Op::PowF(*n), x)
-                }
-            }
-            (op, a, b) => {
-                let (a, b) = (self.node(a), self.node(b));
-                let op = match op {
-                    BinOp::Add => Op::Simple(Simple::Add),
-                    BinOp::Sub => Op::Simple(Simple::Sub),
-                    BinOp::Mul => Op::Simple(Simple::Mul),
-                    BinOp::Div => Op::Simple(Simple::Div),
-                    BinOp::Pow => Op::Pow,
-                };
-                self.op(op, a, b)
-            }
+        if let Some((form, x)) = with_constant(op, a, b) {
+            let x = self.node(x);
+            let simple = |s: Simple| Op::Simple(s);
+            return match form {
+                WithConstant::Add(c) => self.unary(simple(Simple::AddC(c)), x),
+                WithConstant::RSub(c) => self.unary(simple(Simple::RSubC(c)), x),
+                WithConstant::Mul(c) => self.unary(simple(Simple::MulC(c)), x),
+                WithConstant::Div(c) => self.unary(simple(Simple::DivC(c)), x),
+                WithConstant::RDiv(c) => self.unary(simple(Simple::RDivC(c)), x),
+                WithConstant::IntegerPower(n) => self.integer_power(x, n),
+                WithConstant::PowF(c) => self.unary(Op::PowF(c), x),
+            };
         }
+        let (a, b) = (self.node(a), self.node(b));
+        let op = match op {
+            BinOp::Add => Op::Simple(Simple::Add),
+            BinOp::Sub => Op::Simple(Simple::Sub),
+            BinOp::Mul => Op::Simple(Simple::Mul),
+            BinOp::Div => Op::Simple(Simple::Div),
+            BinOp::Pow => Op::Pow,
+        };
+        self.op(op, a, b)
     }
 }
 
