@@ -34,7 +34,10 @@
 //! * `nominal_indirect`: `friction::plan::plan_nominal` of the cart from the default guess
 //!   (target ≤ 50 ms);
 //! * `nominal_direct_30`: the direct method's check of it on the event-driven plant, 30
-//!   intervals, from the indirect plan's control (computed once, outside the timing).
+//!   intervals, from the indirect plan's control (computed once, outside the timing);
+//! * `robust_direct_30`: the robust plan by `friction::direct::plan_robust` (the one-mode
+//!   robust arc, then the direct method on the event-driven plant, 30 intervals), the whole
+//!   computation from the default guess (about 7.5 s per solve: 10 samples, flat sampling).
 
 use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
 use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};
@@ -234,7 +237,9 @@ fn bench(c: &mut Criterion) {
 }
 
 fn cart(c: &mut Criterion) {
-    use desens::cases::cart_friction::{CartFriction, direct_nominal, direct_options, task};
+    use desens::cases::cart_friction::{
+        CartFriction, direct_nominal, direct_options, direct_robust, task,
+    };
     use desens::friction::plan::{PlanOptions, plan_nominal};
     let cart = CartFriction::default();
     let options = PlanOptions::default();
@@ -249,6 +254,10 @@ fn cart(c: &mut Criterion) {
     let direct = direct_options(30);
     group.bench_function("nominal_direct_30", |b| {
         b.iter(|| black_box(direct_nominal(|t| nominal.control(t)[0], &direct).expect("converges")))
+    });
+    group.sampling_mode(SamplingMode::Flat);
+    group.bench_function("robust_direct_30", |b| {
+        b.iter(|| black_box(direct_robust(30).expect("converges")))
     });
     group.finish();
 }

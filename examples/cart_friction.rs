@@ -31,7 +31,7 @@ use std::time::Instant;
 /// Grid of the direct method's check of the nominal plan.
 const CHECK_INTERVALS: usize = 30;
 /// Grid of the direct robust plan.
-const ROBUST_INTERVALS: usize = 60;
+const ROBUST_INTERVALS: usize = 30;
 
 /// The robust plan the example reports: the indirect planner's, or the direct method's.
 enum Robust {
@@ -164,7 +164,9 @@ fn main() -> Result<(), Box<dyn Error>> {
         check.cost
     );
 
-    // The robust plan: the indirect planner first; the direct method when it fails.
+    // The robust plan: the indirect planner first; the generic robust direct method when it
+    // fails (from the one-mode robust arc, on the event-driven plant).
+    let mut refined = None;
     let (robust, robust_ms, method, note) = match plan_robust(&cart, &task(), &options) {
         Ok(_) => {
             let (ms, plan) = median_ms(|| Ok(plan_robust(&cart, &task(), &options)?))?;
@@ -172,18 +174,29 @@ fn main() -> Result<(), Box<dyn Error>> {
         }
         Err(e) => {
             let note = format!(
-                "the indirect multi-arc planner failed ({e}); the robust plan is the direct \
-                 method's on the event-driven plant ({ROBUST_INTERVALS} intervals, x(tf) = x_f \
-                 and the generated after-stick conditions on S_k(tf))"
+                "the indirect multi-arc planner failed ({e}): its junction rules impose \
+                 S_w = 0 at a reversal instead of the exact jump S_w+ = (w'+/w'-) S_w- \
+                 (docs/cart_friction.md); the robust plan is the direct method's on the \
+                 event-driven plant ({ROBUST_INTERVALS} intervals, from the one-mode robust \
+                 arc, x(tf) = x_f and the generated after-stick conditions on S_k(tf))"
             );
             println!("robust: {note}");
-            let robust_options = direct_options(ROBUST_INTERVALS);
-            match direct_robust(|t| nominal.control(t)[0], &robust_options) {
-                Ok(_) => {
-                    let (ms, plan) = median_ms(|| {
-                        Ok(direct_robust(|t| nominal.control(t)[0], &robust_options)?)
-                    })?;
-                    (Robust::Direct(plan), ms, "direct", Some(note))
+            match direct_robust(ROBUST_INTERVALS) {
+                Ok(first) => {
+                    println!(
+                        "robust (direct): guess = the one-mode robust arc, J = {:.4}, \
+                         structure {:?}",
+                        first.guess_cost, first.guess_structure
+                    );
+                    let (ms, plan) = median_ms(|| Ok(direct_robust(ROBUST_INTERVALS)?))?;
+                    // The same plan on a grid twice as fine: how far J is from the limit.
+                    match direct_robust(2 * ROBUST_INTERVALS) {
+                        Ok(fine) => refined = Some(fine.plan),
+                        // Its last iterate, with its violation, still tells the trend of J.
+                        Err(DirectError::NotConverged { last, .. }) => refined = Some(*last),
+                        Err(e) => println!("robust (direct, refined grid): {e}"),
+                    }
+                    (Robust::Direct(plan.plan), ms, "direct", Some(note))
                 }
                 Err(DirectError::NotConverged {
                     violation, last, ..
@@ -270,6 +283,31 @@ fn main() -> Result<(), Box<dyn Error>> {
         robust_json["conditions"] = json!(p.conditions);
         robust_json["reversals"] = json!(reversals);
         robust_json["rests"] = json!(rests);
+    }
+    if let Some(fine) = &refined {
+        let peaks = [1.6, 2.0, 2.4].map(|k| {
+            cart_friction::peak_deflection(|t, u| u[0] = fine.control(t)[0], fine.nodes(), k)
+        });
+        let [a, b, c] = peaks;
+        let peaks = [a?, b?, c?];
+        println!(
+            "robust (direct, {} intervals): J = {:.10} (relative change {:.2e}), violation \
+             {:.1e}, peaks at k = 1.6 / 2.0 / 2.4: {:.3e} / {:.3e} / {:.3e} m",
+            fine.intervals(),
+            fine.cost,
+            (fine.cost - robust.cost()) / robust.cost(),
+            fine.violation,
+            peaks[0],
+            peaks[1],
+            peaks[2]
+        );
+        robust_json["refined"] = json!({
+            "intervals": fine.intervals(),
+            "cost": fine.cost,
+            "violation": fine.violation,
+            "structure": arcs_json(&fine.structure(1e-3)),
+            "peaks": {"k": [1.6, 2.0, 2.4], "deflection": peaks},
+        });
     }
     let summary = json!({
         "nominal": {

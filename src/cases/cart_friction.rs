@@ -23,7 +23,7 @@ use crate::friction::direct::{
     self, DirectError, DirectOptions, DirectPlan, SensitivityConditions,
 };
 use crate::friction::plan::conditions::after_stick_conditions;
-use crate::friction::plan::{FrictionPlanError, FrictionTask};
+use crate::friction::plan::{FrictionPlanError, FrictionTask, PlanOptions};
 use crate::friction::{self, FrictionPlant};
 use crate::hybrid::{HybridError, HybridOptions};
 use crate::plant::Scalar;
@@ -157,19 +157,16 @@ pub fn direct_nominal<G: Fn(f64) -> f64>(
     )
 }
 
-/// The robust plan (`x(tf) = x_f` and [`robust_conditions`] on `S_k(tf)`) by the direct method
-/// on the event-driven plant, from `guess(t)`.
-pub fn direct_robust<G: Fn(f64) -> f64>(
-    guess: G,
-    options: &DirectOptions,
-) -> Result<DirectPlan, DirectError> {
-    let conditions = robust_conditions().map_err(|e| DirectError::InvalidTask(e.to_string()))?;
-    direct::plan(
+/// The robust plan by the generic robust direct method ([`direct::plan_robust`]): from the
+/// one-mode robust arc of the indirect planner, with `x(tf) = x_f` and the generated
+/// after-stick conditions ([`robust_conditions`]) on the event-driven plant, on `intervals`
+/// grid intervals with [`DirectOptions::robust`].
+pub fn direct_robust(intervals: usize) -> Result<direct::RobustDirectPlan, DirectError> {
+    direct::plan_robust(
         &CartFriction::default(),
         &task(),
-        &conditions,
-        |t, u| u[0] = guess(t),
-        options,
+        &PlanOptions::default(),
+        &DirectOptions::robust(intervals),
     )
 }
 

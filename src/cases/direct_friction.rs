@@ -297,6 +297,7 @@ fn generic_options(options: &DirectOptions) -> direct::DirectOptions {
         inner_iterations: options.inner_iterations as u64,
         outer_iterations: options.outer_iterations,
         merit_tolerance: defaults.merit_tolerance,
+        restoration_steps: defaults.restoration_steps,
         simulation: StickSlipOptions {
             integrator: options.integrator.clone(),
             ..defaults.simulation

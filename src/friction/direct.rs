@@ -13,7 +13,9 @@
 //!   the indirect `J*` as the grid is refined;
 //! * a **route to robust plans whose structure is not known**: the robust plan of the cart of
 //!   [`crate::cases::cart_friction`] reverses four times, a structure that the indirect
-//!   multi-arc planner does not reach.
+//!   multi-arc planner does not reach. [`plan_robust`] plans it for any plant: from the
+//!   one-mode robust arc of the indirect planner, with the generated after-stick conditions and
+//!   a feasibility-first penalty.
 //!
 //! # Problem
 //!
@@ -83,7 +85,7 @@ use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::plan::FrictionTask;
+use super::plan::{AfterStick, ArcSpan, FrictionTask, PlanOptions, plan_robust_one_mode};
 use super::{FrictionPlant, Mode};
 use crate::hybrid::{HybridError, HybridOptions, HybridSimulation};
 use crate::integrate::IntegratorOptions;
@@ -193,6 +195,14 @@ pub struct DirectOptions {
     pub outer_iterations: usize,
     /// Relative merit decrease that ends an inner solve (default `1e-13`).
     pub merit_tolerance: f64,
+    /// Restoration steps when the multiplier iterations end above the tolerance: least-norm
+    /// Gauss–Newton steps on the constraints alone, `δ = −Gᵀ(GGᵀ)⁻¹ g` with a backtracking line
+    /// search on `‖g‖∞`, `G` by forward differences with a step of `control_step / 100`
+    /// (default 8; 0 turns it off). The cost moves by `O(‖g‖)`. Where the event-driven plant
+    /// is not smooth (a stick of vanishing length at a reversal, as in the cart's robust plan)
+    /// the multiplier iteration can stall at `‖g‖ ≈ 1e-6` near a kink; these steps reach the
+    /// tolerance.
+    pub restoration_steps: usize,
     /// The event-driven simulator (default: tsit45, `rtol = atol = 1e-11`); the grid nodes are
     /// added to its breakpoints.
     pub simulation: HybridOptions,
@@ -217,6 +227,7 @@ impl Default for DirectOptions {
             inner_iterations: 60,
             outer_iterations: 12,
             merit_tolerance: 1e-13,
+            restoration_steps: 8,
             simulation: HybridOptions {
                 integrator: IntegratorOptions {
                     rtol: 1e-11,
@@ -295,6 +306,9 @@ pub enum DirectError {
     /// The guess is not finite.
     #[error("invalid guess: {0}")]
     InvalidGuess(String),
+    /// The indirect plan that seeds [`plan_robust`] failed.
+    #[error("the guess of the robust direct plan: {0}")]
+    Guess(#[source] Box<super::plan::FrictionPlanError>),
     /// A simulation of the real plant failed (at the guess or at an accepted iterate).
     #[error(transparent)]
     Simulation(#[from] HybridError),
@@ -436,6 +450,21 @@ impl DirectPlan {
         let rests = s.iter().filter(|a| a.mode == Mode::Stuck).count();
         (reversals, rests)
     }
+}
+
+/// The difference step of the restoration's Jacobian, relative to
+/// [`DirectOptions::control_step`]. The cart's robust iterate that stalls at `‖g‖ = 6e-7`
+/// stays there with the step `1e-5` (the line search fails on the second step: the differences
+/// straddle a kink) and reaches `2e-10` in two steps with `1e-7` or `1e-8`.
+const RESTORATION_STEP_FACTOR: f64 = 1e-2;
+
+/// The least-norm `δ` with `G δ = −g` (`G` of full row rank): `δ = −Gᵀ (G Gᵀ)⁻¹ g`, `None`
+/// when `G Gᵀ` is singular.
+fn minimum_norm_step(g: &DMatrix<f64>, value: &DVector<f64>) -> Option<DVector<f64>> {
+    let ggt = g * g.transpose();
+    let y = ggt.cholesky()?.solve(value);
+    let step = -(g.transpose() * y);
+    step.iter().all(|v| v.is_finite()).then_some(step)
 }
 
 /// The nodes `t_i = i tf / N`, `i = 0 … N`, of a uniform control grid.
@@ -1040,11 +1069,156 @@ where
         }
         previous = v;
     }
+    // Restoration: minimum-norm Gauss–Newton steps on the constraints alone.
+    let mut restored = out.constraints.amax();
+    for _ in 0..options.restoration_steps {
+        let inner = Inner {
+            eval: &evaluator,
+            rho: 1.0,
+            mu: DVector::zeros(nc),
+            r_mass: &r_mass,
+            root_w: &root_w,
+            // A finer difference: the Jacobian on the iterate's side of a nearby kink.
+            delta: RESTORATION_STEP_FACTOR * options.control_step,
+            cache: Mutex::new(Some((x.clone(), Arc::new(out)))),
+        };
+        let jac = match inner.jacobian(&x) {
+            Ok(j) => j,
+            // A simulation that fails near the iterate ends the restoration, not the plan.
+            Err(e) => match e.downcast::<DirectError>() {
+                Ok(DirectError::Simulation(_)) => break,
+                Ok(other) => return Err(other),
+                Err(e) => return Err(DirectError::InvalidTask(e.to_string())),
+            },
+        };
+        let base = inner
+            .cache
+            .into_inner()
+            .ok()
+            .flatten()
+            .map(|(_, o)| o)
+            .ok_or_else(|| DirectError::InvalidTask("lost the current evaluation".into()))?;
+        out = Arc::try_unwrap(base).or_else(|_| evaluator.outputs(x.as_slice(), false))?;
+        let g = jac.rows(0, nc).into_owned();
+        let Some(step) = minimum_norm_step(&g, &out.constraints) else {
+            break;
+        };
+        let mut alpha = 1.0;
+        let mut accepted = None;
+        for _ in 0..10 {
+            let trial = &x + &step * alpha;
+            if let Ok(o) = evaluator.outputs(trial.as_slice(), false)
+                && o.constraints.amax() < restored
+            {
+                accepted = Some((trial, o));
+                break;
+            }
+            alpha *= 0.5;
+        }
+        let Some((trial, o)) = accepted else {
+            break;
+        };
+        x = trial;
+        out = o;
+        restored = out.constraints.amax();
+        iterations += 1;
+        if restored <= options.tolerance {
+            return finish(&x, iterations);
+        }
+    }
     let last = finish(&x, iterations)?;
     Err(DirectError::NotConverged {
         violation: last.violation,
         iterations,
         last: Box::new(last),
+    })
+}
+
+/// The penalty with which [`plan_robust`] starts ([`DirectOptions::robust`]).
+///
+/// The robust plan of a friction plant costs far more than its nominal plan (the cart's 18.2
+/// against 0.92), and its guess, the one-mode robust arc, is a plan of a different plant (its
+/// slip velocity changes sign without friction changing sign). At the default penalty 100 the
+/// inner minimisations trade the sensitivity conditions for cost and walk down to the cheap,
+/// non-robust plans (the cart: J = 4.9 with a violation of 6.6e-2 after 145 iterations); from
+/// 1e6 they keep the conditions first and the outer loop converges (J = 18.23, violation 6e-10).
+pub const ROBUST_PENALTY: f64 = 1e6;
+
+impl DirectOptions {
+    /// The options of [`plan_robust`]: the defaults with `intervals` grid intervals and the
+    /// first penalty [`ROBUST_PENALTY`].
+    pub fn robust(intervals: usize) -> Self {
+        Self {
+            intervals,
+            initial_penalty: ROBUST_PENALTY,
+            ..Self::default()
+        }
+    }
+}
+
+/// A robust plan of [`plan_robust`], with where it came from.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RobustDirectPlan {
+    /// The plan on the event-driven plant; its [`DirectPlan::arcs`] are the structure found.
+    pub plan: DirectPlan,
+    /// The generated after-stick conditions imposed on every `S_j(tf)` (all of
+    /// [`AfterStick::generated`]: on the real structure, with its rests and reversals, none of
+    /// them is redundant in general).
+    pub after_stick: AfterStick,
+    /// Cost of the guess, the one-mode robust arc of [`plan_robust_one_mode`].
+    pub guess_cost: f64,
+    /// Structure of that guess (one mode: it is not a plan of the exact plant when its slip
+    /// velocity changes sign).
+    pub guess_structure: Vec<ArcSpan>,
+}
+
+/// The robust exact-friction plan of any [`FrictionPlant`] by the direct method on the
+/// event-driven plant, for plans whose arc structure the indirect multi-arc planner cannot
+/// reach (reversals, where the exact jump of the sensitivities `S_w⁺ = (w'⁺/w'⁻) S_w⁻` is not
+/// among the junction rules of [`super::plan`]).
+///
+/// 1. The guess: [`plan_robust_one_mode`], the robust arc in the nominal plan's mode (the
+///    sensitivity conditions ramped in by the σ-ramp on a plant that never changes friction
+///    sign), with `plan_options`.
+/// 2. The conditions: the after-stick conditions generated from the saltation matrix of the
+///    final stick ([`super::plan::conditions`]), all of [`AfterStick::generated`].
+/// 3. The direct method ([`plan()`]) from the guess's control, on the real plant: reversals,
+///    rests and breakaways happen where the simulator finds them, so the structure is found, not
+///    assumed. Start it with a high penalty ([`DirectOptions::robust`], see
+///    [`ROBUST_PENALTY`]).
+///
+/// The state part of the cost is `√(2 L_r)` as in [`plan()`]; on failure to meet the constraints
+/// the last iterate comes back in [`DirectError::NotConverged`].
+pub fn plan_robust<P>(
+    plant: &P,
+    task: &FrictionTask,
+    plan_options: &PlanOptions,
+    options: &DirectOptions,
+) -> Result<RobustDirectPlan, DirectError>
+where
+    P: FrictionPlant + Clone + Sync,
+{
+    options.validate()?;
+    let one = plan_robust_one_mode(plant, task, plan_options)
+        .map_err(|e| DirectError::Guess(Box::new(e)))?;
+    let Some(after) = one.after_stick.clone() else {
+        return Err(DirectError::InvalidTask(
+            "the one-mode robust plan carries no after-stick conditions".into(),
+        ));
+    };
+    let conditions = SensitivityConditions::Rows(after.generated.clone());
+    let plan = plan(
+        plant,
+        task,
+        &conditions,
+        |t, u| u.copy_from_slice(one.control(t).as_slice()),
+        options,
+    )?;
+    Ok(RobustDirectPlan {
+        plan,
+        after_stick: after,
+        guess_cost: one.cost,
+        guess_structure: one.structure(),
     })
 }
 

@@ -310,3 +310,86 @@ fn soft_sensitivity_conditions_trade_effort_against_sensitivity() {
         })
     ));
 }
+
+/// The robust cart plan (issue 11, item 4) by the generic robust direct method
+/// (`friction::direct::plan_robust`): from the one-mode robust arc of the indirect planner, with
+/// `x(tf) = x_f` and the generated after-stick conditions on the event-driven plant. Checked on
+/// the real plant: exact at the nominal `k`, at most half the nominal plan's residual vibration
+/// at `k = 1.6` and `2.4`, and its terminal sensitivity, recomputed independently by the event
+/// sensitivities through every jump (not the central differences the method used), meets the
+/// conditions far below the nominal plan's.
+#[test]
+fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
+    use desens::cases::cart_friction::{direct_robust, peak_deflection as peak};
+    use desens::friction::Mode;
+    use desens::integrate::IntegratorOptions;
+    let cart = CartFriction::default();
+    let nominal = plan_nominal(&cart, &task(), &PlanOptions::default()).expect("nominal");
+    let robust = direct_robust(30).expect("robust direct plan");
+    let plan = &robust.plan;
+    eprintln!(
+        "robust direct: J = {:.8} (guess {:.4}, {:?}), violation {:.1e}, {} LM iterations, {} simulations, structure {:?}",
+        plan.cost,
+        robust.guess_cost,
+        robust.guess_structure,
+        plan.violation,
+        plan.iterations,
+        plan.simulations,
+        plan.structure(1e-3)
+    );
+    assert!(plan.violation <= 1e-9, "violation {:e}", plan.violation);
+    // The robust plan costs about 20 times the nominal one (18.23 against 0.919).
+    assert!(
+        plan.cost > 15.0 * nominal.cost && plan.cost < 25.0 * nominal.cost,
+        "J = {}",
+        plan.cost
+    );
+    // The structure the direct method found: forward, then four reversals.
+    let (reversals, _rests) = plan.reversals_and_rests(1e-3);
+    assert_eq!(reversals, 4, "{:?}", plan.structure(1e-3));
+    assert_eq!(plan.structure(1e-3)[0].mode, Mode::SlidingForward);
+    // Exact on the nominal plant, robust off it.
+    let robust_peak = |k: f64| {
+        peak(|t, u| u[0] = plan.control(t)[0], plan.nodes(), k).expect("simulation")
+    };
+    let at_nominal = robust_peak(2.0);
+    assert!(at_nominal <= 1e-6, "peak at k = 2: {at_nominal:e}");
+    for k in [1.6, 2.4] {
+        let (r, n) = (robust_peak(k), peak_deflection(&nominal, k));
+        eprintln!("k = {k}: peak deflection robust {r:.4e} m, nominal {n:.4e} m");
+        assert!(r <= 0.5 * n, "k = {k}: robust {r:e} vs nominal {n:e}");
+    }
+    // S_k(tf) through the saltation matrices of every event, at tight tolerances.
+    let options = HybridOptions {
+        breakpoints: plan.nodes(),
+        integrator: IntegratorOptions {
+            rtol: 1e-12,
+            atol: 1e-12,
+            ..IntegratorOptions::default()
+        },
+        ..HybridOptions::default()
+    };
+    let s = |control: &dyn Fn(f64, &mut [f64])| {
+        friction::sensitivities(
+            &cart,
+            &cart.nominal_parameters(),
+            &[0.0; 4],
+            0.0,
+            FINAL_TIME,
+            control,
+            &[0],
+            &options,
+        )
+        .expect("event sensitivities")
+        .sensitivity
+    };
+    let robust_s = s(&|t, u| u[0] = plan.control(t)[0]);
+    let nominal_s = s(&|t, u| u.copy_from_slice(nominal.control(t).as_slice()));
+    let conditions = [0, 2, 3];
+    let worst = conditions.map(|i| robust_s[(i, 0)].abs());
+    let nominal_worst = conditions.map(|i| nominal_s[(i, 0)].abs());
+    eprintln!("S_k(tf): robust {robust_s:?}, nominal {nominal_s:?}");
+    for (r, n) in worst.iter().zip(&nominal_worst) {
+        assert!(*r <= 1e-4 && *r <= 1e-3 * n, "S: robust {worst:?}, nominal {nominal_worst:?}");
+    }
+}

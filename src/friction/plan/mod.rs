@@ -65,7 +65,9 @@ use crate::solution::{Solution, SolveCounters};
 
 pub use arc::{TimedArc, timed_arc_problem};
 pub use conditions::{AfterStick, FreeDirection};
-pub use single::{arc_problem_with, plan_nominal, plan_over_horizon, plan_robust};
+pub use single::{
+    arc_problem_with, plan_nominal, plan_over_horizon, plan_robust, plan_robust_one_mode,
+};
 pub use structure::{plan_from_structure, structure_of};
 
 /// The friction mode of one arc of a plan.

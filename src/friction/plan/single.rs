@@ -375,6 +375,31 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
     task: &FrictionTask,
     options: &PlanOptions,
 ) -> Result<FrictionPlan<P>, FrictionPlanError> {
+    let plan = robust_one_mode_or_structure(plant, task, options)?;
+    if plan.arcs.len() > 1 {
+        return Ok(plan);
+    }
+    finish(plant, task, options, plan)
+}
+
+/// The first stage of [`plan_robust`]: the robust plan on the nominal plan's structure. When
+/// the nominal plan has one arc, this is the robust arc in that arc's mode over its duration
+/// rule, which is not checked against the mode rules of the exact plant: its slip velocity may
+/// change sign (the cart's does, four times). It is the natural guess of the direct method on
+/// the event-driven plant ([`crate::friction::direct`]), which finds the real structure.
+pub fn plan_robust_one_mode<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
+    options: &PlanOptions,
+) -> Result<FrictionPlan<P>, FrictionPlanError> {
+    robust_one_mode_or_structure(plant, task, options)
+}
+
+fn robust_one_mode_or_structure<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
+    options: &PlanOptions,
+) -> Result<FrictionPlan<P>, FrictionPlanError> {
     if task.desensitize.is_empty() {
         return Err(FrictionPlanError::InvalidTask {
             what: "a robust plan needs at least one parameter to desensitize",
@@ -473,7 +498,7 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
         let solution = robust_ramp(&robust, s, options, &mut counters)?;
         plan = one_arc(mode, robust, solution, task, counters, Some(after));
     }
-    finish(plant, task, options, plan)
+    Ok(plan)
 }
 
 /// The σ-ramp of `robust` from the nominal solution `s` on the nodes of
