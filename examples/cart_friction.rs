@@ -11,8 +11,11 @@
 //! every switching time) and SVG figures.
 //!
 //! The indirect multi-arc planner does not reach the robust plan (it reverses four times, see
-//! `docs/cart_friction.md`). When it fails, the robust plan is the direct method's, and the
-//! example says so, on the terminal and in `summary.json` (`robust.method`, `robust.note`).
+//! `docs/cart_friction.md`). When it fails, the robust plan is the generic robust direct
+//! method's (`desens::friction::direct::plan_robust`: from the one-mode robust arc, on the
+//! event-driven plant, 30 intervals), and the example says so, on the terminal and in
+//! `summary.json` (`robust.method`, `robust.note`); `robust.refined` is the same plan on 60
+//! intervals (how far J is from its grid limit).
 
 use desens_examples as common;
 

@@ -166,6 +166,7 @@ pub fn direct_robust(intervals: usize) -> Result<direct::RobustDirectPlan, Direc
         &CartFriction::default(),
         &task(),
         &PlanOptions::default(),
+        None,
         &DirectOptions::robust(intervals),
     )
 }

@@ -1187,12 +1187,14 @@ pub struct RobustDirectPlan {
 ///    assumed. Start it with a high penalty ([`DirectOptions::robust`], see
 ///    [`ROBUST_PENALTY`]).
 ///
-/// The state part of the cost is `√(2 L_r)` as in [`plan()`]; on failure to meet the constraints
-/// the last iterate comes back in [`DirectError::NotConverged`].
+/// The state part of the cost is `residuals` when given ([`plan_with_residuals`]), otherwise
+/// `√(2 L_r)` as in [`plan()`]. On failure to meet the constraints the last iterate comes back
+/// in [`DirectError::NotConverged`].
 pub fn plan_robust<P>(
     plant: &P,
     task: &FrictionTask,
     plan_options: &PlanOptions,
+    residuals: Option<StateResiduals>,
     options: &DirectOptions,
 ) -> Result<RobustDirectPlan, DirectError>
 where
@@ -1207,10 +1209,11 @@ where
         ));
     };
     let conditions = SensitivityConditions::Rows(after.generated.clone());
-    let plan = plan(
+    let plan = plan_with_residuals(
         plant,
         task,
         &conditions,
+        residuals,
         |t, u| u.copy_from_slice(one.control(t).as_slice()),
         options,
     )?;

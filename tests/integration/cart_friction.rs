@@ -393,3 +393,50 @@ fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
         assert!(*r <= 1e-4 && *r <= 1e-3 * n, "S: robust {worst:?}, nominal {nominal_worst:?}");
     }
 }
+
+/// The generic robust direct method on the second friction plant, the flexible link of test
+/// case II, with its own recipe (the rest position `S_θm` free) and its state cost `(Γ/c)²/2` as
+/// residuals: a direct method on the event-driven plant against the indirect robust plan
+/// (`J = 0.3722497389`), through the same public function as the cart's.
+#[test]
+fn robust_direct_plan_of_the_flexible_link_matches_its_indirect_plan() {
+    use desens::cases::exact_friction::{ExactOptions, rest_position_free, task as link_task};
+    use desens::cases::flexible_link::{FINAL_TIME as LINK_TF, FlexibleLink};
+    use desens::friction::direct::{self, DirectOptions, StateResiduals};
+    use std::sync::Arc;
+    let link = FlexibleLink::default();
+    let c0 = link.c;
+    let residuals = StateResiduals {
+        count: 1,
+        residuals: Arc::new(move |_t, x, out| out[0] = x[2] / c0),
+    };
+    let plan_options = ExactOptions::default().plan_options(vec![rest_position_free()]);
+    let robust = direct::plan_robust(
+        &link,
+        &link_task(LINK_TF, true),
+        &plan_options,
+        Some(residuals),
+        &DirectOptions::robust(60),
+    )
+    .expect("robust direct plan of the link");
+    let plan = &robust.plan;
+    let j_indirect = 0.3722497389;
+    let gap = (plan.cost - j_indirect) / j_indirect;
+    eprintln!(
+        "link robust direct: J = {:.10} (indirect {j_indirect}, relative {gap:.2e}; guess {:.10}), violation {:.1e}, {} LM iterations, {} simulations, conditions {:?}, structure {:?}",
+        plan.cost,
+        robust.guess_cost,
+        plan.violation,
+        plan.iterations,
+        plan.simulations,
+        robust.after_stick.generated,
+        plan.structure(1e-3)
+    );
+    assert!(plan.violation <= 1e-9, "violation {:e}", plan.violation);
+    assert!(gap.abs() < 1e-4, "J = {} vs indirect {j_indirect}", plan.cost);
+    // The guess is the indirect robust plan itself (one forward arc, then rest).
+    assert!(((robust.guess_cost - j_indirect) / j_indirect).abs() < 1e-8);
+    // After the stick the vibration sensitivities vanish on the real plant.
+    let s = &plan.sensitivity[0];
+    assert!(s[1].abs() < 1e-8 && s[2].abs() < 1e-8 && s[3].abs() < 1e-8, "S(tf) = {s:?}");
+}
