@@ -550,6 +550,12 @@ struct Outputs {
     soft: DVector<f64>,
     /// The nominal simulation (kept only when asked).
     simulation: Option<HybridSimulation<Mode>>,
+    /// `L_r(t_k)` at the Simpson nodes (unweighted).
+    rest: Vec<f64>,
+    /// The states of every simulation (the nominal one, then `η_j ± h_j` for each desensitized
+    /// parameter) at the grid nodes, from which a difference quotient restarts
+    /// ([`Evaluator::column_outputs`]); empty when the outputs cannot serve as a base.
+    checkpoints: Vec<Vec<DVector<f64>>>,
 }
 
 struct Evaluator<'a, P> {
@@ -557,6 +563,8 @@ struct Evaluator<'a, P> {
     x0: Vec<f64>,
     xf: Vec<f64>,
     tf: f64,
+    /// The grid nodes `t_i`.
+    nodes: Vec<f64>,
     nu: usize,
     parameters: Vec<f64>,
     desensitize: Vec<usize>,
@@ -598,25 +606,69 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
         self.condition_count() - self.hard_conditions()
     }
 
-    fn simulate(&self, u: &[f64], p: &[f64]) -> Result<HybridSimulation<Mode>, HybridError> {
+    /// The event-driven simulation under the control values `u` with the parameters `p`, from
+    /// `start = (node j, x(t_j))` (or from `x0` at 0) to `tf`.
+    fn simulate(
+        &self,
+        u: &[f64],
+        p: &[f64],
+        start: Option<(usize, &DVector<f64>)>,
+    ) -> Result<HybridSimulation<Mode>, HybridError> {
         self.simulations.fetch_add(1, Ordering::Relaxed);
         let nu = self.nu;
         let tf = self.tf;
+        let (t0, x0) = match start {
+            Some((j, x)) => (self.nodes[j], x.as_slice()),
+            None => (0.0, self.x0.as_slice()),
+        };
         super::simulate(
             self.plant,
             p,
-            &self.x0,
-            0.0,
+            x0,
+            t0,
             tf,
             |t, out| interpolate(u, nu, tf, t, out),
             &self.simulation,
         )
     }
 
+    fn node_states(&self, sim: &HybridSimulation<Mode>) -> Vec<DVector<f64>> {
+        self.nodes.iter().map(|&t| sim.trajectory.state(t)).collect()
+    }
+
     fn outputs(&self, u: &[f64], keep: bool) -> Result<Outputs, DirectError> {
+        self.outputs_from(u, keep, None)
+    }
+
+    /// The outputs at `u`, which differs from the control of `base` only from the grid node
+    /// `first` on (a forward difference in the value at node `first + 1`): every simulation
+    /// restarts at `t_first` from `base`'s state there, and the cost samples before it are
+    /// `base`'s. The state at a breakpoint is where the simulator restarts anyway (the mode is
+    /// classified afresh there), so this only saves the integration of `[0, t_first]`. Without
+    /// checkpoints in `base` (event sensitivities) everything is simulated from 0.
+    fn column_outputs(
+        &self,
+        u: &[f64],
+        base: &Outputs,
+        first: usize,
+    ) -> Result<Outputs, DirectError> {
+        if first == 0 || base.checkpoints.is_empty() {
+            return self.outputs(u, false);
+        }
+        self.outputs_from(u, false, Some((base, first)))
+    }
+
+    fn outputs_from(
+        &self,
+        u: &[f64],
+        keep: bool,
+        restart: Option<(&Outputs, usize)>,
+    ) -> Result<Outputs, DirectError> {
         let n = self.xf.len();
         let q = self.desensitize.len();
         let with_s = self.conditions.nrows() > 0;
+        let start = |run: usize| restart.map(|(b, j)| (j, &b.checkpoints[run][j]));
+        let mut checkpoints = Vec::new();
         let (nominal, sensitivity) = if with_s && self.method == SensitivityMethod::Events {
             self.simulations.fetch_add(1, Ordering::Relaxed);
             let (nu, tf) = (self.nu, self.tf);
@@ -632,15 +684,24 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
             )?;
             (s.simulation, s.sensitivity)
         } else {
-            let nominal = self.simulate(u, &self.parameters)?;
+            let nominal = self.simulate(u, &self.parameters, start(0))?;
+            let base = restart.is_none();
+            if base {
+                checkpoints.push(self.node_states(&nominal));
+            }
             let mut s = DMatrix::zeros(n, if with_s { q } else { 0 });
             if with_s {
                 for (c, (&j, &h)) in self.desensitize.iter().zip(&self.steps).enumerate() {
                     let mut p = self.parameters.clone();
                     p[j] += h;
-                    let plus = self.simulate(u, &p)?.final_state();
+                    let plus = self.simulate(u, &p, start(1 + 2 * c))?;
                     p[j] -= 2.0 * h;
-                    let minus = self.simulate(u, &p)?.final_state();
+                    let minus = self.simulate(u, &p, start(2 + 2 * c))?;
+                    if base {
+                        checkpoints.push(self.node_states(&plus));
+                        checkpoints.push(self.node_states(&minus));
+                    }
+                    let (plus, minus) = (plus.final_state(), minus.final_state());
                     for i in 0..n {
                         s[(i, c)] = (plus[i] - minus[i]) / (2.0 * h);
                     }
@@ -669,14 +730,26 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
         }
         let m = self.residual_count;
         let mut cost = DVector::zeros(self.samples.len() * m);
+        let mut rest_values = vec![0.0; self.samples.len()];
         let mut rest_cost = 0.0;
         let mut uk = vec![0.0; self.nu];
+        // The samples before the restart are the base's.
+        let t_restart = restart.map_or(f64::NEG_INFINITY, |(_, j)| self.nodes[j]);
         for (k, &t) in self.samples.iter().enumerate() {
+            if let Some((b, _)) = restart
+                && t < t_restart
+            {
+                cost.rows_mut(k * m, m).copy_from(&b.cost.rows(k * m, m));
+                rest_values[k] = b.rest[k];
+                rest_cost += self.weights[k] * b.rest[k];
+                continue;
+            }
             let xk = nominal.trajectory.state(t);
             interpolate(u, self.nu, self.tf, t, &mut uk);
             let full = self.plant.running_cost(t, xk.as_slice(), &uk);
             let uv = DVector::from_column_slice(&uk);
             let rest = full - 0.5 * uv.dot(&(&self.r * &uv));
+            rest_values[k] = rest;
             rest_cost += self.weights[k] * rest;
             match &self.residuals {
                 Some(given) => {
@@ -702,6 +775,8 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
             sensitivity,
             soft,
             simulation: keep.then_some(nominal),
+            rest: rest_values,
+            checkpoints,
         })
     }
 }
@@ -784,7 +859,9 @@ impl<P: FrictionPlant + Sync> Jacobian for Inner<'_, '_, P> {
             .map(|i| {
                 let mut xp = x.clone();
                 xp[i] += self.delta;
-                let o = self.eval.outputs(xp.as_slice(), false)?;
+                // The control changes from the node before the perturbed one's on.
+                let first = (i / self.eval.nu).saturating_sub(1);
+                let o = self.eval.column_outputs(xp.as_slice(), &base, first)?;
                 Ok((
                     (&o.constraints - &base.constraints) / self.delta,
                     (&o.cost - &base.cost) / self.delta,
@@ -947,6 +1024,7 @@ where
         x0: task.x0.clone(),
         xf: task.xf.clone(),
         tf: task.tf,
+        nodes: nodes.clone(),
         nu,
         steps: desensitize
             .iter()
