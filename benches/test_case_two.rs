@@ -37,7 +37,7 @@
 //!   intervals, from the indirect plan's control (computed once, outside the timing);
 //! * `robust_direct_30`: the robust plan by `friction::direct::plan_robust` (the one-mode
 //!   robust arc, then the direct method on the event-driven plant, 30 intervals), the whole
-//!   computation from the default guess (about 7.5 s per solve: 10 samples, flat sampling).
+//!   computation from the default guess (about 5 s per solve: 10 samples, flat sampling).
 
 use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
 use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};

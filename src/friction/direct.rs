@@ -71,11 +71,20 @@
 //!
 //! by the library's Levenberg–Marquardt ([`crate::nonlinear::LevenbergMarquardt`], with
 //! Marquardt's scaled damping `μ (I + diag JᵀJ)`, since the penalty rows dwarf the cost rows,
-//! and stopped by its merit tolerance, since the residual does not vanish). The Jacobian of `g` and `ρ` with
-//! respect to the grid values is taken by forward differences, one column per grid value, in
-//! parallel (rayon); the mass rows are constant. A trial control whose simulation fails
-//! (chattering, an integrator failure) is a rejected step, not an error. The iteration stops
-//! when `‖g‖∞` is below [`DirectOptions::tolerance`].
+//! and stopped by its merit tolerance, since the residual does not vanish). The Jacobian of `g`
+//! and `ρ` with respect to the grid values is taken by forward differences, one column per grid
+//! value, in parallel (rayon); the mass rows are constant. The hat function of node `i` is zero
+//! before `t_{i−1}`, so a column's simulations (the nominal one and the `η ± h` ones) restart at
+//! `t_{i−1}` from the base point's states there, which every evaluation keeps at the grid nodes,
+//! and the cost samples before `t_{i−1}` are the base's: on average half the integration, and
+//! the same values up to the simulator's noise (the nodes are breakpoints, where the simulator
+//! re-classifies the mode anyway). A trial control whose simulation fails (chattering, an
+//! integrator failure) is a rejected step, not an error. The iteration stops when `‖g‖∞` is
+//! below [`DirectOptions::tolerance`]; if the multiplier iterations end above it, a few
+//! least-norm Gauss–Newton steps on the constraints alone follow
+//! ([`DirectOptions::restoration_steps`]). The stop tests feasibility only, not stationarity:
+//! the cost is that of a feasible point of the last inner minimisation (for the cart's robust
+//! plan within about 1 % of the best found, `docs/cart_friction.md`).
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -1219,7 +1228,7 @@ where
 /// slip velocity changes sign without friction changing sign). At the default penalty 100 the
 /// inner minimisations trade the sensitivity conditions for cost and walk down to the cheap,
 /// non-robust plans (the cart: J = 4.9 with a violation of 6.6e-2 after 145 iterations); from
-/// 1e6 they keep the conditions first and the outer loop converges (J = 18.23, violation 6e-10).
+/// 1e6 they keep the conditions first and the outer loop converges (J = 18.22, violation 4e-10).
 pub const ROBUST_PENALTY: f64 = 1e6;
 
 impl DirectOptions {
