@@ -375,7 +375,7 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
     task: &FrictionTask,
     options: &PlanOptions,
 ) -> Result<FrictionPlan<P>, FrictionPlanError> {
-    let plan = robust_one_mode_or_structure(plant, task, options)?;
+    let plan = plan_robust_one_mode(plant, task, options)?;
     if plan.arcs.len() > 1 {
         return Ok(plan);
     }
@@ -386,16 +386,10 @@ pub fn plan_robust<P: FrictionPlant + Clone>(
 /// the nominal plan has one arc, this is the robust arc in that arc's mode over its duration
 /// rule, which is not checked against the mode rules of the exact plant: its slip velocity may
 /// change sign (the cart's does, four times). It is the natural guess of the direct method on
-/// the event-driven plant ([`crate::friction::direct`]), which finds the real structure.
+/// the event-driven plant ([`crate::friction::direct`]), which finds the real structure. When
+/// the nominal plan has several arcs, it is their robust multi-arc plan, checked against the
+/// mode rules, as [`plan_robust`] returns it.
 pub fn plan_robust_one_mode<P: FrictionPlant + Clone>(
-    plant: &P,
-    task: &FrictionTask,
-    options: &PlanOptions,
-) -> Result<FrictionPlan<P>, FrictionPlanError> {
-    robust_one_mode_or_structure(plant, task, options)
-}
-
-fn robust_one_mode_or_structure<P: FrictionPlant + Clone>(
     plant: &P,
     task: &FrictionTask,
     options: &PlanOptions,
