@@ -35,6 +35,13 @@ mod fixed;
 /// Inline buffer used in the hot evaluation loops.
 pub(crate) type Buf<T> = SmallVec<[T; 8]>;
 
+/// Most controls of the stack-array control solve ([`HamiltonianSystem::solve_control_quadratic`]).
+const QUADRATIC_CONTROLS: usize = 4;
+/// Most plant states of the stack-array control solve.
+const QUADRATIC_STATES: usize = 8;
+/// The pivot below which [`lu_factor`] calls a matrix singular (its `TINY_PIVOT`).
+const TINY_CONTROL_PIVOT: f64 = 1e-300;
+
 /// Declares a [`Buf`] filled with a value, built in place: the inline storage is never moved
 /// (a block expression returning the buffer costs a memcpy of the whole inline array).
 macro_rules! buf {
@@ -351,6 +358,110 @@ impl<P: Plant> HamiltonianSystem<P> {
         hess
     }
 
+    /// [`Self::solve_control`] for a control-affine plant with a cost quadratic in `u` and at
+    /// most [`QUADRATIC_CONTROLS`] controls and [`QUADRATIC_STATES`] plant states, on stack
+    /// arrays: `∂H/∂u` is affine in `u`, so `u* = −H_uu⁻¹ ∂H/∂u(0)` with `H_uu = L_uu`. The same
+    /// floating-point operations as the general loop's one exact step (a gradient and a Hessian
+    /// at `u = 0`, the Legendre–Clebsch test, the LU solve; for one control the LU of a 1 × 1
+    /// matrix is the division it reduces to), so the same values, bit for bit; it only leaves
+    /// out the heap-capable buffers, which were a third of test case I's instructions.
+    fn solve_control_quadratic(&self, t: f64, y: &[f64]) -> Result<ControlPoint, PmpError> {
+        const M: usize = QUADRATIC_CONTROLS;
+        let nz = self.augmented_states();
+        let m = self.m;
+        let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
+        let zero = [0.0; M];
+        let mut g = [0.0; M];
+        if !self.control_gradient_fixed(t, z, lambda, &zero[..m], &mut g[..m]) {
+            self.hamiltonian_control_gradient(t, z, lambda, &zero[..m], &mut g[..m]);
+        }
+        if !g[..m].iter().all(|v| v.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        let hess = self.cost_control_hessian_small(t, &z[..self.n]);
+        if hess[..m * m].iter().any(|h| !h.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        let mut u = [0.0; M];
+        let mut huu_inv = [0.0; M * M];
+        if m == 1 {
+            let h = hess[0];
+            // positive_definite and lu_factor of [h].
+            if !(h > 0.0) || h < TINY_CONTROL_PIVOT {
+                return Err(PmpError::LegendreClebsch { time: t });
+            }
+            u[0] = 0.0 + (-g[0]) / h;
+            huu_inv[0] = 1.0 / h;
+        } else {
+            if !positive_definite(&hess[..m * m], m) {
+                return Err(PmpError::LegendreClebsch { time: t });
+            }
+            let mut lu = hess;
+            let mut pivots = [0usize; M];
+            let mut delta = [0.0; M];
+            for a in 0..m {
+                delta[a] = -g[a];
+            }
+            if lu_factor(&mut lu[..m * m], &mut pivots[..m], m).is_err()
+                || lu_solve(&lu[..m * m], &pivots[..m], &mut delta[..m], m).is_err()
+            {
+                return Err(PmpError::LegendreClebsch { time: t });
+            }
+            for a in 0..m {
+                u[a] += delta[a];
+            }
+            for col in 0..m {
+                let mut e = [0.0; M];
+                e[col] = 1.0;
+                if lu_solve(&lu[..m * m], &pivots[..m], &mut e[..m], m).is_err() {
+                    return Err(PmpError::LegendreClebsch { time: t });
+                }
+                for r in 0..m {
+                    huu_inv[r * m + col] = e[r];
+                }
+            }
+        }
+        if u[..m].iter().any(|v| !v.is_finite()) {
+            return Err(PmpError::NonFinite { time: t });
+        }
+        Ok(ControlPoint {
+            t,
+            y: Buf::from_slice(y),
+            u: Buf::from_slice(&u[..m]),
+            huu_inv: Buf::from_slice(&huu_inv[..m * m]),
+        })
+    }
+
+    /// [`Self::cost_control_hessian`] at `u = 0` on stack arrays (at most
+    /// [`QUADRATIC_STATES`] states and [`QUADRATIC_CONTROLS`] controls), row-major `m × m` in
+    /// the first `m²` entries.
+    fn cost_control_hessian_small(
+        &self,
+        t: f64,
+        x: &[f64],
+    ) -> [f64; QUADRATIC_CONTROLS * QUADRATIC_CONTROLS] {
+        let m = self.m;
+        let zero = Dual::from_re(Dual::from_re(0.0));
+        let mut xd: [Dual<Dual<f64>>; QUADRATIC_STATES] = [zero; QUADRATIC_STATES];
+        for (d, &a) in xd.iter_mut().zip(x) {
+            *d = Dual::from_re(Dual::from_re(a));
+        }
+        let mut ud = [zero; QUADRATIC_CONTROLS];
+        let mut hess = [0.0; QUADRATIC_CONTROLS * QUADRATIC_CONTROLS];
+        for a in 0..m {
+            ud[a].eps.re = 1.0;
+            for b in a..m {
+                ud[b].re.eps = 1.0;
+                let h = self.plant.running_cost(t, &xd[..x.len()], &ud[..m]).eps.eps;
+                hess[a * m + b] = h;
+                hess[b * m + a] = h;
+                ud[b].re.eps = 0.0;
+            }
+            ud[a].eps.re = 0.0;
+        }
+        hess
+    }
+
     /// The optimal control `u*(t, y)` with `H_uu⁻¹`, cached for the last point.
     fn control_point(&self, t: f64, y: &[f64]) -> Result<Ref<'_, ControlPoint>, PmpError> {
         // Every public evaluation at a point `y` comes through here (or through the Jacobian
@@ -367,6 +478,9 @@ impl<P: Plant> HamiltonianSystem<P> {
     }
 
     fn solve_control(&self, t: f64, y: &[f64]) -> Result<ControlPoint, PmpError> {
+        if self.quadratic && self.m <= QUADRATIC_CONTROLS && self.n <= QUADRATIC_STATES {
+            return self.solve_control_quadratic(t, y);
+        }
         let nz = self.augmented_states();
         let m = self.m;
         let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);

@@ -642,7 +642,10 @@ impl<P: FrictionPlant + Sync> Evaluator<'_, P> {
     }
 
     fn node_states(&self, sim: &HybridSimulation<Mode>) -> Vec<DVector<f64>> {
-        self.nodes.iter().map(|&t| sim.trajectory.state(t)).collect()
+        self.nodes
+            .iter()
+            .map(|&t| sim.trajectory.state(t))
+            .collect()
     }
 
     fn outputs(&self, u: &[f64], keep: bool) -> Result<Outputs, DirectError> {

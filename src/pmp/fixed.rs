@@ -32,6 +32,8 @@ use num_dual::{Derivative, Dual, Dual2Vec, DualNum, DualVec};
 /// `Option`-wrapped vector derivatives), so only the smallest bucket is compiled: every bucket
 /// is a monomorphization of the plant's dynamics per plant, and the build time is the cost.
 pub(super) const MAX_FIELD: usize = 2;
+/// Largest augmented dimension `N` of the one-control gradient pass on stack arrays.
+pub(super) const MAX_SINGLE_CONTROL: usize = 32;
 /// Largest `N + m` of the fixed-size Jacobian pass.
 pub(super) const MAX_JACOBIAN: usize = 9;
 
@@ -100,6 +102,10 @@ impl<P: Plant> HamiltonianSystem<P> {
         out: &mut [f64],
     ) -> bool {
         if self.augmented_states() > MAX_FIELD {
+            if self.m == 1 && self.augmented_states() <= MAX_SINGLE_CONTROL {
+                self.control_gradient_single(t, z, lambda, u[0], out);
+                return true;
+            }
             return false;
         }
         match self.m {
@@ -108,6 +114,28 @@ impl<P: Plant> HamiltonianSystem<P> {
             _ => return false,
         }
         true
+    }
+
+    /// `∂H/∂u` for one control by one pass on `Dual<f64>` over stack arrays (`N` up to
+    /// [`MAX_SINGLE_CONTROL`]), accumulating `H = L + Σᵢ λᵢ Fᵢ` in the order of
+    /// [`super::HamiltonianSystem::hamiltonian`]. The scalar dual has no `Option`-wrapped
+    /// derivative, so this is the cheapest pass; the plant's `Dual<f64>` dynamics are compiled
+    /// for the scalar passes anyway (no new monomorphization).
+    fn control_gradient_single(&self, t: f64, z: &[f64], lambda: &[f64], u: f64, out: &mut [f64]) {
+        let nz = self.augmented_states();
+        let zero = Dual::from_re(0.0);
+        let mut zd = [zero; MAX_SINGLE_CONTROL];
+        for (d, &v) in zd.iter_mut().zip(z) {
+            *d = Dual::from_re(v);
+        }
+        let ud = [Dual::new(u, 1.0)];
+        let mut f = [zero; MAX_SINGLE_CONTROL];
+        self.augmented_dynamics(t, &zd[..nz], &ud, &mut f[..nz]);
+        let mut h = self.plant.running_cost(t, &zd[..self.n], &ud);
+        for i in 0..nz {
+            h += f[i] * lambda[i];
+        }
+        out[0] = h.eps;
     }
 
     fn control_gradient_k<const K: usize>(
@@ -320,11 +348,14 @@ mod tests {
             // Away from u* (where ∂H/∂u vanishes).
             let u: Vec<f64> = cp.u.iter().map(|v| v + 0.3).collect();
             let mut g_fixed = vec![0.0; system.controls()];
+            // … and the one-control pass up to `N = MAX_SINGLE_CONTROL`.
+            let gradient_pass =
+                small || (system.controls() == 1 && nz <= MAX_SINGLE_CONTROL);
             assert_eq!(
                 system.control_gradient_fixed(t, &y[..nz], &y[nz..], &u, &mut g_fixed),
-                small
+                gradient_pass
             );
-            if small {
+            if gradient_pass {
                 let mut g_scalar = vec![0.0; system.controls()];
                 system.hamiltonian_control_gradient(t, &y[..nz], &y[nz..], &u, &mut g_scalar);
                 assert!(

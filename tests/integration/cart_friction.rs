@@ -349,9 +349,8 @@ fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
     assert_eq!(reversals, 4, "{:?}", plan.structure(1e-3));
     assert_eq!(plan.structure(1e-3)[0].mode, Mode::SlidingForward);
     // Exact on the nominal plant, robust off it.
-    let robust_peak = |k: f64| {
-        peak(|t, u| u[0] = plan.control(t)[0], plan.nodes(), k).expect("simulation")
-    };
+    let robust_peak =
+        |k: f64| peak(|t, u| u[0] = plan.control(t)[0], plan.nodes(), k).expect("simulation");
     let at_nominal = robust_peak(2.0);
     assert!(at_nominal <= 1e-6, "peak at k = 2: {at_nominal:e}");
     for k in [1.6, 2.4] {
@@ -390,7 +389,10 @@ fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
     let nominal_worst = conditions.map(|i| nominal_s[(i, 0)].abs());
     eprintln!("S_k(tf): robust {robust_s:?}, nominal {nominal_s:?}");
     for (r, n) in worst.iter().zip(&nominal_worst) {
-        assert!(*r <= 1e-4 && *r <= 1e-3 * n, "S: robust {worst:?}, nominal {nominal_worst:?}");
+        assert!(
+            *r <= 1e-4 && *r <= 1e-3 * n,
+            "S: robust {worst:?}, nominal {nominal_worst:?}"
+        );
     }
 }
 
@@ -433,10 +435,17 @@ fn robust_direct_plan_of_the_flexible_link_matches_its_indirect_plan() {
         plan.structure(1e-3)
     );
     assert!(plan.violation <= 1e-9, "violation {:e}", plan.violation);
-    assert!(gap.abs() < 1e-4, "J = {} vs indirect {j_indirect}", plan.cost);
+    assert!(
+        gap.abs() < 1e-4,
+        "J = {} vs indirect {j_indirect}",
+        plan.cost
+    );
     // The guess is the indirect robust plan itself (one forward arc, then rest).
     assert!(((robust.guess_cost - j_indirect) / j_indirect).abs() < 1e-8);
     // After the stick the vibration sensitivities vanish on the real plant.
     let s = &plan.sensitivity[0];
-    assert!(s[1].abs() < 1e-8 && s[2].abs() < 1e-8 && s[3].abs() < 1e-8, "S(tf) = {s:?}");
+    assert!(
+        s[1].abs() < 1e-8 && s[2].abs() < 1e-8 && s[3].abs() < 1e-8,
+        "S(tf) = {s:?}"
+    );
 }
