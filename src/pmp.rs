@@ -336,35 +336,17 @@ impl<P: Plant> HamiltonianSystem<P> {
         hess
     }
 
-    /// `L_uu` (row-major `m × m`) at a point.
-    fn cost_control_hessian(&self, t: f64, x: &[f64], u: &[f64]) -> Buf<f64> {
-        let m = self.m;
-        let mut xd: Buf<Dual<Dual<f64>>> = Buf::new();
-        xd.extend(x.iter().map(|&a| Dual::from_re(Dual::from_re(a))));
-        let mut ud: Buf<Dual<Dual<f64>>> = Buf::new();
-        ud.extend(u.iter().map(|&a| Dual::from_re(Dual::from_re(a))));
-        buf!(hess: f64 = [0.0; m * m]);
-        for a in 0..m {
-            ud[a].eps.re = 1.0;
-            for b in a..m {
-                ud[b].re.eps = 1.0;
-                let h = self.plant.running_cost(t, &xd, &ud).eps.eps;
-                hess[a * m + b] = h;
-                hess[b * m + a] = h;
-                ud[b].re.eps = 0.0;
-            }
-            ud[a].eps.re = 0.0;
-        }
-        hess
-    }
-
     /// [`Self::solve_control`] for a control-affine plant with a cost quadratic in `u` and at
     /// most [`QUADRATIC_CONTROLS`] controls and [`QUADRATIC_STATES`] plant states, on stack
-    /// arrays: `∂H/∂u` is affine in `u`, so `u* = −H_uu⁻¹ ∂H/∂u(0)` with `H_uu = L_uu`. The same
-    /// floating-point operations as the general loop's one exact step (a gradient and a Hessian
-    /// at `u = 0`, the Legendre–Clebsch test, the LU solve; for one control the LU of a 1 × 1
-    /// matrix is the division it reduces to), so the same values, bit for bit; it only leaves
-    /// out the heap-capable buffers, which were a third of test case I's instructions.
+    /// arrays: `∂H/∂u` is affine in `u`, so one exact step from `u = 0` solves it,
+    /// `u* = −H_uu⁻¹ ∂H/∂u(0)` with `H_uu = L_uu` (no plant evaluation for the Hessian): a
+    /// gradient and a Hessian at `u = 0`, the Legendre–Clebsch test, the LU solve (for one
+    /// control, the division the LU of a 1 × 1 matrix reduces to). Before session 10 the
+    /// general loop took this one step on heap-capable buffers, which were a third of test case
+    /// I's instructions; the values are the same bit for bit. Larger quadratic plants take the
+    /// general Newton loop, which converges in one step and confirms it with a second gradient.
+    /// (A variant of this function over slices, for every size, ran 25 % slower on test case I
+    /// and was not kept.)
     fn solve_control_quadratic(&self, t: f64, y: &[f64]) -> Result<ControlPoint, PmpError> {
         const M: usize = QUADRATIC_CONTROLS;
         let nz = self.augmented_states();
@@ -432,9 +414,8 @@ impl<P: Plant> HamiltonianSystem<P> {
         })
     }
 
-    /// [`Self::cost_control_hessian`] at `u = 0` on stack arrays (at most
-    /// [`QUADRATIC_STATES`] states and [`QUADRATIC_CONTROLS`] controls), row-major `m × m` in
-    /// the first `m²` entries.
+    /// `L_uu` at `(t, x, u = 0)` on stack arrays (at most [`QUADRATIC_STATES`] states and
+    /// [`QUADRATIC_CONTROLS`] controls), row-major `m × m` in the first `m²` entries.
     fn cost_control_hessian_small(
         &self,
         t: f64,
@@ -486,7 +467,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
         buf!(u: f64 = [0.0; m]);
         buf!(g: f64 = [0.0; m]);
-        let max_steps = if self.quadratic { 1 } else { 30 };
+        let max_steps = 30;
         let mut residual = f64::INFINITY;
         let mut hess: Buf<f64> = SmallVec::new();
         // The LU factors of `hess`, when the last Newton step factored the final `hess`.
@@ -500,12 +481,7 @@ impl<P: Plant> HamiltonianSystem<P> {
                 return Err(PmpError::NonFinite { time: t });
             }
             let scale = 1.0 + u.iter().fold(0.0_f64, |acc, v| acc.max(v.abs()));
-            hess = if self.quadratic {
-                // F is affine in u, so H_uu = L_uu: no plant evaluation needed.
-                self.cost_control_hessian(t, &z[..self.n], &u)
-            } else {
-                self.hamiltonian_control_hessian(t, z, lambda, &u)
-            };
+            hess = self.hamiltonian_control_hessian(t, z, lambda, &u);
             if hess.iter().any(|h| !h.is_finite()) {
                 return Err(PmpError::NonFinite { time: t });
             }
@@ -528,21 +504,13 @@ impl<P: Plant> HamiltonianSystem<P> {
             for a in 0..m {
                 u[a] += delta[a];
             }
-            if self.quadratic {
-                // `factored` is the factorization of the final `hess` (independent of u).
-                // One exact step; the Hessian is independent of u.
-                residual = 0.0;
-                break;
-            }
             if dmax <= 1e-14 * scale {
                 break;
             }
             // The next step evaluates a new Hessian.
             factored = None;
         }
-        if !self.quadratic
-            && residual > 1e-8 * (1.0 + u.iter().fold(0.0_f64, |a, v| a.max(v.abs())))
-        {
+        if residual > 1e-8 * (1.0 + u.iter().fold(0.0_f64, |a, v| a.max(v.abs()))) {
             return Err(PmpError::ControlNotConverged {
                 time: t,
                 residual,

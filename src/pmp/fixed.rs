@@ -349,8 +349,7 @@ mod tests {
             let u: Vec<f64> = cp.u.iter().map(|v| v + 0.3).collect();
             let mut g_fixed = vec![0.0; system.controls()];
             // … and the one-control pass up to `N = MAX_SINGLE_CONTROL`.
-            let gradient_pass =
-                small || (system.controls() == 1 && nz <= MAX_SINGLE_CONTROL);
+            let gradient_pass = small || (system.controls() == 1 && nz <= MAX_SINGLE_CONTROL);
             assert_eq!(
                 system.control_gradient_fixed(t, &y[..nz], &y[nz..], &u, &mut g_fixed),
                 gradient_pass
