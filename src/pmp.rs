@@ -35,6 +35,11 @@ mod fixed;
 /// Inline buffer used in the hot evaluation loops.
 pub(crate) type Buf<T> = SmallVec<[T; 8]>;
 
+/// Largest scalar (in bytes) whose parameters [`HamiltonianSystem::augmented_dynamics`] lifts
+/// on a stack array (`f64`, `Dual<f64>`, `DualSVec<f64, 1 | 2>`); larger ones use a buffer.
+const SMALL_SCALAR_BYTES: usize = 32;
+/// Most parameters lifted on that stack array.
+const SMALL_PARAMETERS: usize = 8;
 /// Most controls of the stack-array control solve ([`HamiltonianSystem::solve_control_quadratic`]).
 const QUADRATIC_CONTROLS: usize = 4;
 /// Most plant states of the stack-array control solve.
@@ -222,17 +227,32 @@ impl<P: Plant> HamiltonianSystem<P> {
     /// ([`Self::optimal_control`], [`Self::field`], [`Self::field_jacobian`], …) check every
     /// length and return [`PmpError::DimensionMismatch`] instead.
     pub fn augmented_dynamics<T: Scalar>(&self, t: f64, z: &[T], u: &[T], out: &mut [T]) {
+        // The parameters as `T`: on a stack array for small scalars (the field's `f64` and
+        // first-order passes, called for every field evaluation), else in a buffer.
+        let np = self.parameters.len();
+        if std::mem::size_of::<T>() <= SMALL_SCALAR_BYTES && np <= SMALL_PARAMETERS {
+            let mut p = [T::from(0.0); SMALL_PARAMETERS];
+            for (d, &a) in p.iter_mut().zip(&self.parameters) {
+                *d = T::from(a);
+            }
+            self.augmented_dynamics_with(t, z, u, &p[..np], out);
+        } else {
+            let p: Buf<T> = self.parameters.iter().map(|&a| T::from(a)).collect();
+            self.augmented_dynamics_with(t, z, u, &p, out);
+        }
+    }
+
+    /// [`Self::augmented_dynamics`] with the parameters given as `T`.
+    fn augmented_dynamics_with<T: Scalar>(&self, t: f64, z: &[T], u: &[T], p: &[T], out: &mut [T]) {
         let n = self.n;
-        let mut p: Buf<T> = Buf::new();
-        p.extend(self.parameters.iter().map(|&a| T::from(a)));
         if self.desensitized.is_empty() {
             out[..n].fill(T::from(0.0));
-            self.plant.dynamics(t, &z[..n], u, &p, &mut out[..n]);
+            self.plant.dynamics(t, &z[..n], u, p, &mut out[..n]);
             return;
         }
         lift!(ud = u);
         buf!(xd: Dual<T> = [Dual::from_re(T::from(0.0)); n]);
-        lift!(pd = &p);
+        lift!(pd = p);
         buf!(fd: Dual<T> = [Dual::from_re(T::from(0.0)); n]);
         for (j, &eta) in self.desensitized.iter().enumerate() {
             let s = &z[n * (1 + j)..n * (2 + j)];
