@@ -122,18 +122,36 @@ fn write_control(
     Ok(())
 }
 
+/// `(ms, f())`: one timed call.
+fn timed<T>(f: impl FnOnce() -> T) -> (f64, T) {
+    let t = Instant::now();
+    let r = f();
+    (t.elapsed().as_secs_f64() * 1e3, r)
+}
+
+/// The median time of 5 solves and the last result, of which the first, `(ms, result)`, has
+/// already run (so a first attempt that decides the path counts among the five).
+fn median_after<T, F: FnMut() -> Result<T, Box<dyn Error>>>(
+    first: (f64, T),
+    mut f: F,
+) -> Result<(f64, T), Box<dyn Error>> {
+    let (ms, mut last) = first;
+    let mut v = vec![ms];
+    for _ in 1..5 {
+        let (ms, r) = timed(&mut f);
+        last = r?;
+        v.push(ms);
+    }
+    v.sort_by(f64::total_cmp);
+    Ok((v[2], last))
+}
+
+/// The median time of 5 solves and the last result.
 fn median_ms<T, F: FnMut() -> Result<T, Box<dyn Error>>>(
     mut f: F,
 ) -> Result<(f64, T), Box<dyn Error>> {
-    let mut v = Vec::with_capacity(5);
-    let mut last = None;
-    for _ in 0..5 {
-        let t = Instant::now();
-        last = Some(f()?);
-        v.push(t.elapsed().as_secs_f64() * 1e3);
-    }
-    v.sort_by(f64::total_cmp);
-    Ok((v[2], last.ok_or("no solve")?))
+    let (ms, first) = timed(&mut f);
+    median_after((ms, first?), f)
 }
 
 fn arcs_json(arcs: &[DirectArc]) -> serde_json::Value {
@@ -170,9 +188,12 @@ fn main() -> Result<(), Box<dyn Error>> {
     // The robust plan: the indirect planner first; the generic robust direct method when it
     // fails (from the one-mode robust arc, on the event-driven plant).
     let mut refined = None;
-    let (robust, robust_ms, method, note) = match plan_robust(&cart, &task(), &options) {
-        Ok(_) => {
-            let (ms, plan) = median_ms(|| Ok(plan_robust(&cart, &task(), &options)?))?;
+    let (first_ms, first) = timed(|| plan_robust(&cart, &task(), &options));
+    let (robust, robust_ms, method, note) = match first {
+        Ok(first) => {
+            let (ms, plan) = median_after((first_ms, first), || {
+                Ok(plan_robust(&cart, &task(), &options)?)
+            })?;
             (Robust::Indirect(plan), ms, "indirect", None)
         }
         Err(e) => {
@@ -184,14 +205,16 @@ fn main() -> Result<(), Box<dyn Error>> {
                  arc, x(tf) = x_f and the generated after-stick conditions on S_k(tf))"
             );
             println!("robust: {note}");
-            match direct_robust(ROBUST_INTERVALS) {
+            let (first_ms, first) = timed(|| direct_robust(ROBUST_INTERVALS));
+            match first {
                 Ok(first) => {
                     println!(
                         "robust (direct): guess = the one-mode robust arc, J = {:.4}, \
                          structure {:?}",
                         first.guess_cost, first.guess_structure
                     );
-                    let (ms, plan) = median_ms(|| Ok(direct_robust(ROBUST_INTERVALS)?))?;
+                    let (ms, plan) =
+                        median_after((first_ms, first), || Ok(direct_robust(ROBUST_INTERVALS)?))?;
                     // The same plan on a grid twice as fine: how far J is from the limit.
                     match direct_robust(2 * ROBUST_INTERVALS) {
                         Ok(fine) => refined = Some(fine.plan),

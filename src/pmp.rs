@@ -23,7 +23,7 @@
 //! plant is evaluated with up to three nested [`num_dual::Dual`] levels. All buffers are
 //! `SmallVec`s with inline storage, so evaluations do not allocate for `2N ≤ 32`.
 
-use crate::linalg::dense::{lu_factor, lu_solve, positive_definite};
+use crate::linalg::dense::{TINY_PIVOT, lu_factor, lu_solve, positive_definite};
 use crate::plant::{Plant, Scalar};
 use nalgebra::{DMatrix, DVector};
 use num_dual::Dual;
@@ -44,8 +44,6 @@ const SMALL_PARAMETERS: usize = 8;
 const QUADRATIC_CONTROLS: usize = 4;
 /// Most plant states of the stack-array control solve.
 const QUADRATIC_STATES: usize = 8;
-/// The pivot below which [`lu_factor`] calls a matrix singular (its `TINY_PIVOT`).
-const TINY_CONTROL_PIVOT: f64 = 1e-300;
 
 /// Declares a [`Buf`] filled with a value, built in place: the inline storage is never moved
 /// (a block expression returning the buffer costs a memcpy of the whole inline array).
@@ -389,7 +387,7 @@ impl<P: Plant> HamiltonianSystem<P> {
         if m == 1 {
             let h = hess[0];
             // positive_definite and lu_factor of [h].
-            if !(h > 0.0) || h < TINY_CONTROL_PIVOT {
+            if !(h > 0.0) || h < TINY_PIVOT {
                 return Err(PmpError::LegendreClebsch { time: t });
             }
             u[0] = 0.0 + (-g[0]) / h;

@@ -3,7 +3,7 @@
 use crate::linalg::{Factorization, LinalgError, check_len};
 
 /// Pivots below this magnitude count as zero.
-const TINY_PIVOT: f64 = 1e-300;
+pub(crate) const TINY_PIVOT: f64 = 1e-300;
 
 /// Factorises the row-major `k × k` matrix `a` in place (`U` on and above the diagonal, the
 /// multipliers of `L` below it) and writes the pivot row of each column into `pivots`

@@ -17,4 +17,5 @@ mod cholesky;
 mod lu;
 
 pub use cholesky::positive_definite;
+pub(crate) use lu::TINY_PIVOT;
 pub use lu::{DenseLu, lu_factor, lu_solve};
