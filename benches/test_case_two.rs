@@ -1,24 +1,24 @@
 //! Criterion benchmark: test case II (flexible link) with exact Coulomb friction.
 //!
 //! * `nominal_chain`: the exact nominal plan from the default guess,
-//!   `exact_friction::nominal(&ExactOptions::default())`;
+//!   `exact::nominal(&ExactOptions::default())`;
 //! * `nominal_moving`: the forward arc of fixed duration `tf` (the moving plan; before the
 //!   coarse-to-fine chain it was the first stage of `nominal_chain`, now it is its fallback);
 //! * `nominal_free_time_from_moving`: the free-duration arc solved from the moving plan (computed
 //!   once, outside the timing) with `MultipleShooting::solve` at the default tolerances: the
 //!   former second stage of `nominal_chain`, now its fallback;
 //! * `chain_coarse` and `chain_fine`: the two parts of the coarse-to-fine chain that `nominal`
-//!   runs, rebuilt here with the same settings (see `exact_friction::nominal`): the fixed-duration
+//!   runs, rebuilt here with the same settings (see `exact::nominal`): the fixed-duration
 //!   arc at `tf/2` by one Newton step and the free-duration arc at loose tolerances; then one
 //!   Newton step at the default tolerances from that arc (computed once, outside the timing);
 //! * `former_two_stage_chain`: the nominal chain as it was before the coarse-to-fine chain
 //!   (`MultipleShooting::solve` of the moving plan from the straight-line guess, then of the
 //!   free-duration arc from it), for ratios measured in the same run;
-//! * `robust_one_mode_forward_only`: `exact_friction::robust_one_mode`, the forward-only robust
+//! * `robust_one_mode_forward_only`: `exact::robust_one_mode`, the forward-only robust
 //!   stage (friction `+μr` everywhere, sensitivity-constraint continuation from the nominal plan).
 //!   It is the start of the robust chain, not a valid exact-friction plan.
 //! * `robust_vibration_chain`: the robust exact-friction plan from the default guess,
-//!   `exact_friction::robust_vibration(&ExactOptions::default())` (the nominal chain, then the
+//!   `exact::robust_vibration(&ExactOptions::default())` (the nominal chain, then the
 //!   σ-ramp of the sensitivity end conditions, coarse to fine);
 //! * `robust_coarse` and `robust_fine`: its two robust stages, rebuilt here with the same
 //!   settings: the nominal plan (computed once, outside the timing) embedded on 4 intervals and
@@ -40,7 +40,11 @@
 //!   computation from the default guess (about 5 s per solve: 10 samples, flat sampling).
 
 use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
-use desens::cases::exact_friction::{self, ArcPlant, ExactOptions, arc_problem};
+use desens::cases::flexible_link::FlexibleLink;
+use desens::cases::flexible_link::exact::{self as exact_friction, ExactOptions, arc_problem};
+use desens::friction::plan::ModePlant;
+
+type ArcPlant = ModePlant<FlexibleLink>;
 use desens::free_time::Duration;
 use desens::integrate::IntegratorOptions;
 use desens::problem::Problem;
@@ -62,7 +66,7 @@ fn loosened(options: &ExactOptions, tol: f64) -> IntegratorOptions {
     integrator
 }
 
-/// The coarse part of `exact_friction::nominal`: the free-duration arc at loose tolerances.
+/// The coarse part of `exact::nominal`: the free-duration arc at loose tolerances.
 fn coarse(options: &ExactOptions) -> Solution {
     let mut coarse = options.shooting.clone();
     coarse.nodes = Nodes::Uniform(4);
@@ -92,13 +96,13 @@ fn coarse(options: &ExactOptions) -> Solution {
     b
 }
 
-/// The problem of `exact_friction::robust_vibration`: the free-duration forward arc,
-/// desensitized w.r.t. `c`, with `S_θm(T)` free (`exact_friction::vibration_problem`).
+/// The problem of `exact::robust_vibration`: the free-duration forward arc,
+/// desensitized w.r.t. `c`, with `S_θm(T)` free (`exact::vibration_problem`).
 fn vibration_problem() -> Problem<ArcPlant> {
     exact_friction::vibration_problem().expect("valid problem")
 }
 
-/// The coarse part of `exact_friction::robust_vibration`: the nominal plan embedded on 4
+/// The coarse part of `exact::robust_vibration`: the nominal plan embedded on 4
 /// intervals and the σ-ramp there at loose tolerances (Jacobians at 1e-3).
 fn robust_coarse(
     options: &ExactOptions,

@@ -412,7 +412,7 @@ impl MultiArc {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cases::exact_friction::arc_problem;
+    use crate::cases::flexible_link::exact::arc_problem;
     use crate::free_time::Duration;
     use crate::integrate::IntegratorOptions;
 

@@ -134,6 +134,7 @@ impl<P: FrictionPlant> HybridPlant for StickSlip<'_, P> {
                 reason: "must be finite",
             });
         }
+        self.plant.validate_parameters(p)?;
         let w = self.plant.slip_velocity();
         if w >= FrictionPlant::states(self.plant) {
             return Err(HybridError::DimensionMismatch {

@@ -138,6 +138,12 @@ pub trait FrictionPlant {
     fn stiction<T: Scalar>(&self, p: &[T]) -> T {
         self.coulomb(p)
     }
+    /// Checks the parameter values beyond finiteness (for example positive masses), for the
+    /// event-driven simulation and its sensitivities; accepts every finite vector by default.
+    /// Report the first bad value as [`crate::hybrid::HybridError::InvalidParameter`].
+    fn validate_parameters(&self, _p: &[f64]) -> Result<(), crate::hybrid::HybridError> {
+        Ok(())
+    }
     /// Number of extra power terms integrated by the event-driven simulation as work outputs
     /// (after the friction work, see [`hybrid`]); none by default.
     fn power_terms(&self) -> usize {

@@ -402,7 +402,7 @@ fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
 /// (`J = 0.3722497389`), through the same public function as the cart's.
 #[test]
 fn robust_direct_plan_of_the_flexible_link_matches_its_indirect_plan() {
-    use desens::cases::exact_friction::{ExactOptions, rest_position_free, task as link_task};
+    use desens::cases::flexible_link::exact::{ExactOptions, rest_position_free, task as link_task};
     use desens::cases::flexible_link::{FINAL_TIME as LINK_TF, FlexibleLink};
     use desens::friction::direct::{self, DirectOptions, StateResiduals};
     use std::sync::Arc;

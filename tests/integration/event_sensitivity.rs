@@ -1,30 +1,79 @@
 //! Forward sensitivities of the event-driven stick–slip plant against central finite
-//! differences of the event-driven flow itself (`stick_slip::simulate` at rtol = atol = 1e-12),
+//! differences of the event-driven flow itself (`friction::simulate` of the flexible link at
+//! rtol = atol = 1e-12),
 //! across each kind of switch: a stick, a breakaway, a direct reversal, none, and a chain.
 //!
 //! Each case also computes what `S(t_end)` would be with `S` continuous across the switches
 //! (the jumps replaced by the identity), to show that the saltation term matters where it
 //! should (stick, reversal) and vanishes where the vector field is continuous (breakaway).
 
-use desens::cases::event_sensitivity::{self, EventKind, EventSensitivity};
 use desens::cases::flexible_link::{FlexibleLink, PARAMETER_NAMES};
-use desens::cases::stick_slip::{self, Mode, StickSlipError, StickSlipOptions};
+use desens::friction::{self, Mode};
+use desens::hybrid::{Cause, HybridError, HybridOptions, HybridSensitivity, HybridSimulation};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::plant::Plant;
 use nalgebra::DVector;
 
+type EventSensitivity = HybridSensitivity<Mode>;
+
+/// What kind of switch an event is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum EventKind {
+    Stick,
+    Reversal,
+    Breakaway,
+    Breakpoint,
+}
+
+fn kind(cause: Cause, from: Mode, to: Mode) -> EventKind {
+    match (cause, from, to) {
+        (Cause::Breakpoint, _, _) => EventKind::Breakpoint,
+        (_, Mode::Stuck, _) => EventKind::Breakaway,
+        (_, _, Mode::Stuck) => EventKind::Stick,
+        _ => EventKind::Reversal,
+    }
+}
+
+/// The link's event sensitivities under the control `u(t)`.
+fn sensitivities(
+    p: &[f64],
+    x0: &[f64],
+    t_start: f64,
+    t_end: f64,
+    control: impl Fn(f64) -> f64,
+    wrt: &[usize],
+    options: &HybridOptions,
+) -> Result<EventSensitivity, HybridError> {
+    let link = FlexibleLink::default();
+    let feed = |t: f64, u: &mut [f64]| u[0] = control(t);
+    friction::sensitivities(&link, p, x0, t_start, t_end, feed, wrt, options)
+}
+
+/// The link on the event-driven plant under the control `u(t)`.
+fn simulate_link(
+    p: &[f64],
+    x0: &[f64],
+    t_end: f64,
+    control: fn(f64) -> f64,
+    options: &HybridOptions,
+) -> HybridSimulation<Mode> {
+    let feed = |t: f64, u: &mut [f64]| u[0] = control(t);
+    friction::simulate(&FlexibleLink::default(), p, x0, 0.0, t_end, feed, options)
+        .expect("simulate")
+}
+
 /// Tolerance of the comparisons with finite differences (relative, max-norm per column).
 const TOLERANCE: f64 = 1e-5;
 
-fn options(breakpoints: &[f64]) -> StickSlipOptions {
-    StickSlipOptions {
+fn options(breakpoints: &[f64]) -> HybridOptions {
+    HybridOptions {
         integrator: IntegratorOptions {
             rtol: 1e-12,
             atol: 1e-12,
             ..IntegratorOptions::default()
         },
         breakpoints: breakpoints.to_vec(),
-        ..StickSlipOptions::default()
+        ..HybridOptions::default()
     }
 }
 
@@ -66,7 +115,7 @@ fn relative(fd: &DVector<f64>, ad: &DVector<f64>) -> f64 {
 fn measure(case: &Case) -> Measured {
     let p = nominal();
     let o = options(&case.breakpoints);
-    let result = event_sensitivity::sensitivities(
+    let result = sensitivities(
         &p,
         &case.x0,
         0.0,
@@ -77,20 +126,22 @@ fn measure(case: &Case) -> Measured {
     )
     .expect("sensitivities");
     let name = case.name;
-    let kinds: Vec<EventKind> = result.events.iter().map(|e| e.kind).collect();
+    let kinds: Vec<EventKind> = result
+        .events
+        .iter()
+        .map(|e| kind(e.cause, e.from, e.to))
+        .collect();
     assert_eq!(
         kinds, case.kinds,
         "{name}: {:?}",
-        result.simulation.switches
+        result.simulation.transitions
     );
-    assert_eq!(result.events.len(), result.simulation.switches.len());
+    assert_eq!(result.events.len(), result.simulation.switches().count());
     // the variational integration reproduces the simulator's state
     let state_error = relative(&result.simulation.final_state(), &result.final_state);
     assert!(state_error < 1e-9, "{name}: state {state_error:e}");
 
-    let simulate = |p: &[f64], x0: &[f64]| {
-        stick_slip::simulate(p, x0, 0.0, case.t_end, case.control, &o).expect("simulate")
-    };
+    let simulate = |p: &[f64], x0: &[f64]| simulate_link(p, x0, case.t_end, case.control, &o);
     let without = result.sensitivity_without_jumps();
     let mut parameter_errors = Vec::new();
     let mut without_jump_errors = Vec::new();
@@ -101,13 +152,13 @@ fn measure(case: &Case) -> Measured {
         plus[i] += h;
         minus[i] -= h;
         let (sp, sm) = (simulate(&plus, &case.x0), simulate(&minus, &case.x0));
-        assert_eq!(sp.switches.len(), result.events.len(), "{name}: η{i}+");
-        assert_eq!(sm.switches.len(), result.events.len(), "{name}: η{i}-");
+        assert_eq!(sp.switches().count(), result.events.len(), "{name}: η{i}+");
+        assert_eq!(sm.switches().count(), result.events.len(), "{name}: η{i}-");
         let fd = (sp.final_state() - sm.final_state()) / (2.0 * h);
         let ad = result.sensitivity.column(j).into_owned();
         parameter_errors.push(relative(&fd, &ad));
         without_jump_errors.push(relative(&fd, &without.column(j).into_owned()));
-        for ((a, b), e) in sp.switches.iter().zip(&sm.switches).zip(&result.events) {
+        for ((a, b), e) in sp.switches().zip(sm.switches()).zip(&result.events) {
             let fd_tau = (a.time - b.time) / (2.0 * h);
             time_error =
                 time_error.max((fd_tau - e.time_sensitivity[j]).abs() / fd_tau.abs().max(1.0));
@@ -128,8 +179,7 @@ fn measure(case: &Case) -> Measured {
         "{name}: switches {:?}",
         result
             .simulation
-            .switches
-            .iter()
+            .switches()
             .map(|s| (s.time, s.from, s.to))
             .collect::<Vec<_>>()
     );
@@ -137,10 +187,10 @@ fn measure(case: &Case) -> Measured {
         let jump = (&e.sensitivity_after - &e.sensitivity_before).amax();
         println!(
             "  {:?} at {:.6}: rate {:?}, g(x⁻) = {:.1e}, |S⁺ - S⁻|∞ = {jump:.3e} (|S⁻|∞ = {:.3e}), ∂τ/∂η = {:?}",
-            e.kind,
+            kind(e.cause, e.from, e.to),
             e.time,
             e.rate,
-            e.switching_value,
+            e.guard_value,
             e.sensitivity_before.amax(),
             e.time_sensitivity.as_slice()
         );
@@ -280,16 +330,16 @@ fn direct_reversal_through_zero_velocity() {
     // the implicit integrators give the same sensitivities (they use the AD Jacobian-vector
     // products of the augmented field)
     for method in [Method::Bdf, Method::Esdirk34] {
-        let o = StickSlipOptions {
+        let o = HybridOptions {
             integrator: IntegratorOptions {
                 method,
                 rtol: 1e-10,
                 atol: 1e-10,
                 ..IntegratorOptions::default()
             },
-            ..StickSlipOptions::default()
+            ..HybridOptions::default()
         };
-        let other = event_sensitivity::sensitivities(
+        let other = sensitivities(
             &nominal(),
             &[0.0, 40.0, 0.0, 0.0],
             0.0,
@@ -367,41 +417,41 @@ fn bad_input_is_a_typed_error() {
     let p = nominal();
     let o = options(&[]);
     let run = |p: &[f64], x0: &[f64], wrt: &[usize]| {
-        event_sensitivity::sensitivities(p, x0, 0.0, 1.0, |_| 1.0, wrt, &o)
+        sensitivities(p, x0, 0.0, 1.0, |_| 1.0, wrt, &o)
     };
     for wrt in [&[8][..], &[0, 0], &[1, 3, 1]] {
         assert!(
             matches!(
                 run(&p, &[0.0; 4], wrt),
-                Err(StickSlipError::InvalidOption { name: "wrt", .. })
+                Err(HybridError::InvalidParameterIndex { .. })
             ),
             "{wrt:?}"
         );
     }
     assert!(matches!(
         run(&p[..7], &[0.0; 4], &[0]),
-        Err(StickSlipError::DimensionMismatch { .. })
+        Err(HybridError::DimensionMismatch { .. })
     ));
     assert!(matches!(
         run(&p, &[0.0; 3], &[0]),
-        Err(StickSlipError::DimensionMismatch { .. })
+        Err(HybridError::DimensionMismatch { .. })
     ));
     let mut bad = p.clone();
     bad[0] = -1.0;
     assert!(matches!(
         run(&bad, &[0.0; 4], &[0]),
-        Err(StickSlipError::InvalidParameter { name: "c", .. })
+        Err(HybridError::InvalidParameter { index: 0, .. })
     ));
     assert_eq!(
         run(&p, &[f64::NAN, 0.0, 0.0, 0.0], &[0]).err(),
-        Some(StickSlipError::NonFiniteInitialState)
+        Some(HybridError::NonFiniteInitialState)
     );
     assert!(matches!(
-        event_sensitivity::sensitivities(&p, &[0.0; 4], 1.0, 0.0, |_| 1.0, &[0], &o),
-        Err(StickSlipError::InvalidInterval { .. })
+        sensitivities(&p, &[0.0; 4], 1.0, 0.0, |_| 1.0, &[0], &o),
+        Err(HybridError::InvalidInterval { .. })
     ));
     assert!(matches!(
-        event_sensitivity::sensitivities(
+        sensitivities(
             &p,
             &[0.0; 4],
             0.0,
@@ -410,7 +460,7 @@ fn bad_input_is_a_typed_error() {
             &[0],
             &o
         ),
-        Err(StickSlipError::NonFiniteControl { .. })
+        Err(HybridError::NonFiniteControl { .. })
     ));
     // no parameters: only Φ
     let r = run(&p, &[0.0, 1.0, 0.0, 0.0], &[]).expect("Φ only");

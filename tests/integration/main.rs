@@ -15,5 +15,6 @@ mod expression_plant;
 mod mathematics;
 mod no_panic;
 mod range;
+mod stick_slip;
 mod test_case_one;
 mod test_case_two;

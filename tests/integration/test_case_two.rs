@@ -3,12 +3,12 @@
 
 use crate::common::{DoubleIntegrator, test_case_one};
 use approx::assert_abs_diff_eq;
-use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions};
-use desens::cases::event_sensitivity;
-use desens::cases::exact_friction::{self, ExactOptions};
-use desens::cases::flexible_link::FlexibleLink;
-use desens::cases::stick_slip::Mode;
-use desens::cases::stick_slip::StickSlipOptions;
+use desens::cases::flexible_link::exact::{self, Desensitize, ExactOptions, LinkPlan};
+use desens::cases::flexible_link::{self as link_case, FlexibleLink};
+use desens::friction::direct::{DirectError, DirectOptions};
+use desens::friction::plan::ArcMode;
+use desens::friction::{self, Mode};
+use desens::hybrid::{HybridOptions, HybridSimulation};
 use desens::free_time::{Duration, free_time_problem};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
@@ -16,6 +16,23 @@ use desens::plant::Plant;
 use desens::problem::Boundary;
 use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use nalgebra::{DMatrix, DVector};
+
+/// `plan` on the real plant with stiffness `c` (`flexible_link::apply_plan`).
+fn simulate(plan: &LinkPlan, c: f64) -> HybridSimulation<Mode> {
+    link_case::apply_plan(c, plan.tf, plan.breakpoints(), |t| plan.control(t)[0])
+        .expect("simulates")
+}
+
+/// The peak residual vibration of `plan` on the real plant with stiffness `c`.
+fn peak(plan: &LinkPlan, c: f64) -> f64 {
+    link_case::peak_residual(c, plan.tf, plan.breakpoints(), |t| plan.control(t)[0])
+        .expect("simulates")
+}
+
+fn check(plan: &LinkPlan) {
+    plan.check_modes(&FlexibleLink::default(), 400)
+        .expect("consistent with stiction");
+}
 
 /// Rest-to-rest over `d` with free time: `J(T) = 6 d²/T³ + ρ T`, minimal at
 /// `T* = (18 d²/ρ)^(1/4)` with `J* = (4/3) ρ T*`.
@@ -267,21 +284,21 @@ fn a_linear_sensitivity_condition_equals_the_matching_fixed_and_free_conditions(
 #[test]
 fn exact_friction_nominal_plan_moves_then_rests() {
     let options = ExactOptions::default();
-    let plan = exact_friction::nominal(&options).expect("solves");
+    let plan = exact::nominal(&options).expect("solves");
     let structure = plan.structure();
     assert_eq!(structure.len(), 2);
-    assert_eq!(structure[0].mode, Mode::SlidingForward);
-    assert_eq!(structure[1].mode, Mode::Stuck);
+    assert_eq!(structure[0].mode, ArcMode::Forward);
+    assert_eq!(structure[1].mode, ArcMode::Stuck);
     let t_star = plan.motion_end();
     assert!(t_star > 1.0 && t_star < 1.5, "T* = {t_star}");
-    plan.check_modes().expect("consistent with stiction");
+    check(&plan);
     // Independent check of the free-time condition H ≡ 0: the fixed-duration costs around T*
     // lie above J*, and their parabola has its vertex at T*.
     let h = 0.004;
     let costs: Vec<f64> = [-h, 0.0, h]
         .iter()
         .map(|dt| {
-            let p = exact_friction::arc_problem(1.0, Duration::Fixed(t_star + dt), false)
+            let p = exact::arc_problem(1.0, Duration::Fixed(t_star + dt), false)
                 .expect("valid");
             let s = MultipleShooting::new(options.shooting.clone())
                 .expect("valid")
@@ -300,18 +317,18 @@ fn exact_friction_nominal_plan_moves_then_rests() {
         "vertex {vertex} vs T* {t_star}"
     );
     // The plan that moves all the time is only a local extremal: it costs more.
-    let moving = exact_friction::nominal_moving(&options).expect("solves");
+    let moving = exact::nominal_moving(&options).expect("solves");
     assert!(moving.cost > plan.cost + 0.05);
-    moving.check_modes().expect("consistent with stiction");
+    check(&moving);
 }
 
 #[test]
 fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
-    let plan = exact_friction::nominal(&ExactOptions::default()).expect("solves");
+    let plan = exact::nominal(&ExactOptions::default()).expect("solves");
     // Acceptance: ≤ 1e-4 rad at c = 5 on the event-driven plant with stiction.
-    let peak = plan.peak_residual(5.0).expect("simulates");
-    assert!(peak <= 1e-4, "peak residual {peak:e}");
-    let sim = plan.simulate(5.0).expect("simulates");
+    let peak5 = peak(&plan, 5.0);
+    assert!(peak5 <= 1e-4, "peak residual {peak5:e}");
+    let sim = simulate(&plan, 5.0);
     // The plant ends held at the target, after exactly one breakaway and one stick.
     assert_eq!(sim.final_mode, Mode::Stuck);
     let xf = sim.final_state();
@@ -321,13 +338,12 @@ fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
         xf[0]
     );
     let stick = sim
-        .switches
-        .iter()
+        .switches()
         .find(|s| s.to == Mode::Stuck)
         .expect("sticks");
     assert_abs_diff_eq!(stick.time, plan.motion_end(), epsilon = 1e-4);
     // An off-nominal stiffness leaves a vibration that the plan does not remove.
-    assert!(plan.peak_residual(4.0).expect("simulates") > 1e-2);
+    assert!(peak(&plan, 4.0) > 1e-2);
 }
 
 /// The direct method on the real plant, with no sensitivity conditions, is a second,
@@ -335,17 +351,15 @@ fn exact_friction_nominal_plan_leaves_no_residual_on_the_exact_plant() {
 /// accuracy of its control grid, and its cost lies above the indirect optimum.
 #[test]
 fn direct_shooting_on_the_real_plant_confirms_the_indirect_nominal_plan() {
-    let indirect = exact_friction::nominal(&ExactOptions::default()).expect("solves");
-    let options = DirectOptions {
-        desensitize: Desensitize::None,
-        ..DirectOptions::default()
-    };
-    let direct = direct_friction::plan(|t| indirect.control(t), &options).expect("converges");
+    let indirect = exact::nominal(&ExactOptions::default()).expect("solves");
+    let options = exact::direct_options();
+    let guess = |t: f64| indirect.control(t)[0];
+    let direct = exact::direct(guess, Desensitize::None, &options).expect("converges");
     assert!(direct.violation <= 1e-9, "violation {:e}", direct.violation);
     let gap = direct.cost - indirect.cost;
     // A piecewise-linear control on 60 intervals cannot beat the optimum, and comes within 2e-5.
     assert!(gap > -1e-9 && gap < 2e-5, "J direct - J indirect = {gap:e}");
-    let arcs = direct.structure(1e-3).expect("simulates");
+    let arcs = direct.structure(1e-3);
     assert_eq!(
         arcs.iter().map(|a| a.mode).collect::<Vec<_>>(),
         vec![Mode::SlidingForward, Mode::Stuck]
@@ -365,39 +379,40 @@ fn direct_shooting_on_the_real_plant_confirms_the_indirect_nominal_plan() {
 #[test]
 fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     let options = ExactOptions::default();
-    let nominal = exact_friction::nominal(&options).expect("solves");
-    let robust = exact_friction::robust_vibration(&options).expect("solves");
+    let nominal = exact::nominal(&options).expect("solves");
+    let robust = exact::robust_vibration(&options).expect("solves");
     assert!(robust.residual_norm <= 1e-8);
-    robust.check_modes().expect("slides forward, then held");
+    check(&robust);
     assert_eq!(
         robust
             .structure()
             .iter()
             .map(|a| a.mode)
             .collect::<Vec<_>>(),
-        vec![Mode::SlidingForward, Mode::Stuck]
+        vec![ArcMode::Forward, ArcMode::Stuck]
     );
-    let peak5 = robust.peak_residual(5.0).expect("simulates");
+    let peak5 = peak(&robust, 5.0);
     assert!(peak5 <= 1e-3, "c = 5: {peak5:e}");
     for c in [4.0, 6.0] {
-        let r = robust.peak_residual(c).expect("simulates");
-        let n = nominal.peak_residual(c).expect("simulates");
+        let r = peak(&robust, c);
+        let n = peak(&nominal, c);
         assert!(r <= 0.5 * n, "c = {c}: robust {r:e} vs nominal {n:e}");
     }
     // Robustness costs: the plan is dearer than the nominal one, and stops later.
     assert!(robust.cost > nominal.cost + 0.01);
     assert!(robust.motion_end() > nominal.motion_end() && robust.motion_end() < robust.tf);
 
-    let direct = direct_friction::plan(|t| nominal.control(t), &DirectOptions::default())
+    let guess = |t: f64| nominal.control(t)[0];
+    let direct = exact::direct(guess, Desensitize::Vibration, &exact::direct_options())
         .expect("converges");
-    assert_eq!(direct.desensitize, Desensitize::Vibration);
+    assert_eq!(direct.desensitize, vec![0]);
     assert!(direct.violation <= 1e-9);
     let gap = direct.cost - robust.cost;
     assert!(gap > -1e-9 && gap < 1e-5, "J direct - J indirect = {gap:e}");
-    let end = direct
-        .motion_end(1e-3)
-        .expect("simulates")
-        .expect("ends at rest");
+    let arcs = direct.structure(1e-3);
+    let last = arcs.last().expect("arcs");
+    assert_eq!(last.mode, Mode::Stuck, "ends at rest");
+    let end = last.t_start;
     assert!(
         (end - robust.motion_end()).abs() < 2e-3,
         "{end} vs {}",
@@ -413,28 +428,12 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
             .collect::<Vec<_>>()
     };
     let si = s_tf(
-        robust
-            .simulate(c + h)
-            .expect("simulates")
-            .trajectory
-            .state(robust.tf),
-        robust
-            .simulate(c - h)
-            .expect("simulates")
-            .trajectory
-            .state(robust.tf),
+        simulate(&robust, c + h).trajectory.state(robust.tf),
+        simulate(&robust, c - h).trajectory.state(robust.tf),
     );
     let sn = s_tf(
-        nominal
-            .simulate(c + h)
-            .expect("simulates")
-            .trajectory
-            .state(nominal.tf),
-        nominal
-            .simulate(c - h)
-            .expect("simulates")
-            .trajectory
-            .state(nominal.tf),
+        simulate(&nominal, c + h).trajectory.state(nominal.tf),
+        simulate(&nominal, c - h).trajectory.state(nominal.tf),
     );
     // The nominal plan's S_Γ(tf) and S_Γ'(tf) are 0.29 and 3.1; the robust plans' are below
     // 1e-5 (the central differences' own error is a few 1e-6).
@@ -442,39 +441,32 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
         sn[2].abs() > 0.1 && sn[3].abs() > 1.0,
         "nominal S(tf) = {sn:?}"
     );
+    let sd = &direct.sensitivity[0];
     for (k, &s) in si.iter().enumerate().skip(1) {
         assert!(s.abs() < 1e-5, "indirect S_{k}(tf) = {s:e}");
-        assert!(
-            direct.sensitivity[k].abs() < 1e-6,
-            "direct S_{k}(tf) = {:e}",
-            direct.sensitivity[k]
-        );
+        assert!(sd[k].abs() < 1e-6, "direct S_{k}(tf) = {:e}", sd[k]);
     }
-    assert!(
-        (si[0] - direct.sensitivity[0]).abs() < 1e-4,
-        "{} vs {}",
-        si[0],
-        direct.sensitivity[0]
-    );
+    assert!((si[0] - sd[0]).abs() < 1e-4, "{} vs {}", si[0], sd[0]);
     // The same S(tf) from the AD jump maps of the event-driven flow (the stick's saltation
     // zeroes S_θm' and moves c S_θm' out of S_Γ'): the conditions the planner imposed before the
     // stick are what the real plant delivers after it.
-    let tight = StickSlipOptions {
+    let tight = HybridOptions {
         breakpoints: robust.breakpoints(),
         integrator: IntegratorOptions {
             rtol: 1e-12,
             atol: 1e-12,
             ..IntegratorOptions::default()
         },
-        ..StickSlipOptions::default()
+        ..HybridOptions::default()
     };
-    let p = FlexibleLink::default().nominal_parameters();
-    let es = event_sensitivity::sensitivities(
-        &p,
+    let link = FlexibleLink::default();
+    let es = friction::sensitivities(
+        &link,
+        &link.nominal_parameters(),
         &[0.0; 4],
         0.0,
         robust.tf,
-        |t| robust.control(t),
+        |t, u| u[0] = robust.control(t)[0],
         &[0],
         &tight,
     )
@@ -494,41 +486,39 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
 
 #[test]
 fn direct_planner_rejects_bad_input() {
+    let defaults = exact::direct_options();
     let bad = [
         DirectOptions {
             intervals: 1,
-            ..DirectOptions::default()
-        },
-        DirectOptions {
-            tf: -1.0,
-            ..DirectOptions::default()
+            ..defaults.clone()
         },
         DirectOptions {
             cost_samples: 3,
-            ..DirectOptions::default()
+            ..defaults.clone()
         },
         DirectOptions {
-            c_step: f64::NAN,
-            ..DirectOptions::default()
+            parameter_step: f64::NAN,
+            ..defaults.clone()
         },
     ];
+    let vibration = Desensitize::Vibration;
     for o in &bad {
         assert!(matches!(
-            direct_friction::plan(|_| 0.5, o),
+            exact::direct(|_| 0.5, vibration, o),
             Err(DirectError::InvalidOption { .. })
         ));
     }
     assert!(matches!(
-        direct_friction::plan(|_| f64::NAN, &DirectOptions::default()),
+        exact::direct(|_| f64::NAN, vibration, &defaults),
         Err(DirectError::InvalidGuess(_))
     ));
     // A budget too small to converge returns the last iterate rather than losing it.
     let tight = DirectOptions {
         inner_iterations: 1,
         outer_iterations: 1,
-        ..DirectOptions::default()
+        ..defaults.clone()
     };
-    match direct_friction::plan(|t| if t < 1.0 { 0.8 } else { 0.3 }, &tight) {
+    match exact::direct(|t| if t < 1.0 { 0.8 } else { 0.3 }, vibration, &tight) {
         Err(DirectError::NotConverged {
             violation, last, ..
         }) => {
@@ -547,8 +537,8 @@ fn direct_planner_rejects_bad_input() {
 #[test]
 fn link_plans_on_the_generic_layer_keep_their_numbers() {
     let options = ExactOptions::default();
-    let nominal = exact_friction::nominal(&options).expect("solves");
-    let robust = exact_friction::robust_vibration(&options).expect("solves");
+    let nominal = exact::nominal(&options).expect("solves");
+    let robust = exact::robust_vibration(&options).expect("solves");
     assert!(
         (nominal.cost - 0.346_596_174_3).abs() < 1e-10,
         "{}",
@@ -561,8 +551,8 @@ fn link_plans_on_the_generic_layer_keep_their_numbers() {
     );
     assert!(nominal.residual_norm < 1e-9 && robust.residual_norm < 1e-9);
     for plan in [&nominal, &robust] {
-        let peak = plan.peak_residual(5.0).expect("simulates");
-        assert!(peak <= 1e-9, "c = 5: {peak:e}");
+        let p5 = peak(plan, 5.0);
+        assert!(p5 <= 1e-9, "c = 5: {p5:e}");
     }
     for (plan, c, today) in [
         (&nominal, 4.0, 0.154_315_081_5),
@@ -570,15 +560,15 @@ fn link_plans_on_the_generic_layer_keep_their_numbers() {
         (&robust, 4.0, 0.027_227_818_3),
         (&robust, 6.0, 0.019_117_270_3),
     ] {
-        let peak = plan.peak_residual(c).expect("simulates");
+        let pc = peak(plan, c);
         assert!(
-            (peak - today).abs() <= 0.01 * today,
-            "c = {c}: {peak} vs {today}"
+            (pc - today).abs() <= 0.01 * today,
+            "c = {c}: {pc} vs {today}"
         );
     }
     // The robust plan's conditions are the generated ones: S_Γ = 0 and S_Γ' = c S_θm' before
     // the stick (S_θm free), so that S_θm' = S_Γ = S_Γ' = 0 after it.
-    let s = robust.sensitivity(robust.motion_end());
+    let s = robust.sensitivity(robust.motion_end()).expect("robust");
     assert!(s[2].abs() < 1e-8, "S_Γ = {}", s[2]);
     assert!((s[3] - 5.0 * s[1]).abs() < 1e-8, "{s:?}");
     assert!(s[0].abs() > 1e-4, "S_θm is free: {}", s[0]);

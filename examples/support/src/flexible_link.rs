@@ -2,13 +2,17 @@
 //! event-driven plant with stiction, with the sweeps, CSVs and SVG figures.
 
 use desens::analysis::{Output, Window, residual_spectrum};
-use desens::cases::direct_friction::{self, Desensitize, DirectError, DirectOptions, DirectPlan};
-use desens::cases::exact_friction::{
-    self, ExactFrictionError, ExactOptions, ExactPlan, PlannedArc,
+use desens::cases::flexible_link::exact::{
+    self, Desensitize, ExactOptions, LinkPlan,
 };
-use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration};
+use desens::cases::flexible_link::{
+    self as link_case, FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration,
+};
 use desens::cases::smoothed_friction::{SmoothedOptions, SmoothingModel, eps_continuation};
-use desens::cases::stick_slip::{self, Mode, StickSlipOptions, StickSlipSimulation};
+use desens::friction::direct::{DirectArc, DirectPlan};
+use desens::friction::plan::{ArcMode, ArcSpan, HomotopyError};
+use desens::friction::{self, Mode};
+use desens::hybrid::{HybridOptions, HybridSimulation};
 use desens::simulate::Trajectory;
 use serde_json::{Value, json};
 use std::error::Error;
@@ -23,11 +27,11 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The failures of this run.
+type Failure = Box<dyn Error>;
+
 /// Runs `f` `runs` times; returns the last result and the median wall time [ms].
-fn timed<T>(
-    runs: usize,
-    mut f: impl FnMut() -> Result<T, ExactFrictionError>,
-) -> Result<(T, f64), ExactFrictionError> {
+fn timed<T, E>(runs: usize, mut f: impl FnMut() -> Result<T, E>) -> Result<(T, f64), E> {
     let mut times = Vec::with_capacity(runs);
     let mut last = None;
     for _ in 0..runs.max(1) {
@@ -38,15 +42,24 @@ fn timed<T>(
     Ok((last.expect("ran at least once"), median(times)))
 }
 
-fn mode_name(mode: Mode) -> &'static str {
+fn mode_name(mode: ArcMode) -> &'static str {
     match mode {
-        Mode::Stuck => "rest",
-        Mode::SlidingForward => "forward",
-        Mode::SlidingBackward => "backward",
+        ArcMode::Stuck => "rest",
+        ArcMode::Forward => "forward",
+        ArcMode::Backward => "backward",
     }
 }
 
-fn arcs_json(arcs: &[PlannedArc]) -> Value {
+/// The planned arc mode of a simulated mode.
+fn arc_mode(mode: Mode) -> ArcMode {
+    match mode {
+        Mode::Stuck => ArcMode::Stuck,
+        Mode::SlidingForward => ArcMode::Forward,
+        Mode::SlidingBackward => ArcMode::Backward,
+    }
+}
+
+fn arcs_json(arcs: &[ArcSpan]) -> Value {
     Value::Array(
         arcs.iter()
             .map(|a| json!({"mode": mode_name(a.mode), "t_start": a.t_start, "t_end": a.t_end}))
@@ -54,7 +67,31 @@ fn arcs_json(arcs: &[PlannedArc]) -> Value {
     )
 }
 
-fn section(plan: &ExactPlan, solve_ms: f64, runs: usize) -> Value {
+/// A direct plan's structure as arc spans.
+fn spans(arcs: &[DirectArc]) -> Vec<ArcSpan> {
+    arcs.iter()
+        .map(|a| ArcSpan {
+            mode: arc_mode(a.mode),
+            t_start: a.t_start,
+            t_end: a.t_end,
+        })
+        .collect()
+}
+
+/// The start of the final rest of a structure, if it ends at rest.
+fn final_rest(arcs: &[ArcSpan]) -> Option<f64> {
+    arcs.last()
+        .filter(|a| a.mode == ArcMode::Stuck)
+        .map(|a| a.t_start)
+}
+
+fn mode_check(plan: &LinkPlan) -> Option<String> {
+    plan.check_modes(&FlexibleLink::default(), 400)
+        .err()
+        .map(|e| e.to_string())
+}
+
+fn section(plan: &LinkPlan, solve_ms: f64, runs: usize) -> Value {
     json!({
         "cost": plan.cost,
         "friction": "exact",
@@ -65,30 +102,36 @@ fn section(plan: &ExactPlan, solve_ms: f64, runs: usize) -> Value {
         "solve_runs": runs,
         "arcs": arcs_json(&plan.structure()),
         "motion_end": plan.motion_end(),
-        "u0": plan.control(0.0),
-        "mode_check": match plan.check_modes() { Ok(()) => "consistent with stiction".to_string(), Err(e) => e },
+        "u0": plan.control(0.0)[0],
+        "mode_check": mode_check(plan).unwrap_or_else(|| "consistent with stiction".to_string()),
         "counters": plan.counters,
     })
 }
 
-fn direct_section(plan: &DirectPlan, arcs: &[PlannedArc], solve_ms: f64, runs: usize) -> Value {
+fn direct_section(
+    plan: &DirectPlan,
+    desensitize: Desensitize,
+    arcs: &[ArcSpan],
+    solve_ms: f64,
+    runs: usize,
+) -> Value {
     json!({
         "cost": plan.cost,
         "friction": "exact",
         "eps": Value::Null,
         "method": "direct single shooting on the event-driven plant (augmented Lagrangian, Levenberg-Marquardt)",
-        "desensitize": plan.desensitize,
+        "desensitize": desensitize,
         "boundary_residual": plan.violation,
         "newton_iterations": plan.iterations,
         "simulations": plan.simulations,
         "solve_ms": solve_ms,
         "solve_runs": runs,
         "arcs": arcs_json(arcs),
-        "motion_end": arcs.last().filter(|a| a.mode == Mode::Stuck).map(|a| a.t_start),
+        "motion_end": final_rest(arcs),
         "terminal_error": plan.terminal_error,
-        "terminal_sensitivity": plan.sensitivity,
-        "intervals": plan.controls.len() - 1,
-        "u0": plan.control(0.0),
+        "terminal_sensitivity": plan.sensitivity.first(),
+        "intervals": plan.intervals(),
+        "u0": plan.control(0.0)[0],
     })
 }
 
@@ -96,7 +139,7 @@ fn direct_section(plan: &DirectPlan, arcs: &[PlannedArc], solve_ms: f64, runs: u
 #[derive(Clone)]
 pub(super) enum AnyPlan {
     /// An indirect (multi-arc PMP) plan.
-    Exact(ExactPlan),
+    Exact(LinkPlan),
     /// A direct plan with its nominal trajectory and the two trajectories at `c (1 ± h)` that
     /// give `S` by central differences.
     Direct {
@@ -109,12 +152,13 @@ pub(super) enum AnyPlan {
 }
 
 impl AnyPlan {
-    pub(super) fn direct(plan: DirectPlan) -> Result<Self, DirectError> {
+    pub(super) fn direct(plan: DirectPlan) -> Result<Self, Failure> {
         let c = FlexibleLink::default().c;
         let h = 1e-3 * c;
-        let nominal = plan.simulate(c)?.trajectory;
-        let plus = plan.simulate(c + h)?.trajectory;
-        let minus = plan.simulate(c - h)?.trajectory;
+        let sim = |c| link_case::apply_plan(c, plan.tf, plan.nodes(), |t| plan.control(t)[0]);
+        let nominal = sim(c)?.trajectory;
+        let plus = sim(c + h)?.trajectory;
+        let minus = sim(c - h)?.trajectory;
         Ok(AnyPlan::Direct {
             plan: Box::new(plan),
             nominal,
@@ -133,8 +177,8 @@ impl AnyPlan {
 
     pub(super) fn control(&self, t: f64) -> f64 {
         match self {
-            AnyPlan::Exact(p) => p.control(t),
-            AnyPlan::Direct { plan, .. } => plan.control(t),
+            AnyPlan::Exact(p) => p.control(t)[0],
+            AnyPlan::Direct { plan, .. } => plan.control(t)[0],
         }
     }
 
@@ -147,7 +191,9 @@ impl AnyPlan {
 
     fn sensitivity(&self, t: f64) -> Vec<f64> {
         match self {
-            AnyPlan::Exact(p) => p.sensitivity(t).as_slice().to_vec(),
+            AnyPlan::Exact(p) => p
+                .sensitivity(t)
+                .map_or_else(|| vec![0.0; 4], |s| s.as_slice().to_vec()),
             AnyPlan::Direct { plus, minus, h, .. } => {
                 let (a, b) = (plus.state(t), minus.state(t));
                 (0..4).map(|k| (a[k] - b[k]) / (2.0 * h)).collect()
@@ -155,23 +201,24 @@ impl AnyPlan {
         }
     }
 
-    fn simulate(&self, c: f64) -> Result<StickSlipSimulation, ExactFrictionError> {
-        match self {
-            AnyPlan::Exact(p) => p.simulate(c),
-            AnyPlan::Direct { plan, .. } => {
-                plan.simulate(c).map_err(ExactFrictionError::Simulation)
+    fn simulate(&self, c: f64) -> Result<HybridSimulation<Mode>, Failure> {
+        let sim = match self {
+            AnyPlan::Exact(p) => {
+                link_case::apply_plan(c, p.tf, p.breakpoints(), |t| p.control(t)[0])
             }
-        }
+            AnyPlan::Direct { plan, .. } => {
+                link_case::apply_plan(c, plan.tf, plan.nodes(), |t| plan.control(t)[0])
+            }
+        };
+        Ok(sim?)
     }
 }
 
 /// Peak residual vibration and `E(tf)` of `plan` on the exact plant with stiffness `c`.
-fn evaluate(plan: &AnyPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), ExactFrictionError> {
+fn evaluate(plan: &AnyPlan, c: f64) -> Result<(f64, f64, HybridSimulation<Mode>), Failure> {
     let sim = plan.simulate(c)?;
     let peak = peak_residual_vibration(&sim.trajectory, plan.tf(), c);
-    let p = FlexibleLink::default()
-        .parameters_with(&[("c", c)])
-        .map_err(ExactFrictionError::Problem)?;
+    let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
     let x = sim.trajectory.state(plan.tf());
     let energy = FlexibleLink::default().energy(x.as_slice(), &p);
     Ok((peak, energy, sim))
@@ -179,17 +226,16 @@ fn evaluate(plan: &AnyPlan, c: f64) -> Result<(f64, f64, StickSlipSimulation), E
 
 /// Evaluates `plan` at every `c` in `values` on two threads (each with its own copy of the plan,
 /// whose AD caches are not shared).
-pub(super) fn sweep_c(
-    plan: &AnyPlan,
-    values: &[f64],
-) -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+pub(super) fn sweep_c(plan: &AnyPlan, values: &[f64]) -> Result<Vec<(f64, f64)>, Failure> {
     let half = values.len() / 2;
     let (a, b) = values.split_at(half);
-    let run = |plan: AnyPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, ExactFrictionError> {
+    // Errors cross the threads as text.
+    let run = |plan: AnyPlan, chunk: &[f64]| -> Result<Vec<(f64, f64)>, String> {
         chunk
             .iter()
             .map(|&c| evaluate(&plan, c).map(|(p, e, _)| (p, e)))
-            .collect()
+            .collect::<Result<_, _>>()
+            .map_err(|e| e.to_string())
     };
     let (ra, rb) = std::thread::scope(|s| {
         let pa = plan.clone();
@@ -198,12 +244,8 @@ pub(super) fn sweep_c(
         let hb = s.spawn(move || run(pb, b));
         (ha.join(), hb.join())
     });
-    let mut out = ra.map_err(|_| ExactFrictionError::Panicked {
-        what: "the c sweep",
-    })??;
-    out.extend(rb.map_err(|_| ExactFrictionError::Panicked {
-        what: "the c sweep",
-    })??);
+    let mut out = ra.map_err(|_| "a thread of the c sweep panicked")??;
+    out.extend(rb.map_err(|_| "a thread of the c sweep panicked")??);
     Ok(out)
 }
 
@@ -257,8 +299,8 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     let runs = 5;
 
     eprintln!("  exact-friction nominal plans");
-    let (nominal, nominal_ms) = timed(runs, || exact_friction::nominal(&options))?;
-    let (moving, moving_ms) = timed(runs, || exact_friction::nominal_moving(&options))?;
+    let (nominal, nominal_ms) = timed(runs, || exact::nominal(&options))?;
+    let (moving, moving_ms) = timed(runs, || exact::nominal_moving(&options))?;
     println!(
         "nominal (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, median {:.1} ms",
         nominal
@@ -277,7 +319,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     );
 
     eprintln!("  exact-friction robust plan (vibration desensitized, indirect)");
-    let (robust, robust_ms) = timed(runs, || exact_friction::robust_vibration(&options))?;
+    let (robust, robust_ms) = timed(runs, || exact::robust_vibration(&options))?;
     println!(
         "robust (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, S(T-) = {:.3?}, median {:.1} ms",
         robust
@@ -288,24 +330,26 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         robust.cost,
         robust.motion_end(),
         robust.residual_norm,
-        robust.sensitivity(robust.motion_end()).as_slice(),
+        robust
+            .sensitivity(robust.motion_end())
+            .unwrap_or_default()
+            .as_slice(),
         robust_ms
     );
     eprintln!("  exact-friction robust plan with S(tf) = 0 (friction homotopy)");
     let start = Instant::now();
     // A coarser stall detection than the library default keeps the main job short.
-    let robust_attempt = exact_friction::robust(&ExactOptions {
-        min_step: 1e-3,
-        rest_insertion_step: 4e-3,
-        ..options.clone()
-    });
+    let mut homotopy_options = options.clone();
+    homotopy_options.homotopy.min_step = 1e-3;
+    homotopy_options.homotopy.rest_insertion_step = 4e-3;
+    let robust_attempt = exact::robust(&homotopy_options);
     let robust_full_ms = start.elapsed().as_secs_f64() * 1e3;
     let (robust_full, robust_status) = match robust_attempt {
         Ok(plan) => (
             Some(plan),
             json!({"status": "converged", "solve_ms": robust_full_ms}),
         ),
-        Err(ExactFrictionError::Stalled {
+        Err(HomotopyError::Stalled {
             lambda,
             step,
             last_good,
@@ -324,7 +368,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
                     "last_good": {
                         "cost": last_good.cost,
                         "arcs": arcs_json(&last_good.structure()),
-                        "mode_check": last_good.check_modes().err(),
+                        "mode_check": mode_check(&last_good),
                     },
                 }),
             )
@@ -334,16 +378,17 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
             (None, json!({"status": "failed", "error": e.to_string()}))
         }
     };
-    let (one_mode, one_mode_ms) = timed(1, || exact_friction::robust_one_mode(&options))?;
+    let (one_mode, one_mode_ms) = timed(1, || exact::robust_one_mode(&options))?;
 
     // The robust plan on the real plant by direct single shooting, from the nominal plan.
     eprintln!("  robust plan by direct shooting on the real plant (S_θm', S_Γ, S_Γ' = 0 at tf)");
-    let direct_options = DirectOptions::default();
+    let direct_options = exact::direct_options();
     let mut direct_times = Vec::new();
     let mut direct_last = None;
+    let guess = |t: f64| nominal.control(t)[0];
     for _ in 0..runs {
         let start = Instant::now();
-        let p = direct_friction::plan(|t| nominal.control(t), &direct_options)?;
+        let p = exact::direct(guess, Desensitize::Vibration, &direct_options)?;
         direct_times.push(start.elapsed().as_secs_f64() * 1e3);
         direct_last = Some(p);
     }
@@ -353,7 +398,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         direct_robust.cost - robust.cost
     );
     let direct_ms = median(direct_times);
-    let direct_arcs = direct_robust.structure(1e-3)?;
+    let direct_arcs = spans(&direct_robust.structure(1e-3));
     println!(
         "robust (direct, exact plant, {:?}): J = {:.10}, violation {:.1e}, S(tf) = {:.2?}, {} LM iterations, {} simulations, median {:.0} ms",
         direct_arcs
@@ -362,22 +407,16 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
             .collect::<Vec<_>>(),
         direct_robust.cost,
         direct_robust.violation,
-        direct_robust.sensitivity,
+        direct_robust.sensitivity.first(),
         direct_robust.iterations,
         direct_robust.simulations,
         direct_ms
     );
     // The same method without sensitivity conditions: an independent check of the nominal plan.
     let start = Instant::now();
-    let direct_nominal = direct_friction::plan(
-        |t| nominal.control(t),
-        &DirectOptions {
-            desensitize: Desensitize::None,
-            ..DirectOptions::default()
-        },
-    )?;
+    let direct_nominal = exact::direct(guess, Desensitize::None, &direct_options)?;
     let direct_nominal_ms = start.elapsed().as_secs_f64() * 1e3;
-    let direct_nominal_end = direct_nominal.motion_end(1e-3)?;
+    let direct_nominal_end = final_rest(&spans(&direct_nominal.structure(1e-3)));
     println!(
         "nominal by direct shooting (check): J = {:.10} (indirect {:.10}, difference {:.1e}), motion ends at {:?} s",
         direct_nominal.cost,
@@ -400,12 +439,13 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         Ok(plans) => {
             let p5 = FlexibleLink::default().parameters_with(&[("c", 5.0)])?;
             for plan in &plans {
-                let sim = stick_slip::feed_forward(
+                let sim = friction::feed_forward(
+                    &FlexibleLink::default(),
+                    &p5,
                     &plan.problem,
                     &plan.solution,
-                    &p5,
                     plan.solution.tf + RESIDUAL_WINDOW,
-                    &StickSlipOptions::default(),
+                    &HybridOptions::default(),
                 )?;
                 let peak = peak_residual_vibration(&sim.trajectory, plan.solution.tf, 5.0);
                 println!(
@@ -448,12 +488,13 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
                     let mut peaks = Vec::new();
                     for c in [4.0, 5.0, 6.0] {
                         let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
-                        let sim = stick_slip::feed_forward(
+                        let sim = friction::feed_forward(
+                            &FlexibleLink::default(),
+                            &p,
                             &plan.problem,
                             &plan.solution,
-                            &p,
                             plan.solution.tf + RESIDUAL_WINDOW,
-                            &StickSlipOptions::default(),
+                            &HybridOptions::default(),
                         )?;
                         peaks.push(peak_residual_vibration(
                             &sim.trajectory,
@@ -691,7 +732,13 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     let mut summary = json!({
         "nominal": section(&nominal, nominal_ms, runs),
         "robust": section(&robust, robust_ms, runs),
-        "robust_direct_check": direct_section(&direct_robust, &direct_arcs, direct_ms, runs),
+        "robust_direct_check": direct_section(
+            &direct_robust,
+            Desensitize::Vibration,
+            &direct_arcs,
+            direct_ms,
+            runs,
+        ),
         "robust_full_conditions": robust_status,
         "nominal_direct_check": {
             "cost": direct_nominal.cost,

@@ -35,11 +35,9 @@
 
 use super::flexible_link::{AnyPlan, sweep_c};
 use super::{line_plot, line_plot_log};
-use desens::cases::direct_friction::{Desensitize, DirectPlan};
-use desens::cases::flexible_link::{FINAL_TIME, FlexibleLink, peak_residual_vibration};
-use desens::cases::stick_slip;
+use desens::cases::flexible_link::{self as link_case, FINAL_TIME, FlexibleLink, peak_residual_vibration};
 use desens::friction::FrictionPlant;
-use desens::friction::direct::{self, SensitivityConditions, StateResiduals};
+use desens::friction::direct::{self, DirectPlan, SensitivityConditions, StateResiduals};
 use desens::friction::plan::FrictionTask;
 use desens::plant::Scalar;
 use serde_json::{Value, json};
@@ -173,27 +171,14 @@ fn plan_copies(
         soft_conditions: soft,
         ..direct::DirectOptions::default()
     };
-    let plan = direct::plan_with_residuals(
+    Ok(direct::plan_with_residuals(
         &copies,
         &task,
         &SensitivityConditions::Components(vec![1, 2, 3]),
         Some(residuals),
         |t, u| u[0] = guess(t),
         &options,
-    )?;
-    let e = &plan.terminal_error;
-    Ok(DirectPlan {
-        tf: plan.tf,
-        controls: plan.controls.iter().map(|u| u[0]).collect(),
-        cost: plan.cost,
-        terminal_error: [e[0], e[1], e[2], e[3]],
-        // Not the sensitivity w.r.t. c: the copies' conditions are in `violation`.
-        sensitivity: [f64::NAN; 4],
-        desensitize: Desensitize::Vibration,
-        violation: plan.violation,
-        iterations: plan.iterations as usize,
-        simulations: plan.simulations,
-    })
+    )?)
 }
 
 /// The penalty plan (copy at `c₀ + PENALTY_SHIFT`) whose cost is `target` (within 2e-4
@@ -205,7 +190,7 @@ fn penalty_at_cost(
 ) -> Result<(DirectPlan, f64, usize), Box<dyn Error>> {
     let solve = |w: f64| {
         plan_copies(&[PENALTY_SHIFT], Some(w), PENALTY_INTERVALS, &|t| {
-            guess.control(t)
+            guess.control(t)[0]
         })
     };
     let (mut a, mut b) = (0.05f64.ln(), 0.07f64.ln());
@@ -378,7 +363,7 @@ fn zv_shaper(nominal: &AnyPlan, motion_end: f64) -> Result<Entry, Box<dyn Error>
         if t > FINAL_TIME { 0.0 } else { 0.5 * (a + b) }
     };
     let breakpoints = vec![delay, motion_end, motion_end + delay];
-    let sim = stick_slip::apply_plan(c0, FINAL_TIME, breakpoints.clone(), shaped)?;
+    let sim = link_case::apply_plan(c0, FINAL_TIME, breakpoints.clone(), shaped)?;
     let m = 2000;
     let mut cost = 0.0;
     for i in 0..=m {
@@ -399,7 +384,7 @@ fn zv_shaper(nominal: &AnyPlan, motion_end: f64) -> Result<Entry, Box<dyn Error>
     let grid = grid();
     let mut residuals = Vec::with_capacity(grid.len());
     for &c in &grid {
-        let s = stick_slip::apply_plan(c, FINAL_TIME, breakpoints.clone(), shaped)?;
+        let s = link_case::apply_plan(c, FINAL_TIME, breakpoints.clone(), shaped)?;
         residuals.push(peak_residual_vibration(&s.trajectory, FINAL_TIME, c));
     }
     let (mut worst, mut at) = (f64::NEG_INFINITY, f64::NAN);
@@ -520,7 +505,7 @@ pub(super) fn run(
         let g = guess.clone();
         match member(
             d,
-            &|t| g.control(t),
+            &|t| g.control(t)[0],
             &format!("copies_{d:.3}"),
             "multi_model",
         ) {

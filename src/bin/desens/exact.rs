@@ -1,5 +1,5 @@
 //! `--friction exact`: test case II planned with exact Coulomb friction and stiction by
-//! [`desens::cases::exact_friction`] (sliding arcs and rest, solved as multi-arc problems), and
+//! [`desens::cases::flexible_link::exact`] (sliding arcs and rest, solved as multi-arc problems), and
 //! judged on the event-driven stick–slip plant.
 //!
 //! Only the built-in case is supported: the planner builds its own arc problems, so problem
@@ -13,9 +13,9 @@ use crate::args::{FrictionArg, ProblemArgs};
 use crate::commands::prepare_out;
 use crate::commands::solve::{json_bytes, write_failed};
 use crate::output::plan_csv;
-use desens::cases::exact_friction::{self, ExactFrictionError, ExactOptions, ExactPlan};
-use desens::cases::flexible_link::{FlexibleLink, RESIDUAL_WINDOW};
-use desens::cases::stick_slip::Mode;
+use desens::cases::flexible_link::exact::{self, ExactOptions, LinkPlan};
+use desens::cases::flexible_link::{self as link_case, FlexibleLink, RESIDUAL_WINDOW};
+use desens::friction::plan::{ArcMode, FrictionPlanError};
 use desens::error::Error;
 use desens::integrate::Method;
 use desens::plant::Plant;
@@ -113,10 +113,10 @@ pub fn options(args: &ProblemArgs) -> Result<ExactOptions, Failure> {
 }
 
 /// A planner error as a failure: invalid input is status 2, the rest status 1.
-fn failure(e: ExactFrictionError) -> Failure {
+fn failure(e: FrictionPlanError) -> Failure {
     match e {
-        ExactFrictionError::Problem(p) => p.into(),
-        ExactFrictionError::Shooting(s) => Error::Shooting(s).into(),
+        FrictionPlanError::Problem(p) => p.into(),
+        FrictionPlanError::Shooting(s) => Error::Shooting(s).into(),
         other => Failure::Solve(other.to_string()),
     }
 }
@@ -124,7 +124,7 @@ fn failure(e: ExactFrictionError) -> Failure {
 /// An exact-friction plan and how it was reached.
 pub struct Outcome {
     /// The plan (for a stalled robust homotopy, its last good plan).
-    pub plan: ExactPlan,
+    pub plan: LinkPlan,
     /// Whether the planner finished.
     pub converged: bool,
     /// Why not, when it did not.
@@ -135,12 +135,11 @@ pub struct Outcome {
     pub seconds: f64,
 }
 
-/// Plans nominally ([`exact_friction::nominal`]) or robustly
-/// ([`exact_friction::robust_vibration`]).
+/// Plans nominally ([`exact::nominal`]) or robustly ([`exact::robust_vibration`]).
 pub fn plan(options: &ExactOptions, robust: bool) -> Result<Outcome, Failure> {
     let start = Instant::now();
     if !robust {
-        let plan = exact_friction::nominal(options).map_err(failure)?;
+        let plan = exact::nominal(options).map_err(failure)?;
         return Ok(Outcome {
             plan,
             converged: true,
@@ -150,7 +149,7 @@ pub fn plan(options: &ExactOptions, robust: bool) -> Result<Outcome, Failure> {
         });
     }
     let label = "robust w.r.t. c, exact friction (one forward arc ending in a stick; S_θm', S_Γ, S_Γ' = 0 after it)";
-    let plan = exact_friction::robust_vibration(options).map_err(failure)?;
+    let plan = exact::robust_vibration(options).map_err(failure)?;
     Ok(Outcome {
         plan,
         converged: true,
@@ -161,16 +160,22 @@ pub fn plan(options: &ExactOptions, robust: bool) -> Result<Outcome, Failure> {
 }
 
 /// The report's name of a friction mode.
-pub fn mode_name(mode: Mode) -> &'static str {
+pub fn mode_name(mode: ArcMode) -> &'static str {
     match mode {
-        Mode::SlidingForward => "forward",
-        Mode::SlidingBackward => "backward",
-        Mode::Stuck => "rest",
+        ArcMode::Forward => "forward",
+        ArcMode::Backward => "backward",
+        ArcMode::Stuck => "rest",
     }
 }
 
+/// The plan checked against the mode rules of the exact plant (400 samples per arc).
+fn check_modes(plan: &LinkPlan) -> Result<(), String> {
+    plan.check_modes(&FlexibleLink::default(), 400)
+        .map_err(|e| e.to_string())
+}
+
 /// The arc structure as JSON: `[{mode, t_start, t_end}]`, with the final rest.
-fn arcs(plan: &ExactPlan) -> Value {
+fn arcs(plan: &LinkPlan) -> Value {
     plan.structure()
         .iter()
         .map(|a| json!({"mode": mode_name(a.mode), "t_start": a.t_start, "t_end": a.t_end}))
@@ -180,12 +185,12 @@ fn arcs(plan: &ExactPlan) -> Value {
 /// The report of an exact-friction plan.
 pub fn report(outcome: &Outcome) -> Value {
     let plan = &outcome.plan;
-    let check = plan.check_modes();
+    let check = check_modes(plan);
     json!({
         "case": "flexible-link",
         "friction": "exact",
         "plan": outcome.label,
-        "robust": plan.robust,
+        "robust": plan.robust(),
         "converged": outcome.converged,
         "failure": outcome.failure,
         "cost": plan.cost,
@@ -197,21 +202,21 @@ pub fn report(outcome: &Outcome) -> Value {
             "consistent": check.is_ok(),
             "violation": check.err(),
         },
-        "u0": plan.control(0.0),
+        "u0": plan.control(0.0)[0],
         "counters": plan.counters,
         "solve_seconds": outcome.seconds,
     })
 }
 
 /// The plan sampled at 401 uniform times and at the arc ends: `t`, the states, `u`.
-pub fn trajectory_csv(plan: &ExactPlan) -> String {
+pub fn trajectory_csv(plan: &LinkPlan) -> String {
     let link = FlexibleLink::default();
     let names = (link.state_names(), link.control_names());
     plan_csv(names, (0.0, plan.tf), plan.breakpoints(), |t| {
         plan.state(t)
             .iter()
             .copied()
-            .chain([plan.control(t)])
+            .chain([plan.control(t)[0]])
             .collect()
     })
 }
@@ -235,7 +240,7 @@ pub fn summary_line(outcome: &Outcome) -> String {
         plan.cost,
         arcs.join(", "),
         plan.residual_norm,
-        match plan.check_modes() {
+        match check_modes(plan) {
             Ok(()) => "passed".to_string(),
             Err(v) => format!("FAILED ({v})"),
         },
@@ -265,7 +270,7 @@ pub fn solve(args: &crate::args::SolveArgs) -> Result<(), Failure> {
         Err(f) => return Err(f),
     };
     println!("{}", summary_line(&outcome));
-    let failure = match outcome.plan.check_modes() {
+    let failure = match check_modes(&outcome.plan) {
         _ if !outcome.converged => outcome.failure.clone(),
         Err(v) => Some(format!(
             "the plan is not consistent with the exact plant: {v}"
@@ -294,7 +299,7 @@ pub fn solve(args: &crate::args::SolveArgs) -> Result<(), Failure> {
 
 /// Peak residual vibration `max |Γ|/c` over `[tf, tf + 5 s]` on the stick–slip plant for every
 /// value of `c`, in parallel (each job clones the plan: its problems hold caches).
-pub fn sweep_peaks(plan: &ExactPlan, values: &[f64]) -> Result<Vec<f64>, Failure> {
+pub fn sweep_peaks(plan: &LinkPlan, values: &[f64]) -> Result<Vec<f64>, Failure> {
     // The plan is not `Sync`; each job clones it from a template behind a mutex.
     let template = Mutex::new(plan.clone());
     values
@@ -307,7 +312,8 @@ pub fn sweep_peaks(plan: &ExactPlan, values: &[f64]) -> Result<Vec<f64>, Failure
                     .clone()
             },
             |p, &c| {
-                p.peak_residual(c).map_err(|e| {
+                let control = |t: f64| p.control(t)[0];
+                link_case::peak_residual(c, p.tf, p.breakpoints(), control).map_err(|e| {
                     Failure::Solve(format!(
                         "simulation on the stick–slip plant with c = {c}: {e}"
                     ))

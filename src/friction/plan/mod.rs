@@ -47,6 +47,7 @@
 
 mod arc;
 pub mod conditions;
+pub mod homotopy;
 mod single;
 pub mod structure;
 
@@ -65,6 +66,7 @@ use crate::solution::{Solution, SolveCounters};
 
 pub use arc::{TimedArc, timed_arc_problem};
 pub use conditions::{AfterStick, FreeDirection};
+pub use homotopy::{HomotopyError, HomotopyOptions, plan_robust_homotopy};
 pub use single::{
     arc_problem_with, plan_nominal, plan_over_horizon, plan_robust, plan_robust_one_mode,
 };
@@ -346,6 +348,23 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
         }
     }
 
+    /// The sensitivities `S(t) = ∂x/∂η` of a robust plan on its arcs (`n·q` values, parameter
+    /// by parameter; left-continuous at the switching times). `None` for a nominal plan and on
+    /// the final rest, where the stick's saltation has acted (the plan asks `Ξ S⁻ = 0` there,
+    /// [`AfterStick`]).
+    pub fn sensitivity(&self, t: f64) -> Option<DVector<f64>> {
+        if !self.robust() {
+            return None;
+        }
+        let (a, s) = self.locate(t, false)?;
+        let (n, z) = (self.xf.len(), a.solution.sensitivity(s));
+        let q = z.len() / (n + 2);
+        Some(DVector::from_iterator(
+            n * q,
+            (0..q).flat_map(|j| z.rows(j * (n + 2), n).iter().copied().collect::<Vec<_>>()),
+        ))
+    }
+
     /// The arc structure, with the final rest.
     pub fn structure(&self) -> Vec<ArcSpan> {
         let mut out: Vec<ArcSpan> = self
@@ -380,8 +399,18 @@ impl<P: FrictionPlant + Clone> FrictionPlan<P> {
     /// Checks the plan against the mode rules of the exact plant with stiction (on `samples`
     /// points per arc): every sliding arc starts with the drive beyond the stiction band in its
     /// direction and keeps its slip velocity's sign inside; every stuck arc has its holding force
-    /// inside the band; the final rest with `u = 0` is held.
+    /// inside the band; the final rest with `u = 0` is held; the motion ends by `tf`.
     pub fn check_modes(&self, plant: &P, samples: usize) -> Result<(), FrictionPlanError> {
+        if let Some(last) = self.arcs.last()
+            && self.motion_end() > self.tf + 1e-9
+        {
+            return Err(FrictionPlanError::Inconsistent {
+                arc: self.arcs.len() - 1,
+                mode: last.mode,
+                time: self.motion_end(),
+                what: "the motion ends after tf",
+            });
+        }
         let p = plant.nominal_parameters();
         let w = plant.slip_velocity();
         let fs = plant.stiction(&p);

@@ -7,7 +7,7 @@ use crate::commands::sweep::{study, sweep_values};
 use crate::commands::{MAX_POINTS, Progress, prepare_out};
 use crate::exact;
 use crate::output::Staged;
-use desens::cases::exact_friction::ExactOptions;
+use desens::cases::flexible_link::exact::ExactOptions;
 use desens::cases::flexible_link::RESIDUAL_WINDOW;
 use desens::problem_file::{Case, ProblemFile};
 use serde_json::{Value, json};

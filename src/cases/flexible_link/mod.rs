@@ -30,7 +30,11 @@
 //! # Ok::<(), desens::error::ProblemError>(())
 //! ```
 
+pub mod exact;
+
 use crate::error::ProblemError;
+use crate::friction::Mode;
+use crate::hybrid::{HybridError, HybridOptions, HybridSimulation};
 use crate::plant::{Plant, Scalar};
 use crate::problem::{Problem, ProblemBuilder};
 use crate::simulate::Trajectory;
@@ -326,6 +330,65 @@ impl crate::friction::FrictionPlant for FlexibleLink {
     fn coulomb<T: Scalar>(&self, p: &[T]) -> T {
         p[1]
     }
+    /// `c, m, L, Jm, k, n > 0` and `μr, v ≥ 0`.
+    fn validate_parameters(&self, p: &[f64]) -> Result<(), HybridError> {
+        match p.iter().enumerate().find(|&(i, &v)| {
+            let may_vanish = i == 1 || i == 7;
+            !(v > 0.0 || (may_vanish && v == 0.0))
+        }) {
+            Some((index, &value)) => Err(HybridError::InvalidParameter {
+                index,
+                value,
+                reason: "c, m, L, Jm, k, n must be positive and mu_r, v non-negative",
+            }),
+            None => Ok(()),
+        }
+    }
+    /// The input power `k n u θm'` and the viscous loss `v n² θm'²` \[W\], after the generic
+    /// `∫ F θm'` (with `F` in volts, so the Coulomb work is `k n ∫ F θm'`).
+    fn power_terms(&self) -> usize {
+        2
+    }
+    fn power<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], _friction: T, out: &mut [T]) {
+        let q = Parameters::from_slice(p);
+        let w = x[1];
+        out[0] = w * (q.k * q.n) * u[0];
+        out[1] = w * w * (q.v * q.n * q.n);
+    }
+}
+
+/// Applies an open-loop control `u(t)` on `[0, tf]` (`u = 0` after) to the real plant (exact
+/// friction with stiction, [`crate::friction::apply_plan`]) with stiffness `c` and the other
+/// parameters nominal, from rest, over `[0, tf + RESIDUAL_WINDOW]`: the evaluation of test
+/// case II. `breakpoints` are the times where `u` jumps or has kinks (`tf` is added). The
+/// outputs are `[∫ F θm', W_input, W_viscous]` ([`FlexibleLink`]'s power terms).
+pub fn apply_plan<U: Fn(f64) -> f64>(
+    c: f64,
+    tf: f64,
+    breakpoints: Vec<f64>,
+    control: U,
+) -> Result<HybridSimulation<Mode>, HybridError> {
+    let link = FlexibleLink::default();
+    let mut p = link.nominal_parameters();
+    p[0] = c;
+    let options = HybridOptions {
+        breakpoints,
+        ..HybridOptions::default()
+    };
+    let feed = |t: f64, u: &mut [f64]| u[0] = control(t);
+    crate::friction::apply_plan(&link, &p, &[0.0; 4], 0.0, tf, tf + RESIDUAL_WINDOW, feed, &options)
+}
+
+/// The peak residual vibration ([`peak_residual_vibration`]) of `control` applied by
+/// [`apply_plan`] to the plant with stiffness `c`.
+pub fn peak_residual<U: Fn(f64) -> f64>(
+    c: f64,
+    tf: f64,
+    breakpoints: Vec<f64>,
+    control: U,
+) -> Result<f64, HybridError> {
+    let sim = apply_plan(c, tf, breakpoints, control)?;
+    Ok(peak_residual_vibration(&sim.trajectory, tf, c))
 }
 
 /// Peak residual vibration `max |θm - θt| = max |Γ|/c` over `[tf, tf + 5 s]` of a simulated
