@@ -41,7 +41,7 @@
 
 use criterion::{Criterion, SamplingMode, criterion_group, criterion_main};
 use desens::cases::flexible_link::FlexibleLink;
-use desens::cases::flexible_link::exact::{self as exact_friction, ExactOptions, arc_problem};
+use desens::cases::flexible_link::exact::{self, ExactOptions, arc_problem};
 use desens::friction::plan::ModePlant;
 
 type ArcPlant = ModePlant<FlexibleLink>;
@@ -99,7 +99,7 @@ fn coarse(options: &ExactOptions) -> Solution {
 /// The problem of `exact::robust_vibration`: the free-duration forward arc,
 /// desensitized w.r.t. `c`, with `S_θm(T)` free (`exact::vibration_problem`).
 fn vibration_problem() -> Problem<ArcPlant> {
-    exact_friction::vibration_problem().expect("valid problem")
+    exact::vibration_problem().expect("valid problem")
 }
 
 /// The coarse part of `exact::robust_vibration`: the nominal plan embedded on 4
@@ -139,12 +139,12 @@ fn bench(c: &mut Criterion) {
     group.warm_up_time(Time::from_secs(1));
     group.measurement_time(Time::from_secs(4));
     group.bench_function("nominal_chain", |b| {
-        b.iter(|| black_box(exact_friction::nominal(&options).expect("solves")))
+        b.iter(|| black_box(exact::nominal(&options).expect("solves")))
     });
     group.bench_function("nominal_moving", |b| {
-        b.iter(|| black_box(exact_friction::nominal_moving(&options).expect("solves")))
+        b.iter(|| black_box(exact::nominal_moving(&options).expect("solves")))
     });
-    let moving = exact_friction::nominal_moving(&options).expect("solves");
+    let moving = exact::nominal_moving(&options).expect("solves");
     group.bench_function("nominal_free_time_from_moving", |b| {
         b.iter(|| {
             black_box(
@@ -192,7 +192,7 @@ fn bench(c: &mut Criterion) {
     group.warm_up_time(Time::from_secs(1));
     group.measurement_time(Time::from_secs(8));
     group.bench_function("robust_one_mode_forward_only", |b| {
-        b.iter(|| black_box(exact_friction::robust_one_mode(&options).expect("solves")))
+        b.iter(|| black_box(exact::robust_one_mode(&options).expect("solves")))
     });
     group.finish();
 
@@ -201,9 +201,9 @@ fn bench(c: &mut Criterion) {
     group.warm_up_time(Time::from_secs(1));
     group.measurement_time(Time::from_secs(3));
     group.bench_function("robust_vibration_chain", |b| {
-        b.iter(|| black_box(exact_friction::robust_vibration(&options).expect("solves")))
+        b.iter(|| black_box(exact::robust_vibration(&options).expect("solves")))
     });
-    let nominal = exact_friction::nominal(&options).expect("solves");
+    let nominal = exact::nominal(&options).expect("solves");
     let robust = vibration_problem();
     group.bench_function("robust_coarse", |b| {
         b.iter(|| black_box(robust_coarse(&options, &robust, &nominal.arcs[0].solution)))

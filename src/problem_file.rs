@@ -41,7 +41,8 @@
 //! knots are consistent (lengths, finite values, increasing times) before anything evaluates it.
 
 use crate::analysis::Output;
-use crate::cases::flexible_link::{self, FlexibleLink, Friction};
+use crate::cases::flexible_link::{self, FlexibleLink, SmoothedLink};
+use crate::friction::{FrictionModel, WithFriction};
 use crate::cases::mass_spring::{self, MassSpring};
 use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
 use crate::continuation::ContinuationOptions;
@@ -174,11 +175,11 @@ impl FrictionSpec {
     }
 }
 
-impl From<FrictionSpec> for Friction {
+impl From<FrictionSpec> for FrictionModel {
     fn from(f: FrictionSpec) -> Self {
         match f {
-            FrictionSpec::Tanh { eps } => Friction::Tanh { eps },
-            FrictionSpec::Sqrt { eps } => Friction::Sqrt { eps },
+            FrictionSpec::Tanh { eps } => FrictionModel::Tanh { eps },
+            FrictionSpec::Sqrt { eps } => FrictionModel::Sqrt { eps },
         }
     }
 }
@@ -772,7 +773,7 @@ pub enum CaseProblem {
     /// Test case I.
     MassSpring(Problem<MassSpring>),
     /// Test case II (smoothed friction).
-    FlexibleLink(Problem<FlexibleLink>),
+    FlexibleLink(Problem<SmoothedLink>),
     /// A plant given as equations.
     Equations(Problem<ExprPlant>),
 }
@@ -994,7 +995,9 @@ impl ProblemFile {
         let names = case.parameter_names();
         let mut values = match case {
             Case::MassSpring => MassSpring::default().nominal_parameters(),
-            Case::FlexibleLink => FlexibleLink::new(Friction::Exact).nominal_parameters(),
+            Case::FlexibleLink => {
+                crate::friction::FrictionPlant::nominal_parameters(&FlexibleLink::default())
+            }
         };
         for (name, &value) in &self.plant.parameters {
             let Some(i) = names.iter().position(|n| n == name) else {
@@ -1124,9 +1127,8 @@ impl ProblemFile {
                 Ok(CaseProblem::MassSpring(self.builder(plant).build()?))
             }
             Case::FlexibleLink => {
-                let friction: Friction = self.plant.smoothed_friction().unwrap_or_default().into();
-                friction.validate()?;
-                let plant = FlexibleLink {
+                let model: FrictionModel = self.plant.smoothed_friction().unwrap_or_default().into();
+                let link = FlexibleLink {
                     c: p[0],
                     mu_r: p[1],
                     m: p[2],
@@ -1135,8 +1137,8 @@ impl ProblemFile {
                     k: p[5],
                     n: p[6],
                     v: p[7],
-                    friction,
                 };
+                let plant = WithFriction::new(link, model)?;
                 Ok(CaseProblem::FlexibleLink(self.builder(plant).build()?))
             }
         }

@@ -17,7 +17,7 @@
 //! [`ramp_from_nominal_with`] runs steps 2 and 3 on solvers of your choice: the embedding on the
 //! nodes of one [`MultipleShooting`], the σ-steps with any [`BvpSolver`], for example a coarse
 //! [`ShootingWithJacobianIntegrator`] (loose tolerances, looser Jacobians) whose plan a solve at
-//! the full tolerances then polishes, as `exact_friction::robust_vibration` does.
+//! the full tolerances then polishes, as `cases::flexible_link::exact::robust_vibration` does.
 
 use crate::collocation::Collocation;
 use crate::continuation::{

@@ -14,11 +14,11 @@
 //!
 //! * the sensitivity ramp of the robust problem, `S(tf) = (1 - σ) S_nominal(tf)`, `σ: 0 → 1`
 //!   ([`continuation`], used by [`crate::robust`] and [`crate::range`]);
-//! * the smoothing chain of the flexible link, `ε` decreasing, in the chart `ln ε`
-//!   ([`crate::cases::smoothed_friction`]);
+//! * the smoothing chain of any friction plant, `ε` decreasing, in the chart `ln ε`
+//!   ([`crate::friction::smoothed`]);
 //! * the friction homotopies of the exact-friction planners: the sliding sign of reversed arcs
 //!   and the reversal conditions ramped together ([`crate::friction::plan::structure`],
-//!   [`crate::cases::exact_friction::robust`]).
+//!   [`crate::friction::plan::homotopy`]).
 //!
 //! [`continuation`] advances `σ` from 0 to 1 with an adaptive step: the step shrinks after a
 //! failed solve and grows after an easy success (few Newton iterations). When the step falls

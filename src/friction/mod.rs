@@ -97,6 +97,7 @@ use crate::problem::ProblemError;
 
 pub mod direct;
 pub mod plan;
+pub mod smoothed;
 
 /// A plant whose dynamics contain one Coulomb friction force with stiction.
 ///
@@ -374,54 +375,5 @@ mod tests {
         assert!(FrictionModel::Tanh { eps: 0.0 }.validate().is_err());
         assert!(FrictionModel::Sliding { sign: 1.5 }.validate().is_err());
         assert!(FrictionModel::FORWARD.validate().is_ok());
-    }
-
-    #[test]
-    fn flexible_link_modes_match_its_own_friction_models() {
-        use crate::cases::flexible_link::{FlexibleLink, Friction};
-        let link = FlexibleLink::default();
-        let p = <FlexibleLink as Plant>::nominal_parameters(&link);
-        let x = [0.2, 0.3, 0.01, -0.02];
-        let u = [1.1];
-        let pairs = [
-            (Friction::Sliding { sign: 1.0 }, FrictionModel::FORWARD),
-            (Friction::Sliding { sign: -1.0 }, FrictionModel::BACKWARD),
-            (
-                Friction::Tanh { eps: 0.1 },
-                FrictionModel::Tanh { eps: 0.1 },
-            ),
-            (
-                Friction::Sqrt { eps: 0.1 },
-                FrictionModel::Sqrt { eps: 0.1 },
-            ),
-        ];
-        for (old, new) in pairs {
-            let mut a = [0.0; 4];
-            let mut b = [0.0; 4];
-            Plant::dynamics(&FlexibleLink::new(old), 0.0, &x, &u, &p, &mut a);
-            WithFriction::new(link.clone(), new)
-                .expect("valid")
-                .dynamics(0.0, &x, &u, &p, &mut b);
-            for i in 0..4 {
-                assert!(
-                    (a[i] - b[i]).abs() <= 1e-12 * a[i].abs().max(1.0),
-                    "{old:?} {i}"
-                );
-            }
-        }
-        // Held: the motor at rest, its acceleration zero, the link swinging freely.
-        let x = [0.2, 0.0, 0.01, -0.02];
-        let mut a = [0.0; 4];
-        let mut b = [0.0; 4];
-        Plant::dynamics(&FlexibleLink::new(Friction::Held), 0.0, &x, &u, &p, &mut a);
-        WithFriction::new(link, FrictionModel::Stuck)
-            .expect("valid")
-            .dynamics(0.0, &x, &u, &p, &mut b);
-        for i in 0..4 {
-            assert!(
-                (a[i] - b[i]).abs() <= 1e-12 * a[i].abs().max(1.0),
-                "held {i}: {a:?} {b:?}"
-            );
-        }
     }
 }

@@ -449,3 +449,61 @@ fn robust_direct_plan_of_the_flexible_link_matches_its_indirect_plan() {
         "S(tf) = {s:?}"
     );
 }
+
+/// The generic ε-continuation of `friction::smoothed` on the second friction plant: the cart's
+/// smoothed nominal plans tend to its exact-friction nominal plan as ε → 0 (`J` converges like
+/// O(ε) to 0.9192676450, from below: the smoothed friction is weaker), and the plan at the
+/// smallest ε, replayed on the event-driven plant, brings the cart and payload close to rest at
+/// the target.
+#[test]
+fn smoothed_chain_of_the_cart_tends_to_its_exact_plan() {
+    use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
+    let cart = CartFriction::default();
+    let nominal_task = FrictionTask {
+        desensitize: Vec::new(),
+        ..task()
+    };
+    let targets = [0.1, 0.03, 0.01];
+    let plans = eps_continuation(
+        &cart,
+        &nominal_task,
+        SmoothingModel::Tanh,
+        &targets,
+        &SmoothedOptions::default(),
+    )
+    .expect("the chain reaches ε = 0.01");
+    let exact = plan_nominal(&cart, &task(), &PlanOptions::default())
+        .expect("exact")
+        .cost;
+    let gaps: Vec<f64> = plans.iter().map(|p| exact - p.cost()).collect();
+    for (p, g) in plans.iter().zip(&gaps) {
+        eprintln!(
+            "cart smoothed ε = {}: J = {:.10} (exact {exact:.10}, gap {g:.3e}), {} intervals",
+            p.eps,
+            p.cost(),
+            p.nodes.len() - 1
+        );
+        assert!(p.solution.boundary_residual <= 1e-8);
+    }
+    assert!(gaps.iter().all(|&g| g > 0.0), "{gaps:?}");
+    assert!(gaps[0] > gaps[1] && gaps[1] > gaps[2], "{gaps:?}");
+    // O(ε): the gap shrinks about as ε does (ratio 0.1/0.01 = 10 over the chain).
+    let order = (gaps[0] / gaps[2]).ln() / (targets[0] / targets[2]).ln();
+    assert!(order > 0.7 && order < 1.3, "observed order {order}");
+    let last = plans.last().expect("plans");
+    let options = HybridOptions::default();
+    let p = cart.nominal_parameters();
+    let sim = friction::feed_forward(
+        &cart,
+        &p,
+        &last.problem,
+        &last.solution,
+        FINAL_TIME + 1.0,
+        &options,
+    )
+    .expect("replays");
+    let end = sim.trajectory.state(FINAL_TIME);
+    let miss = (0..4).map(|i| (end[i] - TARGET[i]).abs()).fold(0.0, f64::max);
+    eprintln!("cart smoothed ε = 0.01 on the event-driven plant: |x(tf) - xf| = {miss:.3e}");
+    assert!(miss < 0.05, "{miss}");
+}

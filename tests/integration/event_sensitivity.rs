@@ -11,7 +11,7 @@ use desens::cases::flexible_link::{FlexibleLink, PARAMETER_NAMES};
 use desens::friction::{self, Mode};
 use desens::hybrid::{Cause, HybridError, HybridOptions, HybridSensitivity, HybridSimulation};
 use desens::integrate::{IntegratorOptions, Method};
-use desens::plant::Plant;
+use desens::friction::FrictionPlant;
 use nalgebra::DVector;
 
 type EventSensitivity = HybridSensitivity<Mode>;

@@ -3,11 +3,11 @@
 //! the stiction band, the energy balance with the work outputs, the mode history, and typed
 //! errors for bad input.
 
-use desens::cases::flexible_link::{FlexibleLink, Friction, peak_residual_vibration};
+use desens::cases::flexible_link::{FlexibleLink, peak_residual_vibration};
 use desens::friction::{self, Mode};
 use desens::hybrid::{HybridError, HybridOptions, HybridSimulation, Transition};
 use desens::integrate::{IntegrationError, IntegratorOptions, Method};
-use desens::plant::Plant;
+use desens::friction::FrictionPlant;
 use std::f64::consts::PI;
 
 type Simulation = HybridSimulation<Mode>;
@@ -200,7 +200,7 @@ fn motor_inside_the_stiction_band_stays_exactly_still() {
 
 /// Energy `E` at every recorded point, and the balance `E + W_c + W_v - W_in - E(0)`.
 fn energy_check(sim: &Simulation, p: &[f64]) -> (f64, f64, f64) {
-    let link = FlexibleLink::new(Friction::Exact);
+    let link = FlexibleLink::default();
     let e0 = link.energy(sim.trajectory.states[0].as_slice(), p);
     let mut max_increase = 0.0_f64;
     let mut max_imbalance = 0.0_f64;

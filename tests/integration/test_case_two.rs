@@ -12,7 +12,6 @@ use desens::hybrid::{HybridOptions, HybridSimulation};
 use desens::free_time::{Duration, free_time_problem};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
-use desens::plant::Plant;
 use desens::problem::Boundary;
 use desens::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use nalgebra::{DMatrix, DVector};
@@ -462,7 +461,7 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     let link = FlexibleLink::default();
     let es = friction::sensitivities(
         &link,
-        &link.nominal_parameters(),
+        &desens::friction::FrictionPlant::nominal_parameters(&link),
         &[0.0; 4],
         0.0,
         robust.tf,

@@ -8,7 +8,7 @@ use desens::cases::flexible_link::exact::{
 use desens::cases::flexible_link::{
     self as link_case, FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration,
 };
-use desens::cases::smoothed_friction::{SmoothedOptions, SmoothingModel, eps_continuation};
+use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
 use desens::friction::direct::{DirectArc, DirectPlan};
 use desens::friction::plan::{ArcMode, ArcSpan, HomotopyError};
 use desens::friction::{self, Mode};
@@ -431,7 +431,8 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     let targets = [0.1, 0.03, 0.01];
     let mut smoothed = Vec::new();
     match eps_continuation(
-        false,
+        &FlexibleLink::default(),
+        &exact::task(options.tf, false),
         SmoothingModel::Tanh,
         &targets,
         &SmoothedOptions::default(),
@@ -478,11 +479,14 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
             "  smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)"
         );
         let start = Instant::now();
-        let options = SmoothedOptions {
-            free_final_position: true,
+        let smoothed_options = SmoothedOptions {
+            free_components: vec![0],
             ..SmoothedOptions::default()
         };
-        match eps_continuation(true, SmoothingModel::Tanh, &targets, &options) {
+        let task = exact::task(options.tf, true);
+        let link = FlexibleLink::default();
+        let model = SmoothingModel::Tanh;
+        match eps_continuation(&link, &task, model, &targets, &smoothed_options) {
             Ok(plans) => {
                 for (plan, entry) in plans.iter().zip(smoothed.iter_mut()) {
                     let mut peaks = Vec::new();

@@ -440,7 +440,7 @@ pub(super) fn run(
             "nominal",
             nominal_cost,
             nominal,
-            "exact friction, free duration (exact_friction::nominal)".into(),
+            "exact friction, free duration (flexible_link::exact::nominal)".into(),
             json!({"planned_with": "exact friction (indirect)"}),
         )?,
         entry(
@@ -448,7 +448,7 @@ pub(super) fn run(
             "first_order",
             first_order_cost,
             first_order,
-            "S_theta_m', S_Gamma, S_Gamma' = 0 at tf (exact_friction::robust_vibration, the paper's robust plan)".into(),
+            "S_theta_m', S_Gamma, S_Gamma' = 0 at tf (flexible_link::exact::robust_vibration, the paper's robust plan)".into(),
             json!({"planned_with": "exact friction (indirect)"}),
         )?,
     ];

@@ -18,7 +18,7 @@ use desens::cases::flexible_link::{self as link_case, FlexibleLink, RESIDUAL_WIN
 use desens::friction::plan::{ArcMode, FrictionPlanError};
 use desens::error::Error;
 use desens::integrate::Method;
-use desens::plant::Plant;
+use desens::friction::FrictionPlant;
 use desens::shooting::{Nodes, ShootingOptions};
 use rayon::prelude::*;
 use serde_json::{Value, json};

@@ -5,17 +5,19 @@
 //! is `x = [θm, θm', Γ, Γ']`, the control the motor voltage `u` \[V\], and
 //!
 //! ```text
-//! θm'' = -(v/Jm) θm' - Γ/(Jm n²) + (k/(Jm n)) (u - μr σ(θm')),
+//! θm'' = -(v/Jm) θm' - Γ/(Jm n²) + (k/(Jm n)) (u - F),     F = μr sign(θm') (the friction),
 //! Γ''  = c θm'' - (c/(m L²)) Γ,
 //! L    = u²/2 + (Γ/c₀)²/2        (c₀ = the nominal stiffness, a constant of the plant),
 //! x(0) = 0, x(tf) = [π/2, 0, 0, 0], tf = 2 s.
 //! ```
 //!
-//! The friction characteristic `σ` is a [`Friction`] model: the exact `sign(θm')`, or one of two
-//! smoothings, `tanh(θm'/ε)` and `θm'/√(θm'² + ε²)`, which tend to `sign` as `ε → 0`. Only the
-//! smoothed plants can be planned by the indirect method directly: the exact one has a switching
-//! surface `θm' = 0` and, in the real plant, stiction, which [`crate::cases::stick_slip`]
-//! simulates with events.
+//! [`FlexibleLink`] is a [`FrictionPlant`]: its dynamics take the friction `F` (in volts, on the
+//! motor's input side) as an input, and the generic layer derives the rest. The real plant, with
+//! stiction, is the event-driven [`crate::friction::StickSlip`] ([`apply_plan`] evaluates a plan
+//! on it); its exact-friction plans are in [`exact`]. A smoothed model `F = μr tanh(θm'/ε)` or
+//! `μr θm'/√(θm'² + ε²)` ([`FrictionModel`]) makes it an ordinary smooth [`crate::plant::Plant`],
+//! [`SmoothedLink`], for the indirect method directly ([`problem`]) and for the ε-continuation of
+//! [`crate::friction::smoothed`].
 //!
 //! Parameters, by name, in this order: `"c"` (link stiffness 5 Nm/rad, the uncertain one),
 //! `"mu_r"` (Coulomb friction 0.5 V), `"m"` (tip mass 0.3 kg), `"L"` (link length 0.7 m),
@@ -23,9 +25,10 @@
 //! `"v"` (viscous friction 1e-3 Nm s/rad).
 //!
 //! ```
-//! use desens::cases::flexible_link::{self, Friction};
+//! use desens::cases::flexible_link;
+//! use desens::friction::FrictionModel;
 //!
-//! let robust = flexible_link::problem(true, Friction::Tanh { eps: 0.1 })?;
+//! let robust = flexible_link::problem(true, FrictionModel::Tanh { eps: 0.1 })?;
 //! assert_eq!(robust.desensitized_names(), vec!["c".to_string()]);
 //! # Ok::<(), desens::error::ProblemError>(())
 //! ```
@@ -33,151 +36,76 @@
 pub mod exact;
 
 use crate::error::ProblemError;
-use crate::friction::Mode;
+use crate::friction::{FrictionModel, FrictionPlant, Mode, WithFriction};
 use crate::hybrid::{HybridError, HybridOptions, HybridSimulation};
-use crate::plant::{Plant, Scalar};
+use crate::plant::Scalar;
 use crate::problem::{Problem, ProblemBuilder};
 use crate::simulate::Trajectory;
-
-/// The friction characteristic `σ(θm')` multiplying `μr` in the motor equation.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
-pub enum Friction {
-    /// `tanh(θm'/ε)`, smooth; `ε > 0` [rad/s].
-    Tanh {
-        /// Velocity scale `ε` of the smoothing.
-        eps: f64,
-    },
-    /// `θm'/√(θm'² + ε²)`, smooth, algebraic; `ε > 0` [rad/s].
-    Sqrt {
-        /// Velocity scale `ε` of the smoothing.
-        eps: f64,
-    },
-    /// `sign(θm')` (0 at `θm' = 0`), with derivative 0: only meaningful between events, e.g. in
-    /// a simulation that stops on `θm' = 0`. The real plant with stiction is
-    /// [`crate::cases::stick_slip`].
-    Exact,
-    /// The exact Coulomb torque on an arc where the motor slides in one direction:
-    /// `σ ≡ sign` (`+1` forward, `-1` backward). This is one mode of the exact model, smooth
-    /// inside its arc, and what a multi-arc exact-friction plan is solved with. Values inside
-    /// `(-1, 1)` scale the friction down, for a homotopy between the modes.
-    Sliding {
-        /// The direction of motion, `+1` or `-1` (in `[-1, 1]`).
-        sign: f64,
-    },
-    /// The motor held by stiction: `θm'' = 0`, so `Γ'' = -(c/(m L²)) Γ` and `u` has no effect.
-    /// The stuck mode of the exact model, for a rest arc of a multi-arc plan.
-    Held,
-}
-
-impl Friction {
-    /// `σ(w)` for the velocity `w = θm'`.
-    pub fn sigma<T: Scalar>(&self, w: T) -> T {
-        match *self {
-            Friction::Tanh { eps } => (w / eps).tanh(),
-            Friction::Sqrt { eps } => w / (w * w + eps * eps).sqrt(),
-            Friction::Exact => {
-                let r = w.re();
-                T::from(if r > 0.0 {
-                    1.0
-                } else if r < 0.0 {
-                    -1.0
-                } else {
-                    0.0
-                })
-            }
-            Friction::Sliding { sign } => T::from(sign),
-            Friction::Held => T::from(0.0),
-        }
-    }
-
-    /// Checks `ε` (finite, positive) or the sliding sign (±1).
-    pub fn validate(&self) -> Result<(), ProblemError> {
-        match *self {
-            Friction::Tanh { eps } | Friction::Sqrt { eps } if !(eps.is_finite() && eps > 0.0) => {
-                Err(ProblemError::InvalidParameter {
-                    name: "friction eps".into(),
-                    value: eps,
-                    reason: "must be finite and positive",
-                })
-            }
-            Friction::Sliding { sign } if !(sign.abs() <= 1.0) => {
-                Err(ProblemError::InvalidParameter {
-                    name: "sliding sign".into(),
-                    value: sign,
-                    reason: "must lie in [-1, 1]",
-                })
-            }
-            _ => Ok(()),
-        }
-    }
-
-    /// The smoothing scale `ε`, `None` for the exact and sliding models.
-    pub fn eps(&self) -> Option<f64> {
-        match *self {
-            Friction::Tanh { eps } | Friction::Sqrt { eps } => Some(eps),
-            Friction::Exact | Friction::Sliding { .. } | Friction::Held => None,
-        }
-    }
-}
 
 /// The flexible-link plant. The fields are the nominal parameter values; `c` is also the
 /// constant `c₀` of the running cost.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FlexibleLink {
-    /// Link stiffness `c` [Nm/rad] (nominal 5).
+    /// Link stiffness `c` \[Nm/rad\].
     pub c: f64,
-    /// Coulomb friction `μr`, as the balancing voltage \[V\] (nominal 0.5).
+    /// Coulomb friction level `μr` \[V\].
     pub mu_r: f64,
-    /// Tip mass `m` \[kg\] (nominal 0.3).
+    /// Tip mass `m` \[kg\].
     pub m: f64,
-    /// Link length `L` \[m\] (nominal 0.7).
+    /// Link length `L` \[m\].
     pub length: f64,
-    /// Motor inertia `Jm` [kg m²] (nominal 2e-4).
+    /// Motor inertia `Jm` \[kg m²\].
     pub jm: f64,
-    /// Motor constant `k` [Nm/V] (nominal 0.3).
+    /// Motor constant `k` \[Nm/V\].
     pub k: f64,
-    /// Gear ratio `n` (nominal 50).
+    /// Gear ratio `n`.
     pub n: f64,
-    /// Viscous friction `v` on the motor shaft [Nm s/rad] (nominal 1e-3).
+    /// Viscous friction `v` \[Nm s/rad\].
     pub v: f64,
-    /// Friction characteristic `σ`.
-    pub friction: Friction,
 }
 
+/// The link with a smoothed (or one exact mode's) friction: an ordinary smooth plant.
+pub type SmoothedLink = WithFriction<FlexibleLink>;
+
 impl Default for FlexibleLink {
-    /// The nominal plant of Table 1 with exact friction.
     fn default() -> Self {
-        Self::new(Friction::Exact)
+        Self {
+            c: 5.0,
+            mu_r: 0.5,
+            m: 0.3,
+            length: 0.7,
+            jm: 2e-4,
+            k: 0.3,
+            n: 50.0,
+            v: 1e-3,
+        }
     }
 }
 
-/// Parameter names, in the order of [`Plant::parameter_names`] and of every parameter vector.
+/// The parameter names, in order.
 pub const PARAMETER_NAMES: [&str; 8] = ["c", "mu_r", "m", "L", "Jm", "k", "n", "v"];
 
-/// Final time of test case II.
+/// The horizon of test case II \[s\].
 pub const FINAL_TIME: f64 = 2.0;
 
-/// Length of the window `[tf, tf + 5 s]` in which the residual vibration is measured.
+/// The window after `tf` over which the residual vibration is measured \[s\].
 pub const RESIDUAL_WINDOW: f64 = 5.0;
 
-/// The parameter vector, unpacked.
-pub(crate) struct Parameters<T> {
-    pub(crate) c: T,
-    pub(crate) mu_r: T,
-    pub(crate) m: T,
-    pub(crate) length: T,
-    pub(crate) jm: T,
-    pub(crate) k: T,
-    pub(crate) n: T,
-    pub(crate) v: T,
+/// The parameter vector by field.
+struct Parameters<T> {
+    c: T,
+    m: T,
+    length: T,
+    jm: T,
+    k: T,
+    n: T,
+    v: T,
 }
 
 impl<T: Copy> Parameters<T> {
-    /// Unpacks `p` (length 8, checked by the caller).
-    pub(crate) fn from_slice(p: &[T]) -> Self {
+    fn from_slice(p: &[T]) -> Self {
         Self {
             c: p[0],
-            mu_r: p[1],
             m: p[2],
             length: p[3],
             jm: p[4],
@@ -189,23 +117,8 @@ impl<T: Copy> Parameters<T> {
 }
 
 impl FlexibleLink {
-    /// The nominal plant of Table 1 with the friction model `friction`.
-    pub fn new(friction: Friction) -> Self {
-        Self {
-            c: 5.0,
-            mu_r: 0.5,
-            m: 0.3,
-            length: 0.7,
-            jm: 2e-4,
-            k: 0.3,
-            n: 50.0,
-            v: 1e-3,
-            friction,
-        }
-    }
-
-    /// The nominal parameter vector with some entries replaced by name, e.g.
-    /// `link.parameters_with(&[("c", 4.0)])`.
+    /// The nominal parameters with some replaced by name; an unknown name is
+    /// [`ProblemError::UnknownParameter`].
     pub fn parameters_with(&self, overrides: &[(&str, f64)]) -> Result<Vec<f64>, ProblemError> {
         let mut p = self.nominal_parameters();
         for &(name, value) in overrides {
@@ -221,9 +134,8 @@ impl FlexibleLink {
         Ok(p)
     }
 
-    /// Residual energy `E = Jm n² θm'²/2 + m L² θt'²/2 + c (θm - θt)²/2` of the state `x` with the
-    /// parameters `p` (in the order of [`PARAMETER_NAMES`]), where `θt' = θm' - Γ'/c` and
-    /// `θm - θt = Γ/c`. Generic over the scalar, so `∂E/∂c` follows by AD.
+    /// Mechanical energy `E = Jm n² θm'²/2 + m L² θt'²/2 + Γ²/(2c)` \[J\] (motor side, tip, and
+    /// spring), with `θt' = θm' - Γ'/c`. Generic over the scalar.
     pub fn energy<T: Scalar>(&self, x: &[T], p: &[T]) -> T {
         let q = Parameters::from_slice(p);
         let (w, gamma, dgamma) = (x[1], x[2], x[3]);
@@ -233,16 +145,9 @@ impl FlexibleLink {
             + q.m * q.length * q.length * tip_rate * tip_rate * half
             + gamma * gamma / q.c * half
     }
-
-    /// The motor acceleration `θm''` with the friction term `μr s` given (`s = σ(θm')`, or the
-    /// mode's sign in the event-driven simulation).
-    pub(crate) fn motor_acceleration<T: Scalar>(q: &Parameters<T>, x: &[T], u: T, s: T) -> T {
-        let (w, gamma) = (x[1], x[2]);
-        -(q.v / q.jm) * w - gamma / (q.jm * q.n * q.n) + q.k / (q.jm * q.n) * (u - q.mu_r * s)
-    }
 }
 
-impl Plant for FlexibleLink {
+impl FrictionPlant for FlexibleLink {
     fn state_names(&self) -> Vec<String> {
         vec!["θm".into(), "θm'".into(), "Γ".into(), "Γ'".into()]
     }
@@ -264,47 +169,6 @@ impl Plant for FlexibleLink {
             self.v,
         ]
     }
-    fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], dx: &mut [T]) {
-        let q = Parameters::from_slice(p);
-        let acc = if self.friction == Friction::Held {
-            T::from(0.0)
-        } else {
-            Self::motor_acceleration(&q, x, u[0], self.friction.sigma(x[1]))
-        };
-        dx[0] = x[1];
-        dx[1] = acc;
-        dx[2] = x[3];
-        dx[3] = q.c * acc - q.c / (q.m * q.length * q.length) * x[2];
-    }
-    fn running_cost<T: Scalar>(&self, _t: f64, x: &[T], u: &[T]) -> T {
-        let deflection = x[2] / self.c;
-        (u[0] * u[0] + deflection * deflection) * 0.5
-    }
-    fn control_affine(&self) -> bool {
-        true
-    }
-    fn cost_quadratic_in_control(&self) -> bool {
-        true
-    }
-}
-
-/// The flexible link as a [`crate::friction::FrictionPlant`]: the friction force is the
-/// Coulomb term `μr s` of the motor equation, in volts (the voltage that balances it), on the
-/// slip velocity `θm'`, with stiction equal to Coulomb (`μr`). The `friction` field is ignored:
-/// the friction layer picks the force.
-impl crate::friction::FrictionPlant for FlexibleLink {
-    fn state_names(&self) -> Vec<String> {
-        <Self as Plant>::state_names(self)
-    }
-    fn control_names(&self) -> Vec<String> {
-        <Self as Plant>::control_names(self)
-    }
-    fn parameter_names(&self) -> Vec<String> {
-        <Self as Plant>::parameter_names(self)
-    }
-    fn nominal_parameters(&self) -> Vec<f64> {
-        <Self as Plant>::nominal_parameters(self)
-    }
     fn dynamics<T: Scalar>(&self, _t: f64, x: &[T], u: &[T], p: &[T], friction: T, dx: &mut [T]) {
         let q = Parameters::from_slice(p);
         let (w, gamma) = (x[1], x[2]);
@@ -315,8 +179,9 @@ impl crate::friction::FrictionPlant for FlexibleLink {
         dx[2] = x[3];
         dx[3] = q.c * acc - q.c / (q.m * q.length * q.length) * x[2];
     }
-    fn running_cost<T: Scalar>(&self, t: f64, x: &[T], u: &[T]) -> T {
-        <Self as Plant>::running_cost(self, t, x, u)
+    fn running_cost<T: Scalar>(&self, _t: f64, x: &[T], u: &[T]) -> T {
+        let deflection = x[2] / self.c;
+        (u[0] * u[0] + deflection * deflection) * 0.5
     }
     fn control_affine(&self) -> bool {
         true
@@ -398,30 +263,29 @@ pub fn peak_residual_vibration(trajectory: &Trajectory, tf: f64, c: f64) -> f64 
     trajectory.peak_abs(2, tf, tf + RESIDUAL_WINDOW, 16) / c
 }
 
-/// The test-case-II problem: nominal when `robust` is false, desensitized w.r.t. `c` otherwise,
-/// with the friction model `friction`.
-///
-/// A smoothing scale `ε` that is not finite and positive is rejected as
-/// [`ProblemError::InvalidParameter`].
-pub fn problem(robust: bool, friction: Friction) -> Result<Problem<FlexibleLink>, ProblemError> {
+/// The test-case-II problem with the friction `model` (smoothed, or one exact mode): nominal
+/// when `robust` is false, desensitized w.r.t. `c` otherwise. A smoothing scale `ε` that is not
+/// finite and positive is [`ProblemError::InvalidParameter`].
+pub fn problem(robust: bool, model: FrictionModel) -> Result<Problem<SmoothedLink>, ProblemError> {
     problem_with(
-        FlexibleLink::new(friction),
+        FlexibleLink::default(),
+        model,
         FINAL_TIME,
         if robust { &["c"] } else { &[] },
     )
 }
 
-/// Test case II with a given plant, final time and desensitized parameters.
+/// Test case II with a given plant, friction model, final time and desensitized parameters.
 pub fn problem_with(
     plant: FlexibleLink,
+    model: FrictionModel,
     tf: f64,
     desensitize: &[&str],
-) -> Result<Problem<FlexibleLink>, ProblemError> {
-    plant.friction.validate()?;
-    ProblemBuilder::new(plant)
+) -> Result<Problem<SmoothedLink>, ProblemError> {
+    ProblemBuilder::new(WithFriction::new(plant, model)?)
         .horizon(0.0, tf)
         .initial_state(&[0.0, 0.0, 0.0, 0.0])
-        .final_state(&[std::f64::consts::FRAC_PI_2, 0.0, 0.0, 0.0])
+        .final_state(&exact::XF)
         .desensitize(desensitize)
         .build()
 }
@@ -429,16 +293,18 @@ pub fn problem_with(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::plant::Plant;
     use num_dual::Dual;
 
     #[test]
     fn dynamics_match_the_test_case_definition() {
-        let link = FlexibleLink::new(Friction::Exact);
+        let link = FlexibleLink::default();
         let p = link.nominal_parameters();
         let x = [0.3, 2.0, 0.7, -1.5];
         let u = 1.2;
         let mut dx = [0.0; 4];
-        link.dynamics(0.0, &x, &[u], &p, &mut dx);
+        let sliding = WithFriction::new(link, FrictionModel::FORWARD).expect("valid");
+        sliding.dynamics(0.0, &x, &[u], &p, &mut dx);
         let (jm, n, k, v, mu, c, m, l) = (2e-4, 50.0, 0.3, 1e-3, 0.5, 5.0, 0.3, 0.7);
         let acc = -(v / jm) * x[1] - x[2] / (jm * n * n) + k / (jm * n) * (u - mu);
         assert_eq!(dx[0], x[1]);
@@ -450,43 +316,57 @@ mod tests {
         let lhs = k * u;
         let rhs = jm * n * dx[1] + v * n * x[1] + k * mu + x[2] / n;
         assert!((lhs - rhs).abs() < 1e-12);
+        // held: the motor's acceleration vanishes exactly and the link swings on it
+        let held = WithFriction::new(FlexibleLink::default(), FrictionModel::Stuck).expect("ok");
+        held.dynamics(0.0, &[0.3, 0.0, 0.7, -1.5], &[u], &p, &mut dx);
+        assert_eq!(dx[1], 0.0);
+        assert!((dx[3] + c / (m * l * l) * 0.7).abs() < 1e-12);
     }
 
     #[test]
-    fn friction_models() {
-        for w in [-3.0, -0.2, 0.0, 1e-3, 0.5, 4.0] {
-            let exact = Friction::Exact.sigma(w);
-            assert_eq!(exact, if w == 0.0 { 0.0 } else { f64::signum(w) });
+    fn smoothed_models_are_the_test_case_characteristics() {
+        let p = FlexibleLink::default().nominal_parameters();
+        let (k, jm, n, mu) = (0.3, 2e-4, 50.0, 0.5);
+        for w in [-3.0, -0.2, 1e-3, 0.5, 4.0] {
             for eps in [1e-1, 1e-3] {
-                let t = Friction::Tanh { eps }.sigma(w);
-                let s = Friction::Sqrt { eps }.sigma(w);
-                assert_eq!(t, (w / eps).tanh());
-                assert_eq!(s, w / (w * w + eps * eps).sqrt());
-                assert!(t.abs() <= 1.0 && s.abs() <= 1.0);
+                for (model, sigma) in [
+                    (FrictionModel::Tanh { eps }, (w / eps).tanh()),
+                    (FrictionModel::Sqrt { eps }, w / (w * w + eps * eps).sqrt()),
+                ] {
+                    let plant = WithFriction::new(FlexibleLink::default(), model).expect("ok");
+                    let (mut a, mut b) = ([0.0; 4], [0.0; 4]);
+                    let x = [0.0, w, 0.0, 0.0];
+                    plant.dynamics(0.0, &x, &[0.0], &p, &mut a);
+                    let exact = WithFriction::new(FlexibleLink::default(), FrictionModel::FORWARD)
+                        .expect("ok");
+                    exact.dynamics(0.0, &x, &[0.0], &p, &mut b);
+                    // the friction term alone: (k/(Jm n)) μr (sign - σ)
+                    let expected = k / (jm * n) * mu * (1.0 - sigma);
+                    assert!(((a[1] - b[1]) - expected).abs() < 1e-9 * expected.abs().max(1.0));
+                }
             }
-            // exact friction has zero derivative
-            assert_eq!(Friction::Exact.sigma(Dual::new(w, 1.0)).eps, 0.0);
         }
-        // the smoothings tend to sign away from 0
-        assert!((Friction::Tanh { eps: 1e-3 }.sigma(0.1_f64) - 1.0).abs() < 1e-12);
-        assert!((Friction::Sqrt { eps: 1e-3 }.sigma(-0.1_f64) + 1.0).abs() < 1e-4);
+        assert!(problem(false, FrictionModel::Tanh { eps: 0.0 }).is_err());
+        assert!(problem(false, FrictionModel::Sqrt { eps: f64::NAN }).is_err());
     }
 
     #[test]
     fn energy_rate_is_input_power_minus_dissipation() {
         // dE/dt = k n u θm' - v n² θm'² - k n μr σ(θm') θm', checked with a dual number along f.
-        let link = FlexibleLink::new(Friction::Tanh { eps: 0.05 });
-        let p = link.parameters_with(&[("c", 3.7)]).expect("c");
+        let eps = 0.05;
+        let link = WithFriction::new(FlexibleLink::default(), FrictionModel::Tanh { eps })
+            .expect("valid");
+        let p = link.plant.parameters_with(&[("c", 3.7)]).expect("c");
         let x = [0.4, -1.3, 0.9, 2.2];
         let u = 0.8;
         let mut dx = [0.0; 4];
         link.dynamics(0.0, &x, &[u], &p, &mut dx);
         let xd: Vec<Dual<f64>> = x.iter().zip(&dx).map(|(&a, &b)| Dual::new(a, b)).collect();
         let pd: Vec<Dual<f64>> = p.iter().map(|&a| Dual::from_re(a)).collect();
-        let rate = link.energy(&xd, &pd).eps;
+        let rate = link.plant.energy(&xd, &pd).eps;
         let (k, n, v, mu) = (0.3, 50.0, 1e-3, 0.5);
         let w = x[1];
-        let expected = k * n * u * w - v * n * n * w * w - k * n * mu * link.friction.sigma(w) * w;
+        let expected = k * n * u * w - v * n * n * w * w - k * n * mu * (w / eps).tanh() * w;
         assert!(
             (rate - expected).abs() < 1e-12 * expected.abs(),
             "{rate} vs {expected}"
@@ -495,21 +375,19 @@ mod tests {
 
     #[test]
     fn cost_uses_the_nominal_stiffness() {
-        let link = FlexibleLink::new(Friction::Exact);
+        let link = FlexibleLink::default();
         let l = link.running_cost(0.0, &[0.0, 0.0, 2.5, 0.0], &[2.0]);
         assert_eq!(l, 0.5 * 4.0 + 0.5 * 0.25);
     }
 
     #[test]
     fn problems_build_and_parameters_are_named() {
-        let p = problem(false, Friction::Tanh { eps: 0.1 }).expect("nominal");
+        let p = problem(false, FrictionModel::Tanh { eps: 0.1 }).expect("nominal");
         assert!(p.desensitized_names().is_empty());
         assert_eq!(p.tf(), FINAL_TIME);
-        let r = problem(true, Friction::Sqrt { eps: 0.1 }).expect("robust");
+        let r = problem(true, FrictionModel::Sqrt { eps: 0.1 }).expect("robust");
         assert_eq!(r.desensitized_names(), vec!["c".to_string()]);
         assert_eq!(r.dimension(), 2 * 8);
-        assert!(problem(false, Friction::Tanh { eps: 0.0 }).is_err());
-        assert!(problem(false, Friction::Sqrt { eps: f64::NAN }).is_err());
         let link = FlexibleLink::default();
         assert_eq!(link.parameter_names(), PARAMETER_NAMES.map(String::from));
         assert_eq!(

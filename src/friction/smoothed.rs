@@ -1,8 +1,10 @@
-//! Smoothed-friction plans of test case II at small `ε`, by continuation in `ln ε`.
+//! Smoothed-friction plans of any [`FrictionPlant`] at small `ε`, by continuation in `ln ε`.
 //!
-//! The flexible link of [`crate::cases::flexible_link`] with a smoothed Coulomb friction
-//! `μr σ(θm')`, `σ = tanh(θm'/ε)` or `θm'/√(θm'² + ε²)`, is easy to plan for `ε ≳ 1` and hopeless
-//! from the default guess for `ε ≤ 0.1`. [`eps_continuation`] gets there as follows:
+//! A friction plant with a smoothed Coulomb force `F = Fc σ(w)`, `σ = tanh(w/ε)` or
+//! `w/√(w² + ε²)` of the slip velocity `w` ([`FrictionModel::Tanh`], [`FrictionModel::Sqrt`]), is
+//! an ordinary smooth plant ([`WithFriction`]). It is easy to plan for a large `ε` and hopeless
+//! from the default guess for a small one. [`eps_continuation`] gets there as follows (the
+//! numbers are those of the flexible link of [`crate::cases::flexible_link`], test case II):
 //!
 //! 1. solve at `start_eps` (default 10, friction almost viscous) from the default guess; for a
 //!    robust chain, ramp the sensitivity constraint in there with
@@ -15,16 +17,16 @@
 //!
 //! # Why: stiffness where the motor is near rest
 //!
-//! Linearising the motor equation, a perturbation of `θm'` decays at the *friction rate*
-//! `r(θm') = (k μr / (Jm n)) σ'(θm')` ([`friction_rate`]); for tanh, `r(0) = 15/ε` s⁻¹ (1500 s⁻¹
-//! at `ε = 0.01`). Where `|θm'| ≫ ε` the rate vanishes, but where the motor is near rest it
+//! Linearising the slip equation, a perturbation of `w` decays at the *friction rate*
+//! `r(w) = |∂f_w/∂F| Fc σ'(w)` ([`friction_rate`], by AD); for the link's motor
+//! `r(θm') = (k μr / (Jm n)) σ'(θm')` and, for tanh, `r(0) = 15/ε` s⁻¹ (1500 s⁻¹ at `ε = 0.01`). Where `|θm'| ≫ ε` the rate vanishes, but where the motor is near rest it
 //! dominates every other rate of the plant (viscous `v/Jm = 5`, link `≈ 6.6` rad/s). The
 //! Hamiltonian system carries the pair `±r`: the costate `λ_θm'` grows at `r` where the state
 //! decays. A shooting interval of length `h` inside a near-rest arc therefore has a transition
 //! matrix of size `e^{r h}`, `e^{75}` for `h = 0.05 s` at `ε = 0.01`: Newton cannot work with it.
 //! The plans of this problem have long near-rest arcs (about 0.44 s at the start and 0.34 s at
 //! the end, see below), so uniform nodes fail. [`adaptive_nodes`] equidistributes
-//! `r_base + r(θm'(t))` with `θm'` from the predictor, at most `interval_budget` (default 4) per
+//! `r_base + r(w(t))` with `w` from the predictor, at most `interval_budget` (default 4) per
 //! interval, with `r_base` such that there are never fewer than `base_intervals` (default 40).
 //! At `ε = 0.1, 0.03, 0.01` this gives about 70, 140 and 330 intervals, most of them in the
 //! near-rest arcs. An explicit integrator (tsit45) is the right one: the growing mode needs the
@@ -41,7 +43,7 @@
 //! rejecting the noisy full steps and crawls (30 damped iterations where undamped Newton takes
 //! 8–12). A failed step is simply retried with a smaller `ε` step, which is the globalisation.
 //!
-//! # What the plans look like (tanh)
+//! # What the link's plans look like (tanh)
 //!
 //! | ε | nominal J | shooting intervals |
 //! |---|---|---|
@@ -61,7 +63,7 @@
 //!
 //! # Robust plans: folds near ε ≈ 0.7–0.85
 //!
-//! The robust plans (desensitized w.r.t. `c`) take the same chain after a σ-ramp at
+//! The link's robust plans (desensitized w.r.t. `c`) take the same chain after a σ-ramp at
 //! `robust_start_eps`, but do not reach `ε ≤ 0.1`: every branch found folds.
 //!
 //! * Starting at ε = 3 (the default: σ-ramp J = 0.177134), the chain gives J = 0.223159 at
@@ -77,45 +79,49 @@
 //! not do; [`SmoothedError::Stalled`] returns the last good plan.
 //!
 //! ```no_run
-//! use desens::cases::smoothed_friction::{SmoothedOptions, SmoothingModel, eps_continuation};
+//! use desens::cases::flexible_link::{FINAL_TIME, FlexibleLink, exact};
+//! use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
 //!
-//! let plans = eps_continuation(false, SmoothingModel::Tanh, &[0.1, 0.03, 0.01],
-//!     &SmoothedOptions::default())?;
+//! let task = exact::task(FINAL_TIME, false);
+//! let plans = eps_continuation(&FlexibleLink::default(), &task, SmoothingModel::Tanh,
+//!     &[0.1, 0.03, 0.01], &SmoothedOptions::default())
+//!     .map_err(|e| e.to_string())?;
 //! for p in &plans {
 //!     assert!(p.solution.boundary_residual <= 1e-8);
 //!     println!("ε = {}: J = {:.7}", p.eps, p.cost());
 //! }
-//! # Ok::<(), desens::cases::smoothed_friction::SmoothedError>(())
+//! # Ok::<(), String>(())
 //! ```
 
-use crate::cases::flexible_link::{self, FlexibleLink, Friction};
 use crate::continuation::{
     Attempt, Driver, DriverSettings, Homotopy, Predictor, StepFailure, StepRule, Stop, secant,
 };
 use crate::error::{Error, ProblemError};
+use crate::friction::plan::FrictionTask;
+use crate::friction::{FrictionModel, FrictionPlant, WithFriction, friction_force};
 use crate::integrate::IntegratorOptions;
 use crate::nonlinear::NonlinearOptions;
-use crate::problem::Problem;
+use crate::problem::{Boundary, Problem, ProblemBuilder};
 use crate::robust::{RobustOptions, ramp_from_nominal};
 use crate::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
-use num_dual::Dual64;
+use num_dual::{Dual, Dual64};
 
-/// Which smoothing of `sign(θm')` the plans use.
+/// Which smoothing of `sign(w)` the plans use.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum SmoothingModel {
-    /// `tanh(θm'/ε)` ([`Friction::Tanh`]).
+    /// `tanh(w/ε)` ([`FrictionModel::Tanh`]).
     Tanh,
-    /// `θm'/√(θm'² + ε²)` ([`Friction::Sqrt`]).
+    /// `w/√(w² + ε²)` ([`FrictionModel::Sqrt`]).
     Sqrt,
 }
 
 impl SmoothingModel {
-    /// The friction characteristic of this model at the scale `eps`.
-    pub fn friction(self, eps: f64) -> Friction {
+    /// The friction model of this smoothing at the scale `eps`.
+    pub fn friction(self, eps: f64) -> FrictionModel {
         match self {
-            SmoothingModel::Tanh => Friction::Tanh { eps },
-            SmoothingModel::Sqrt => Friction::Sqrt { eps },
+            SmoothingModel::Tanh => FrictionModel::Tanh { eps },
+            SmoothingModel::Sqrt => FrictionModel::Sqrt { eps },
         }
     }
 }
@@ -129,7 +135,7 @@ pub struct SmoothedOptions {
     /// The `ε` at which a robust chain starts: nominal solve, then the σ-ramp of `S(tf)`
     /// (default 3, see the module docs for why not 10).
     pub robust_start_eps: f64,
-    /// Uniform shooting intervals the mesh never goes below (default 40, i.e. 0.05 s).
+    /// Uniform shooting intervals the mesh never goes below (default 40; 0.05 s for the link).
     pub base_intervals: usize,
     /// Growth exponent allowed per shooting interval: `∫ r dt` over one interval, `r` the
     /// friction rate of [`friction_rate`] (default 4, a growth of `e⁴ ≈ 55`).
@@ -160,10 +166,10 @@ pub struct SmoothedOptions {
     pub max_steps: usize,
     /// The σ-ramp of `S(tf)` at `start_eps` of a robust chain (default: the driver's defaults).
     pub robust_ramp: RobustOptions,
-    /// Leave `S_θm(tf)` free in a robust chain, so that only the residual vibration
-    /// (`S_θm'`, `S_Γ`, `S_Γ'`) is desensitized, as in
-    /// [`crate::cases::exact_friction::robust_vibration`] (default false: `S(tf) = 0`).
-    pub free_final_position: bool,
+    /// State components whose sensitivities `S_i(tf)` a robust chain leaves free (default
+    /// none: `S(tf) = 0`). The link's vibration-only plans leave `S_θm` free (`vec![0]`), as
+    /// [`crate::cases::flexible_link::exact::robust_vibration`] does.
+    pub free_components: Vec<usize>,
 }
 
 impl Default for SmoothedOptions {
@@ -197,7 +203,7 @@ impl Default for SmoothedOptions {
             easy_iterations: 8,
             max_steps: 200,
             robust_ramp: RobustOptions::default(),
-            free_final_position: false,
+            free_components: Vec::new(),
         }
     }
 }
@@ -205,9 +211,9 @@ impl Default for SmoothedOptions {
 impl SmoothedOptions {
     /// Checks the options of the `ε` chain (the integrator and Newton options are checked by
     /// the shooting solver).
-    pub fn validate(&self) -> Result<(), SmoothedError> {
+    pub fn validate(&self) -> Result<(), InvalidInput> {
         let bad = |name, value: f64, reason| {
-            Err(SmoothedError::InvalidInput {
+            Err(InvalidInput {
                 name,
                 value,
                 reason,
@@ -276,15 +282,15 @@ pub struct EpsStep {
 
 /// A converged smoothed-friction plan at one `ε`.
 #[derive(Clone, Debug)]
-pub struct SmoothedPlan {
-    /// The smoothing scale `ε` [rad/s].
+pub struct SmoothedPlan<P: FrictionPlant> {
+    /// The smoothing scale `ε` (units of the slip velocity).
     pub eps: f64,
     /// The friction model, `model.friction(eps)`.
-    pub friction: Friction,
-    /// The converged solution (nominal, or desensitized w.r.t. `c`).
+    pub friction: FrictionModel,
+    /// The converged solution (nominal, or desensitized w.r.t. the task's parameters).
     pub solution: Solution,
     /// The problem it solves.
-    pub problem: Problem<FlexibleLink>,
+    pub problem: Problem<WithFriction<P>>,
     /// The shooting nodes it was solved on.
     pub nodes: Vec<f64>,
     /// Newton iterations of the final solve at this `ε` (for the start of a robust chain, of
@@ -296,32 +302,37 @@ pub struct SmoothedPlan {
     pub counters: SolveCounters,
 }
 
-impl SmoothedPlan {
+impl<P: FrictionPlant> SmoothedPlan<P> {
     /// The cost `J`.
     pub fn cost(&self) -> f64 {
         self.solution.cost
     }
 
-    /// The optimal control `u*(t)` \[V\].
-    pub fn control(&self, t: f64) -> Result<f64, crate::pmp::PmpError> {
-        Ok(self.solution.control(&self.problem, t)?[0])
+    /// The optimal control `u*(t)`.
+    pub fn control(&self, t: f64) -> Result<nalgebra::DVector<f64>, crate::pmp::PmpError> {
+        self.solution.control(&self.problem, t)
     }
+}
+
+/// A target or an option of [`eps_continuation`] out of range.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("invalid smoothed-friction input {name} = {value}: {reason}")]
+pub struct InvalidInput {
+    /// What is wrong.
+    pub name: &'static str,
+    /// Its value.
+    pub value: f64,
+    /// Why.
+    pub reason: &'static str,
 }
 
 /// Errors of [`eps_continuation`].
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
-pub enum SmoothedError {
+pub enum SmoothedError<P: FrictionPlant + std::fmt::Debug> {
     /// A target or an option is out of range.
-    #[error("invalid smoothed-friction input {name} = {value}: {reason}")]
-    InvalidInput {
-        /// What is wrong.
-        name: &'static str,
-        /// Its value.
-        value: f64,
-        /// Why.
-        reason: &'static str,
-    },
+    #[error(transparent)]
+    InvalidInput(#[from] InvalidInput),
     /// Building a problem failed.
     #[error(transparent)]
     Problem(#[from] ProblemError),
@@ -348,9 +359,9 @@ pub enum SmoothedError {
         /// Why the last attempt failed.
         last_failure: StepFailure,
         /// The last converged plan.
-        last_good: Box<SmoothedPlan>,
+        last_good: Box<SmoothedPlan<P>>,
         /// The plans at the targets already reached.
-        reached: Vec<SmoothedPlan>,
+        reached: Vec<SmoothedPlan<P>>,
     },
     /// `max_steps` attempts were used up. Carries the last converged plan and the plans at the
     /// targets already reached.
@@ -359,15 +370,15 @@ pub enum SmoothedError {
         /// The limit.
         max_steps: usize,
         /// The last converged plan.
-        last_good: Box<SmoothedPlan>,
+        last_good: Box<SmoothedPlan<P>>,
         /// The plans at the targets already reached.
-        reached: Vec<SmoothedPlan>,
+        reached: Vec<SmoothedPlan<P>>,
     },
 }
 
-impl SmoothedError {
+impl<P: FrictionPlant + std::fmt::Debug> SmoothedError<P> {
     /// The last converged plan, when the chain got past its start.
-    pub fn last_good(&self) -> Option<&SmoothedPlan> {
+    pub fn last_good(&self) -> Option<&SmoothedPlan<P>> {
         match self {
             SmoothedError::Stalled { last_good, .. }
             | SmoothedError::TooManySteps { last_good, .. } => Some(last_good),
@@ -376,7 +387,7 @@ impl SmoothedError {
     }
 
     /// The plans at the targets reached before the failure (empty when none was).
-    pub fn reached(&self) -> &[SmoothedPlan] {
+    pub fn reached(&self) -> &[SmoothedPlan<P>] {
         match self {
             SmoothedError::Stalled { reached, .. }
             | SmoothedError::TooManySteps { reached, .. } => reached,
@@ -385,21 +396,37 @@ impl SmoothedError {
     }
 }
 
-/// The friction rate `r(w) = (k μr / (Jm n)) |σ'(w)|` [1/s] of `link` at the motor velocity `w`:
-/// the rate at which the friction term damps a perturbation of `θm'` (and the costate `λ_θm'`
-/// amplifies one). For tanh, `r(0) = 15/ε` with the nominal parameters.
-pub fn friction_rate(link: &FlexibleLink, w: f64) -> f64 {
-    let slope = link.friction.sigma(Dual64::new(w, 1.0)).eps;
-    (link.k * link.mu_r / (link.jm * link.n) * slope).abs()
+/// The friction rate `r = |∂f_w/∂F · ∂F/∂w|` \[1/time\] of `plant` with the friction `model`
+/// at the state `x` (the control zero, the nominal parameters), both factors by forward-mode AD:
+/// the rate at which the friction term damps a perturbation of the slip velocity `w` (and the
+/// costate `λ_w` amplifies one). For the flexible link, `(k μr / (Jm n)) |σ'(θm')|`, and for tanh
+/// `r(0) = 15/ε`.
+pub fn friction_rate<P: FrictionPlant>(plant: &P, model: FrictionModel, x: &[f64]) -> f64 {
+    let w = plant.slip_velocity();
+    let p = plant.nominal_parameters();
+    let u = vec![0.0; plant.controls()];
+    let lift = |v: &[f64]| -> Vec<Dual64> { v.iter().map(|&a| Dual64::from_re(a)).collect() };
+    // ∂F/∂w along the slip velocity.
+    let xd: Vec<Dual64> = x
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| Dual64::new(v, if i == w { 1.0 } else { 0.0 }))
+        .collect();
+    let slope = friction_force(plant, model, 0.0, &xd, &lift(&u), &lift(&p)).eps;
+    // ∂f_w/∂F at that force.
+    let f: f64 = friction_force(plant, model, 0.0, x, &u, &p);
+    let mut dx = vec![Dual64::from_re(0.0); x.len()];
+    plant.dynamics(0.0, &lift(x), &lift(&u), &lift(&p), Dual::new(f, 1.0), &mut dx);
+    (dx[w].eps * slope).abs()
 }
 
-/// Shooting nodes on the horizon of `problem` that equidistribute `r_base + r(θm'(t))`
-/// ([`friction_rate`] of the problem's plant, `θm'` from `guess`), with
+/// Shooting nodes on the horizon of `problem` that equidistribute `r_base + r(x(t))`
+/// ([`friction_rate`] of the problem's plant and friction model, `x` from `guess`), with
 /// `r_base = budget · base_intervals / (tf - t0)`: `⌈∫ (r_base + r) dt / budget⌉` intervals,
 /// clamped to `[base_intervals, max_intervals]` (the budget per interval is exceeded when the
 /// upper clamp bites). The integral is evaluated by the trapezoidal rule on 8000 points.
-pub fn adaptive_nodes(
-    problem: &Problem<FlexibleLink>,
+pub fn adaptive_nodes<P: FrictionPlant>(
+    problem: &Problem<WithFriction<P>>,
     guess: &Guess,
     base_intervals: usize,
     budget: f64,
@@ -407,13 +434,14 @@ pub fn adaptive_nodes(
 ) -> Vec<f64> {
     const FINE: usize = 8000;
     let (t0, tf) = (problem.t0(), problem.tf());
-    let link = problem.plant();
+    let plant = problem.plant();
+    let n = plant.plant.states();
     let base_intervals = base_intervals.max(1);
     let base = budget * base_intervals as f64 / (tf - t0);
     let h = (tf - t0) / FINE as f64;
     let rate = |t: f64| {
-        let w = guess.at(problem, t)[1];
-        let r = friction_rate(link, w);
+        let y = guess.at(problem, t);
+        let r = friction_rate(&plant.plant, plant.model, &y.as_slice()[..n]);
         base + if r.is_finite() { r } else { 0.0 }
     };
     let mut cumulative = Vec::with_capacity(FINE + 1);
@@ -468,34 +496,54 @@ fn solver_on(
     })
 }
 
-/// One solve at `eps` from `guess`, on nodes adapted to the guess.
-/// The problem of one step of a chain, with the chain's sensitivity conditions.
-fn chain_problem(
+/// The smoothed problem of `task` with the friction `model`, desensitized when `robust`, with
+/// the chain's free sensitivity components.
+fn chain_problem<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
     robust: bool,
-    friction: Friction,
+    friction: FrictionModel,
     options: &SmoothedOptions,
-) -> Result<Problem<FlexibleLink>, crate::error::ProblemError> {
-    let mut problem = flexible_link::problem(robust, friction)?;
-    if robust && options.free_final_position {
-        use crate::problem::Boundary;
-        problem.set_sensitivity_conditions(&[
-            Boundary::Free,
-            Boundary::Fixed(0.0),
-            Boundary::Fixed(0.0),
-            Boundary::Fixed(0.0),
-        ])?;
+) -> Result<Problem<WithFriction<P>>, crate::error::ProblemError> {
+    let names: Vec<&str> = if robust {
+        task.desensitize.iter().map(String::as_str).collect()
+    } else {
+        Vec::new()
+    };
+    let mut problem = ProblemBuilder::new(WithFriction::new(plant.clone(), friction)?)
+        .horizon(0.0, task.tf)
+        .initial_state(&task.x0)
+        .final_state(&task.xf)
+        .desensitize(&names)
+        .build()?;
+    if robust && !options.free_components.is_empty() {
+        let n = task.xf.len();
+        let conditions: Vec<Boundary> = (0..n * names.len())
+            .map(|k| {
+                if options.free_components.contains(&(k % n)) {
+                    Boundary::Free
+                } else {
+                    Boundary::Fixed(0.0)
+                }
+            })
+            .collect();
+        problem.set_sensitivity_conditions(&conditions)?;
     }
     Ok(problem)
 }
 
-fn solve_at(
+/// One solve at `eps` from `guess`, on nodes adapted to the guess.
+#[allow(clippy::too_many_arguments)]
+fn solve_at<P: FrictionPlant + Clone>(
+    plant: &P,
+    task: &FrictionTask,
     robust: bool,
     model: SmoothingModel,
     eps: f64,
     guess: &Guess,
     options: &SmoothedOptions,
-) -> Result<(Problem<FlexibleLink>, Vec<f64>, Solution), Error> {
-    let problem = chain_problem(robust, model.friction(eps), options)?;
+) -> Result<(Problem<WithFriction<P>>, Vec<f64>, Solution), Error> {
+    let problem = chain_problem(plant, task, robust, model.friction(eps), options)?;
     let nodes = adaptive_nodes(
         &problem,
         guess,
@@ -509,11 +557,13 @@ fn solve_at(
 }
 
 /// The plan at `start_eps`: nominal from the default guess, then for a robust chain the σ-ramp.
-fn start(
+fn start<P: FrictionPlant + Clone + std::fmt::Debug>(
+    plant: &P,
+    task: &FrictionTask,
     robust: bool,
     model: SmoothingModel,
     options: &SmoothedOptions,
-) -> Result<SmoothedPlan, SmoothedError> {
+) -> Result<SmoothedPlan<P>, SmoothedError<P>> {
     let eps = if robust {
         options.robust_start_eps
     } else {
@@ -523,7 +573,7 @@ fn start(
         eps,
         source: Box::new(e),
     };
-    let nominal = flexible_link::problem(false, model.friction(eps))?;
+    let nominal = chain_problem(plant, task, false, model.friction(eps), options)?;
     let nodes = adaptive_nodes(
         &nominal,
         &Guess::Default,
@@ -556,7 +606,7 @@ fn start(
             path: Vec::new(),
         });
     }
-    let problem = chain_problem(true, friction, options)?;
+    let problem = chain_problem(plant, task, true, friction, options)?;
     let plan =
         ramp_from_nominal(&problem, solution, &solver, &options.robust_ramp).map_err(fail)?;
     Ok(SmoothedPlan {
@@ -571,10 +621,10 @@ fn start(
     })
 }
 
-/// Computes the smoothed-friction plans of test case II (nominal, or desensitized w.r.t. the
-/// stiffness `c` when `robust`) at every `ε` of `targets`, by continuation in `ln ε` from
-/// `options.start_eps` (`options.robust_start_eps` when `robust`) as described in the module
-/// docs. `targets` must be finite, positive, strictly decreasing and at most the start `ε`; one plan per target is returned, in the same
+/// Computes the smoothed-friction plans of `plant` for `task` (nominal, or desensitized w.r.t.
+/// [`FrictionTask::desensitize`] when that is not empty: a robust chain) at every `ε` of
+/// `targets`, by continuation in `ln ε` from `options.start_eps` (`options.robust_start_eps`
+/// for a robust chain) as described in the module docs. `targets` must be finite, positive, strictly decreasing and at most the start `ε`; one plan per target is returned, in the same
 /// order, each converged (`‖R‖∞ ≤ options.nonlinear.tolerance`, so its boundary residual is at
 /// most that too).
 ///
@@ -583,13 +633,15 @@ fn start(
 /// [`SmoothedError::InvalidInput`] for bad targets or options, [`SmoothedError::Start`] when the
 /// solve at the start `ε` fails, and [`SmoothedError::Stalled`] / [`SmoothedError::TooManySteps`]
 /// (with the last good plan and the plans already reached) when the continuation gets stuck.
-pub fn eps_continuation(
-    robust: bool,
+pub fn eps_continuation<P: FrictionPlant + Clone + std::fmt::Debug>(
+    plant: &P,
+    task: &FrictionTask,
     model: SmoothingModel,
     targets: &[f64],
     options: &SmoothedOptions,
-) -> Result<Vec<SmoothedPlan>, SmoothedError> {
+) -> Result<Vec<SmoothedPlan<P>>, SmoothedError<P>> {
     options.validate()?;
+    let robust = !task.desensitize.is_empty();
     let mut last = if robust {
         options.robust_start_eps
     } else {
@@ -598,16 +650,19 @@ pub fn eps_continuation(
     for (i, &t) in targets.iter().enumerate() {
         let ok = t.is_finite() && t > 0.0 && if i == 0 { t <= last } else { t < last };
         if !ok {
-            return Err(SmoothedError::InvalidInput {
+            return Err(InvalidInput {
                 name: "target eps",
                 value: t,
                 reason: "targets must be finite, positive, strictly decreasing and at most the start eps",
-            });
+            }
+            .into());
         }
         last = t;
     }
-    let current = start(robust, model, options)?;
+    let current = start(plant, task, robust, model, options)?;
     let chain = EpsChain {
+        plant,
+        task,
         robust,
         model,
         options,
@@ -664,7 +719,9 @@ pub fn eps_continuation(
 
 /// The `ε` chain as a [`Homotopy`] in the chart `ln ε`: every solve on nodes adapted to its
 /// predictor, the work of the whole chain counted.
-struct EpsChain<'a> {
+struct EpsChain<'a, P: FrictionPlant> {
+    plant: &'a P,
+    task: &'a FrictionTask,
     robust: bool,
     model: SmoothingModel,
     options: &'a SmoothedOptions,
@@ -673,8 +730,8 @@ struct EpsChain<'a> {
     path: Vec<EpsStep>,
 }
 
-impl Homotopy for EpsChain<'_> {
-    type Point = SmoothedPlan;
+impl<P: FrictionPlant + Clone> Homotopy for EpsChain<'_, P> {
+    type Point = SmoothedPlan<P>;
     type Error = Error;
 
     fn parameter(&self) -> &'static str {
@@ -692,9 +749,10 @@ impl Homotopy for EpsChain<'_> {
     fn solve(
         &mut self,
         eps: f64,
-        predictor: Predictor<'_, SmoothedPlan>,
-    ) -> Result<SmoothedPlan, Error> {
+        predictor: Predictor<'_, SmoothedPlan<P>>,
+    ) -> Result<SmoothedPlan<P>, Error> {
         self.counters.continuation_steps += 1;
+        let (plant, task) = (self.plant, self.task);
         let (robust, model, options) = (self.robust, self.model, self.options);
         let (problem, nodes, solution) = match predictor {
             Predictor::Secant {
@@ -703,9 +761,11 @@ impl Homotopy for EpsChain<'_> {
                 ratio,
             } => {
                 let guess = secant(&current.solution, &previous.solution, ratio);
-                solve_at(robust, model, eps, &Guess::Function(&guess), options)?
+                solve_at(plant, task, robust, model, eps, &Guess::Function(&guess), options)?
             }
             Predictor::Last(current) => solve_at(
+                plant,
+                task,
                 robust,
                 model,
                 eps,
@@ -735,7 +795,7 @@ impl Homotopy for EpsChain<'_> {
         })
     }
 
-    fn assess(&self, plan: &SmoothedPlan) -> Attempt {
+    fn assess(&self, plan: &SmoothedPlan<P>) -> Attempt {
         Attempt {
             converged: plan.solution.converged(),
             iterations: plan.iterations,
@@ -748,6 +808,16 @@ impl Homotopy for EpsChain<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cases::flexible_link::{self, FINAL_TIME, FlexibleLink, exact};
+
+    fn link_chain(
+        robust: bool,
+        targets: &[f64],
+        options: &SmoothedOptions,
+    ) -> Result<Vec<SmoothedPlan<FlexibleLink>>, SmoothedError<FlexibleLink>> {
+        let task = exact::task(FINAL_TIME, robust);
+        eps_continuation(&FlexibleLink::default(), &task, SmoothingModel::Tanh, targets, options)
+    }
 
     /// `J` of the nominal tanh plans computed independently: 40 uniform shooting intervals,
     /// `rtol = atol = 1e-10`, damped (error-oriented) Newton, a different ε path from ε = 10.
@@ -756,16 +826,10 @@ mod tests {
 
     #[test]
     fn nominal_tanh_chain_reaches_eps_0_1_with_the_independent_cost() {
-        let plans = eps_continuation(
-            false,
-            SmoothingModel::Tanh,
-            &[1.0, 0.1],
-            &Default::default(),
-        )
-        .expect("converges");
+        let plans = link_chain(false, &[1.0, 0.1], &Default::default()).expect("converges");
         assert_eq!(plans.len(), 2);
         assert_eq!(plans[1].eps, 0.1);
-        assert_eq!(plans[1].friction, Friction::Tanh { eps: 0.1 });
+        assert_eq!(plans[1].friction, FrictionModel::Tanh { eps: 0.1 });
         for (plan, j) in plans.iter().zip([J_NOMINAL_TANH_1, J_NOMINAL_TANH_0_1]) {
             assert!(plan.solution.converged());
             assert!(plan.solution.boundary_residual <= 1e-8);
@@ -783,7 +847,7 @@ mod tests {
         for t in [0.2, 1.9] {
             let w = p.solution.state(t)[1];
             assert!(w > 0.0 && w < 0.1 * p.eps, "θm'({t}) = {w}");
-            let u = p.control(t).expect("u");
+            let u = p.control(t).expect("u")[0];
             assert!(u > 0.0 && u < p.eps, "u({t}) = {u}");
         }
         assert!(p.solution.state(1.0)[1] > 1.4);
@@ -819,8 +883,7 @@ mod tests {
             robust_start_eps: 10.0,
             ..Default::default()
         };
-        let plans =
-            eps_continuation(true, SmoothingModel::Tanh, &[10.0], &options).expect("converges");
+        let plans = link_chain(true, &[10.0], &options).expect("converges");
         let plan = &plans[0];
         assert!(plan.solution.boundary_residual <= 1e-8);
         assert_eq!(plan.problem.desensitized_names(), vec!["c".to_string()]);
@@ -837,7 +900,8 @@ mod tests {
 
     #[test]
     fn adaptive_nodes_equidistribute_the_friction_rate() {
-        let problem = flexible_link::problem(false, Friction::Tanh { eps: 0.01 }).expect("valid");
+        let model = FrictionModel::Tanh { eps: 0.01 };
+        let problem = flexible_link::problem(false, model).expect("valid");
         // At rest on [0, 1), moving fast on [1, 2]: the friction rate is 15/ε = 1500 1/s on the
         // first half, 0 on the second.
         let guess = |t: f64| {
@@ -845,9 +909,10 @@ mod tests {
             y[1] = if t < 1.0 { 0.0 } else { 1.0 };
             y
         };
-        let link = problem.plant();
-        assert!((friction_rate(link, 0.0) - 1500.0).abs() < 1e-9);
-        assert!(friction_rate(link, 1.0) < 1e-30);
+        let link = FlexibleLink::default();
+        let at = |w: f64| [0.0, w, 0.0, 0.0];
+        assert!((friction_rate(&link, model, &at(0.0)) - 1500.0).abs() < 1e-9);
+        assert!(friction_rate(&link, model, &at(1.0)) < 1e-30);
         let nodes = adaptive_nodes(&problem, &Guess::Function(&guess), 40, 4.0, 1000);
         // ∫ (r_base + r) dt = 4·40 + 1500 ⇒ ⌈1660/4⌉ = 415 intervals.
         assert!((nodes.len() as i64 - 416).abs() <= 1, "{}", nodes.len());
@@ -862,7 +927,8 @@ mod tests {
         assert_eq!(capped.len(), 101);
         // A large ε gives about the base mesh: the default guess is at rest (θm' = 0), where
         // r = 15/ε = 1.5, so ⌈(160 + 2·1.5)/4⌉ = 41 intervals.
-        let easy = flexible_link::problem(false, Friction::Sqrt { eps: 10.0 }).expect("valid");
+        let easy =
+            flexible_link::problem(false, FrictionModel::Sqrt { eps: 10.0 }).expect("valid");
         assert_eq!(
             adaptive_nodes(&easy, &Guess::Default, 40, 4.0, 1000).len(),
             42
@@ -875,16 +941,16 @@ mod tests {
         for targets in [&[0.1, 0.3][..], &[20.0], &[0.1, 0.1], &[-0.1], &[f64::NAN]] {
             assert!(
                 matches!(
-                    eps_continuation(false, SmoothingModel::Tanh, targets, &o),
-                    Err(SmoothedError::InvalidInput { .. })
+                    link_chain(false, targets, &o),
+                    Err(SmoothedError::InvalidInput(_))
                 ),
                 "{targets:?}"
             );
         }
         // The robust chain starts at 3, so 5 is out of range for it.
         assert!(matches!(
-            eps_continuation(true, SmoothingModel::Tanh, &[5.0], &o),
-            Err(SmoothedError::InvalidInput { .. })
+            link_chain(true, &[5.0], &o),
+            Err(SmoothedError::InvalidInput(_))
         ));
         let bad = SmoothedOptions {
             shrink: 1.0,
@@ -899,7 +965,7 @@ mod tests {
         assert!(o.validate().is_ok());
         assert_eq!(
             SmoothingModel::Sqrt.friction(0.5),
-            Friction::Sqrt { eps: 0.5 }
+            FrictionModel::Sqrt { eps: 0.5 }
         );
     }
 }
