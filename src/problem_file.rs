@@ -140,7 +140,7 @@ impl fmt::Display for Case {
     }
 }
 
-/// A smoothed friction characteristic for the flexible link (see [`Friction`]).
+/// A smoothed friction characteristic for the flexible link (see [`crate::friction::FrictionModel`]).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "lowercase", deny_unknown_fields)]
 pub enum FrictionSpec {

@@ -16,9 +16,8 @@
 //!   ([`continuation`], used by [`crate::robust`] and [`crate::range`]);
 //! * the smoothing chain of any friction plant, `ε` decreasing, in the chart `ln ε`
 //!   ([`crate::friction::smoothed`]);
-//! * the friction homotopies of the exact-friction planners: the sliding sign of reversed arcs
-//!   and the reversal conditions ramped together ([`crate::friction::plan::structure`],
-//!   [`crate::friction::plan::homotopy`]).
+//! * the mode homotopy of the exact-friction planner: the sliding sign of reversed arcs and the
+//!   reversal conditions ramped together ([`crate::friction::plan::structure`]).
 //!
 //! [`continuation`] advances `σ` from 0 to 1 with an adaptive step: the step shrinks after a
 //! failed solve and grows after an easy success (few Newton iterations). When the step falls

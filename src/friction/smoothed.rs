@@ -532,6 +532,9 @@ fn chain_problem<P: FrictionPlant + Clone>(
     Ok(problem)
 }
 
+/// A solve's problem, its nodes and its solution.
+type Solved<P> = (Problem<WithFriction<P>>, Vec<f64>, Solution);
+
 /// One solve at `eps` from `guess`, on nodes adapted to the guess.
 #[allow(clippy::too_many_arguments)]
 fn solve_at<P: FrictionPlant + Clone>(
@@ -542,7 +545,7 @@ fn solve_at<P: FrictionPlant + Clone>(
     eps: f64,
     guess: &Guess,
     options: &SmoothedOptions,
-) -> Result<(Problem<WithFriction<P>>, Vec<f64>, Solution), Error> {
+) -> Result<Solved<P>, Error> {
     let problem = chain_problem(plant, task, robust, model.friction(eps), options)?;
     let nodes = adaptive_nodes(
         &problem,

@@ -505,5 +505,5 @@ fn smoothed_chain_of_the_cart_tends_to_its_exact_plan() {
     let end = sim.trajectory.state(FINAL_TIME);
     let miss = (0..4).map(|i| (end[i] - TARGET[i]).abs()).fold(0.0, f64::max);
     eprintln!("cart smoothed ε = 0.01 on the event-driven plant: |x(tf) - xf| = {miss:.3e}");
-    assert!(miss < 0.05, "{miss}");
+    assert!(miss < 1e-2, "{miss}");
 }

@@ -9,8 +9,8 @@ use desens::cases::flexible_link::{
     self as link_case, FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration,
 };
 use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
-use desens::friction::direct::{DirectArc, DirectPlan};
-use desens::friction::plan::{ArcMode, ArcSpan, HomotopyError};
+use desens::friction::direct::{DirectArc, DirectError, DirectPlan};
+use desens::friction::plan::{ArcMode, ArcSpan};
 use desens::friction::{self, Mode};
 use desens::hybrid::{HybridOptions, HybridSimulation};
 use desens::simulate::Trajectory;
@@ -336,46 +336,50 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
             .as_slice(),
         robust_ms
     );
-    eprintln!("  exact-friction robust plan with S(tf) = 0 (friction homotopy)");
+    // All four S(tf⁺) = 0: the robust direct method from the one-mode robust arc, on 30
+    // intervals. It does not converge (docs/method.md §8 derives why); the last iterate is kept.
+    eprintln!("  robust plan with S(tf) = 0 (robust direct method on the real plant)");
     let start = Instant::now();
-    // A coarser stall detection than the library default keeps the main job short.
-    let mut homotopy_options = options.clone();
-    homotopy_options.homotopy.min_step = 1e-3;
-    homotopy_options.homotopy.rest_insertion_step = 4e-3;
-    let robust_attempt = exact::robust(&homotopy_options);
+    let robust_attempt = exact::full_conditions(&options, 30);
     let robust_full_ms = start.elapsed().as_secs_f64() * 1e3;
+    let direct_json = |plan: &DirectPlan| {
+        json!({
+            "cost": plan.cost,
+            "violation": plan.violation,
+            "terminal_sensitivity": plan.sensitivity.first(),
+            "arcs": arcs_json(&spans(&plan.structure(1e-4))),
+        })
+    };
+    let method = "direct on the event-driven plant (friction::direct::plan_robust), 30 intervals";
     let (robust_full, robust_status) = match robust_attempt {
-        Ok(plan) => (
-            Some(plan),
-            json!({"status": "converged", "solve_ms": robust_full_ms}),
-        ),
-        Err(HomotopyError::Stalled {
-            lambda,
-            step,
-            last_good,
+        Ok(r) => {
+            println!(
+                "robust with all four S(tf) = 0: J = {:.6}, violation {:.1e}",
+                r.plan.cost, r.plan.violation
+            );
+            let status = json!({"status": "converged", "method": method, "solve_ms": robust_full_ms, "plan": direct_json(&r.plan)});
+            (Some(r.plan), status)
+        }
+        Err(DirectError::NotConverged {
+            violation, last, ..
         }) => {
             println!(
-                "robust exact-friction homotopy stalled at λ = {lambda:.4} (step {step:.1e}); last good plan J = {:.6}",
-                last_good.cost
+                "robust with all four S(tf) = 0 does not converge: violation {violation:.1e} (last iterate J = {:.6}, S(tf) = {:?})",
+                last.cost,
+                last.sensitivity.first()
             );
-            (
-                None,
-                json!({
-                    "status": "stalled",
-                    "lambda": lambda,
-                    "step": step,
-                    "solve_ms": robust_full_ms,
-                    "last_good": {
-                        "cost": last_good.cost,
-                        "arcs": arcs_json(&last_good.structure()),
-                        "mode_check": mode_check(&last_good),
-                    },
-                }),
-            )
+            let status = json!({
+                "status": "not converged",
+                "method": method,
+                "violation": violation,
+                "solve_ms": robust_full_ms,
+                "last_iterate": direct_json(&last),
+            });
+            (None, status)
         }
         Err(e) => {
-            println!("robust exact-friction plan failed: {e}");
-            (None, json!({"status": "failed", "error": e.to_string()}))
+            println!("robust plan with all four S(tf) = 0 failed: {e}");
+            (None, json!({"status": "failed", "method": method, "error": e.to_string()}))
         }
     };
     let (one_mode, one_mode_ms) = timed(1, || exact::robust_one_mode(&options))?;
@@ -543,7 +547,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         ("robust direct", AnyPlan::direct(direct_robust.clone())?),
     ];
     if let Some(r) = &robust_full {
-        plans.push(("robust full", AnyPlan::Exact(r.clone())));
+        plans.push(("robust full", AnyPlan::direct(r.clone())?));
     }
     plans.push(("robust one-mode", AnyPlan::Exact(one_mode.clone())));
     let mut peaks = Vec::new();

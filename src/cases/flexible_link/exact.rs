@@ -13,9 +13,9 @@
 //! | [`nominal`] | forward, then rest (`J = 0.3465961743`) | the optimum (the direct method agrees) |
 //! | [`robust_vibration`] | forward, then rest; `S_θm' = S_Γ = S_Γ' = 0` after the stick (`J = 0.3722497389`) | **the paper's robust plan** (the direct method agrees) |
 //! | [`robust_one_mode`] | all four `S(tf⁺) = 0`, forward friction everywhere | reverses inside the stiction band: not a plan for the real plant |
-//! | [`robust`] | all four `S(tf⁺) = 0` by the friction homotopy ([`plan_robust_homotopy`]) | stalls at `λ ≈ 0.23`, keeping the last good plan |
+//! | [`full_conditions`] | all four `S(tf⁺) = 0`, by the robust direct method ([`direct::plan_robust`]) | does not converge (violation ≈ 2e-4): see `docs/method.md` §8 for why |
 //! | [`nominal_moving`] | nominal, forward over the whole horizon | a local extremal, kept for comparison |
-//! | [`direct`] | direct method, [`Desensitize`] chooses the conditions | the independent check |
+//! | [`fn@direct`] | direct method, [`Desensitize`] chooses the conditions | the independent check |
 
 use std::sync::Arc;
 
@@ -28,8 +28,8 @@ use crate::friction::direct::{self, DirectError, DirectPlan, SensitivityConditio
 use crate::friction::plan::conditions::after_stick_conditions;
 use crate::friction::plan::{
     AfterStick, ArcMode, CoarseToFine, FreeDirection, FrictionPlan, FrictionPlanError,
-    FrictionTask, HomotopyError, HomotopyOptions, ModePlant, PlanOptions, arc_problem_with,
-    plan_nominal, plan_over_horizon, plan_robust, plan_robust_homotopy, plan_robust_one_mode,
+    FrictionTask, ModePlant, PlanOptions, arc_problem_with, plan_nominal, plan_over_horizon,
+    plan_robust, plan_robust_one_mode,
 };
 use crate::integrate::IntegratorOptions;
 use crate::problem::Problem;
@@ -51,8 +51,6 @@ pub struct ExactOptions {
     pub multi_arc: ShootingOptions,
     /// Horizon (default [`FINAL_TIME`]).
     pub tf: f64,
-    /// The friction homotopy of [`robust`].
-    pub homotopy: HomotopyOptions,
 }
 
 impl Default for ExactOptions {
@@ -62,7 +60,6 @@ impl Default for ExactOptions {
             shooting: plan.shooting,
             multi_arc: plan.multi_arc,
             tf: FINAL_TIME,
-            homotopy: HomotopyOptions::default(),
         }
     }
 }
@@ -180,11 +177,26 @@ pub fn robust_one_mode(options: &ExactOptions) -> Result<LinkPlan, FrictionPlanE
     plan_robust_one_mode(&link, &task(options.tf, true), &options.plan_options(vec![]))
 }
 
-/// All four `S(tf⁺) = 0` through reversals: [`plan_robust_homotopy`] from [`robust_one_mode`].
-pub fn robust(options: &ExactOptions) -> Result<LinkPlan, HomotopyError<FlexibleLink>> {
+/// All four `S(tf⁺) = 0` (no free direction) on the real plant by the robust direct method
+/// ([`direct::plan_robust`], from [`robust_one_mode`]) on `intervals` control intervals. It does
+/// not converge: the last iterate comes back in [`DirectError::NotConverged`].
+pub fn full_conditions(
+    options: &ExactOptions,
+    intervals: usize,
+) -> Result<direct::RobustDirectPlan, DirectError> {
     let link = FlexibleLink::default();
-    let plan_options = options.plan_options(vec![]);
-    plan_robust_homotopy(&link, &task(options.tf, true), &plan_options, &options.homotopy)
+    let c0 = link.c;
+    let residuals = direct::StateResiduals {
+        count: 1,
+        residuals: Arc::new(move |_t, x, out| out[0] = x[2] / c0),
+    };
+    direct::plan_robust(
+        &link,
+        &task(options.tf, true),
+        &options.plan_options(vec![]),
+        Some(residuals),
+        &direct::DirectOptions::robust(intervals),
+    )
 }
 
 /// The sensitivity conditions of a direct plan.

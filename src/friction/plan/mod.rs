@@ -47,7 +47,6 @@
 
 mod arc;
 pub mod conditions;
-pub mod homotopy;
 mod single;
 pub mod structure;
 
@@ -66,7 +65,6 @@ use crate::solution::{Solution, SolveCounters};
 
 pub use arc::{TimedArc, timed_arc_problem};
 pub use conditions::{AfterStick, FreeDirection};
-pub use homotopy::{HomotopyError, HomotopyOptions, plan_robust_homotopy};
 pub use single::{
     arc_problem_with, plan_nominal, plan_over_horizon, plan_robust, plan_robust_one_mode,
 };
