@@ -42,13 +42,13 @@
 
 use crate::analysis::Output;
 use crate::cases::flexible_link::{self, FlexibleLink, SmoothedLink};
-use crate::friction::{FrictionModel, WithFriction};
 use crate::cases::mass_spring::{self, MassSpring};
 use crate::collocation::{Collocation, CollocationOptions, InitialMesh};
 use crate::continuation::ContinuationOptions;
 use crate::error::{Error, FileError, ProblemError};
 use crate::expr::{Equations, ExprError, ExprPlant, linear_output};
 use crate::friction::{FrictionEquations, FrictionLevel};
+use crate::friction::{FrictionModel, WithFriction};
 use crate::integrate::{IntegratorOptions, Method};
 use crate::nonlinear::NonlinearOptions;
 use crate::plant::Plant;
@@ -1127,7 +1127,8 @@ impl ProblemFile {
                 Ok(CaseProblem::MassSpring(self.builder(plant).build()?))
             }
             Case::FlexibleLink => {
-                let model: FrictionModel = self.plant.smoothed_friction().unwrap_or_default().into();
+                let model: FrictionModel =
+                    self.plant.smoothed_friction().unwrap_or_default().into();
                 let link = FlexibleLink {
                     c: p[0],
                     mu_r: p[1],

@@ -103,7 +103,7 @@ use crate::integrate::IntegratorOptions;
 use crate::nonlinear::NonlinearOptions;
 use crate::problem::{Boundary, Problem, ProblemBuilder};
 use crate::robust::{RobustOptions, ramp_from_nominal};
-use crate::shooting::{Guess, MultipleShooting, Nodes, ShootingOptions};
+use crate::shooting::{FastPath, Guess, MultipleShooting, Nodes, ShootingOptions};
 use crate::solution::{Solution, SolveCounters};
 use num_dual::{Dual, Dual64};
 
@@ -144,6 +144,13 @@ pub struct SmoothedOptions {
     pub max_intervals: usize,
     /// Integrator (default tsit45, `rtol = atol = 1e-12`).
     pub integrator: IntegratorOptions,
+    /// The shooting solver's fast path (default `None`: Newton matrices from variational
+    /// equations at the integrator's tolerance). Along the chain the fast path's loose
+    /// Jacobians cost more than they save: the steps converge slowly near the small-`ε`
+    /// friction kink, and with loose Jacobians they take more Newton iterations (the link's
+    /// nominal chain to `ε = 0.01`: 19.3 s with the default fast path, 14.3 s without,
+    /// `docs/performance.md`).
+    pub fast_path: Option<FastPath>,
     /// Newton options (default: undamped Newton, at most 20 iterations, tolerance `1e-9` on the
     /// max-norm of the whole shooting residual).
     pub nonlinear: NonlinearOptions,
@@ -185,6 +192,7 @@ impl Default for SmoothedOptions {
                 atol: 1e-12,
                 ..Default::default()
             },
+            fast_path: None,
             nonlinear: NonlinearOptions {
                 tolerance: 1e-9,
                 max_iterations: 20,
@@ -416,7 +424,14 @@ pub fn friction_rate<P: FrictionPlant>(plant: &P, model: FrictionModel, x: &[f64
     // ∂f_w/∂F at that force.
     let f: f64 = friction_force(plant, model, 0.0, x, &u, &p);
     let mut dx = vec![Dual64::from_re(0.0); x.len()];
-    plant.dynamics(0.0, &lift(x), &lift(&u), &lift(&p), Dual::new(f, 1.0), &mut dx);
+    plant.dynamics(
+        0.0,
+        &lift(x),
+        &lift(&u),
+        &lift(&p),
+        Dual::new(f, 1.0),
+        &mut dx,
+    );
     (dx[w].eps * slope).abs()
 }
 
@@ -491,6 +506,14 @@ fn solver_on(
             options.robust_nonlinear.clone()
         } else {
             options.nonlinear.clone()
+        },
+        fast_path: match std::env::var("ZZ_FAST").ok().as_deref() {
+            Some("none") => None,
+            Some(v) => Some(crate::shooting::FastPath {
+                jacobian_tolerance: v.parse().unwrap_or(1e-6),
+                ..Default::default()
+            }),
+            None => Some(Default::default()),
         },
         ..Default::default()
     })
@@ -764,7 +787,15 @@ impl<P: FrictionPlant + Clone> Homotopy for EpsChain<'_, P> {
                 ratio,
             } => {
                 let guess = secant(&current.solution, &previous.solution, ratio);
-                solve_at(plant, task, robust, model, eps, &Guess::Function(&guess), options)?
+                solve_at(
+                    plant,
+                    task,
+                    robust,
+                    model,
+                    eps,
+                    &Guess::Function(&guess),
+                    options,
+                )?
             }
             Predictor::Last(current) => solve_at(
                 plant,
@@ -819,7 +850,13 @@ mod tests {
         options: &SmoothedOptions,
     ) -> Result<Vec<SmoothedPlan<FlexibleLink>>, SmoothedError<FlexibleLink>> {
         let task = exact::task(FINAL_TIME, robust);
-        eps_continuation(&FlexibleLink::default(), &task, SmoothingModel::Tanh, targets, options)
+        eps_continuation(
+            &FlexibleLink::default(),
+            &task,
+            SmoothingModel::Tanh,
+            targets,
+            options,
+        )
     }
 
     /// `J` of the nominal tanh plans computed independently: 40 uniform shooting intervals,
@@ -930,8 +967,7 @@ mod tests {
         assert_eq!(capped.len(), 101);
         // A large ε gives about the base mesh: the default guess is at rest (θm' = 0), where
         // r = 15/ε = 1.5, so ⌈(160 + 2·1.5)/4⌉ = 41 intervals.
-        let easy =
-            flexible_link::problem(false, FrictionModel::Sqrt { eps: 10.0 }).expect("valid");
+        let easy = flexible_link::problem(false, FrictionModel::Sqrt { eps: 10.0 }).expect("valid");
         assert_eq!(
             adaptive_nodes(&easy, &Guess::Default, 40, 4.0, 1000).len(),
             42

@@ -402,7 +402,9 @@ fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
 /// (`J = 0.3722497389`), through the same public function as the cart's.
 #[test]
 fn robust_direct_plan_of_the_flexible_link_matches_its_indirect_plan() {
-    use desens::cases::flexible_link::exact::{ExactOptions, rest_position_free, task as link_task};
+    use desens::cases::flexible_link::exact::{
+        ExactOptions, rest_position_free, task as link_task,
+    };
     use desens::cases::flexible_link::{FINAL_TIME as LINK_TF, FlexibleLink};
     use desens::friction::direct::{self, DirectOptions, StateResiduals};
     use std::sync::Arc;
@@ -503,7 +505,9 @@ fn smoothed_chain_of_the_cart_tends_to_its_exact_plan() {
     )
     .expect("replays");
     let end = sim.trajectory.state(FINAL_TIME);
-    let miss = (0..4).map(|i| (end[i] - TARGET[i]).abs()).fold(0.0, f64::max);
+    let miss = (0..4)
+        .map(|i| (end[i] - TARGET[i]).abs())
+        .fold(0.0, f64::max);
     eprintln!("cart smoothed ε = 0.01 on the event-driven plant: |x(tf) - xf| = {miss:.3e}");
     assert!(miss < 1e-2, "{miss}");
 }

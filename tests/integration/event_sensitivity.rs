@@ -8,10 +8,10 @@
 //! should (stick, reversal) and vanishes where the vector field is continuous (breakaway).
 
 use desens::cases::flexible_link::{FlexibleLink, PARAMETER_NAMES};
+use desens::friction::FrictionPlant;
 use desens::friction::{self, Mode};
 use desens::hybrid::{Cause, HybridError, HybridOptions, HybridSensitivity, HybridSimulation};
 use desens::integrate::{IntegratorOptions, Method};
-use desens::friction::FrictionPlant;
 use nalgebra::DVector;
 
 type EventSensitivity = HybridSensitivity<Mode>;
@@ -115,16 +115,8 @@ fn relative(fd: &DVector<f64>, ad: &DVector<f64>) -> f64 {
 fn measure(case: &Case) -> Measured {
     let p = nominal();
     let o = options(&case.breakpoints);
-    let result = sensitivities(
-        &p,
-        &case.x0,
-        0.0,
-        case.t_end,
-        case.control,
-        &case.wrt,
-        &o,
-    )
-    .expect("sensitivities");
+    let result = sensitivities(&p, &case.x0, 0.0, case.t_end, case.control, &case.wrt, &o)
+        .expect("sensitivities");
     let name = case.name;
     let kinds: Vec<EventKind> = result
         .events
@@ -416,9 +408,8 @@ fn breakaway_at_a_step_of_the_control() {
 fn bad_input_is_a_typed_error() {
     let p = nominal();
     let o = options(&[]);
-    let run = |p: &[f64], x0: &[f64], wrt: &[usize]| {
-        sensitivities(p, x0, 0.0, 1.0, |_| 1.0, wrt, &o)
-    };
+    let run =
+        |p: &[f64], x0: &[f64], wrt: &[usize]| sensitivities(p, x0, 0.0, 1.0, |_| 1.0, wrt, &o);
     for wrt in [&[8][..], &[0, 0], &[1, 3, 1]] {
         assert!(
             matches!(

@@ -4,10 +4,10 @@
 //! errors for bad input.
 
 use desens::cases::flexible_link::{FlexibleLink, peak_residual_vibration};
+use desens::friction::FrictionPlant;
 use desens::friction::{self, Mode};
 use desens::hybrid::{HybridError, HybridOptions, HybridSimulation, Transition};
 use desens::integrate::{IntegrationError, IntegratorOptions, Method};
-use desens::friction::FrictionPlant;
 use std::f64::consts::PI;
 
 type Simulation = HybridSimulation<Mode>;
@@ -22,7 +22,15 @@ fn simulate(
     options: &HybridOptions,
 ) -> Result<Simulation, HybridError> {
     let feed = |t: f64, u: &mut [f64]| u[0] = control(t);
-    friction::simulate(&FlexibleLink::default(), p, x0, t_start, t_end, feed, options)
+    friction::simulate(
+        &FlexibleLink::default(),
+        p,
+        x0,
+        t_start,
+        t_end,
+        feed,
+        options,
+    )
 }
 
 /// The mode changes.
@@ -151,8 +159,7 @@ fn coulomb_oscillator_with_implicit_methods() {
             },
             ..HybridOptions::default()
         };
-        let sim =
-            simulate(&p, &[1.0, 0.0, 5.0, 0.0], 0.0, 10.0, |_| 0.0, &o).expect("simulate");
+        let sim = simulate(&p, &[1.0, 0.0, 5.0, 0.0], 0.0, 10.0, |_| 0.0, &o).expect("simulate");
         assert_eq!(switches(&sim).len(), 8, "{method}");
         let last = switches(&sim).last().copied().expect("stick");
         let err = (last.time - 8.0 * PI / omega).abs();
@@ -171,8 +178,7 @@ fn motor_inside_the_stiction_band_stays_exactly_still() {
     let p = nominal();
     // from rest with Γ = 0 and |u| < μr: nothing moves at all
     let x0 = [0.3, 0.0, 0.0, 0.0];
-    let sim =
-        simulate(&p, &x0, 0.0, 5.0, |_| 0.3, &HybridOptions::default()).expect("simulate");
+    let sim = simulate(&p, &x0, 0.0, 5.0, |_| 0.3, &HybridOptions::default()).expect("simulate");
     assert_eq!(sim.initial_mode, Mode::Stuck);
     assert!(switches(&sim).is_empty());
     for x in &sim.trajectory.states {
@@ -180,8 +186,7 @@ fn motor_inside_the_stiction_band_stays_exactly_still() {
     }
     // with the link swinging inside the band (|u| + |Γ|/(k n) ≤ μr for |Γ| ≤ 3)
     let x0 = [-0.2, 0.0, 2.0, 3.0];
-    let sim =
-        simulate(&p, &x0, 0.0, 5.0, |_| -0.3, &HybridOptions::default()).expect("simulate");
+    let sim = simulate(&p, &x0, 0.0, 5.0, |_| -0.3, &HybridOptions::default()).expect("simulate");
     assert!(switches(&sim).is_empty());
     let omega2: f64 = 5.0 / (0.3 * 0.49);
     let amplitude = (4.0 + 9.0 / omega2).sqrt();
@@ -226,8 +231,8 @@ fn energy_never_increases_and_matches_the_dissipated_work() {
             [0.5, -2.0, 1.0, 4.0],
         ),
     ] {
-        let sim = simulate(&p, &x0, 0.0, 20.0, |_| 0.0, &HybridOptions::default())
-            .expect("simulate");
+        let sim =
+            simulate(&p, &x0, 0.0, 20.0, |_| 0.0, &HybridOptions::default()).expect("simulate");
         let (e0, increase, imbalance) = energy_check(&sim, &p);
         let w = *works(&sim, &p).last().expect("work");
         println!(
@@ -330,8 +335,7 @@ fn breakaway_from_the_edge_of_the_band() {
         (Mode::SlidingBackward, -0.5),
     ] {
         let beta = 2.0 * u0.signum();
-        let sim =
-            simulate(&p, &[0.0; 4], 0.0, 0.5, |t| u0 + beta * t, &tight()).expect("simulate");
+        let sim = simulate(&p, &[0.0; 4], 0.0, 0.5, |t| u0 + beta * t, &tight()).expect("simulate");
         assert_eq!(sim.initial_mode, Mode::Stuck);
         println!("edge of the band, {direction:?}: {:?}", switches(&sim));
         let first = switches(&sim)[0];

@@ -5,11 +5,11 @@ use crate::common::{DoubleIntegrator, test_case_one};
 use approx::assert_abs_diff_eq;
 use desens::cases::flexible_link::exact::{self, Desensitize, ExactOptions, LinkPlan};
 use desens::cases::flexible_link::{self as link_case, FlexibleLink};
+use desens::free_time::{Duration, free_time_problem};
 use desens::friction::direct::{DirectError, DirectOptions};
 use desens::friction::plan::ArcMode;
 use desens::friction::{self, Mode};
 use desens::hybrid::{HybridOptions, HybridSimulation};
-use desens::free_time::{Duration, free_time_problem};
 use desens::integrate::{IntegratorOptions, Method};
 use desens::multi_arc::{Junction, MultiArc};
 use desens::problem::Boundary;
@@ -297,8 +297,7 @@ fn exact_friction_nominal_plan_moves_then_rests() {
     let costs: Vec<f64> = [-h, 0.0, h]
         .iter()
         .map(|dt| {
-            let p = exact::arc_problem(1.0, Duration::Fixed(t_star + dt), false)
-                .expect("valid");
+            let p = exact::arc_problem(1.0, Duration::Fixed(t_star + dt), false).expect("valid");
             let s = MultipleShooting::new(options.shooting.clone())
                 .expect("valid")
                 .solve(&p, &Guess::Solution(&plan.arcs[0].solution))
@@ -402,8 +401,8 @@ fn robust_plan_meets_the_criteria_and_both_methods_agree() {
     assert!(robust.motion_end() > nominal.motion_end() && robust.motion_end() < robust.tf);
 
     let guess = |t: f64| nominal.control(t)[0];
-    let direct = exact::direct(guess, Desensitize::Vibration, &exact::direct_options())
-        .expect("converges");
+    let direct =
+        exact::direct(guess, Desensitize::Vibration, &exact::direct_options()).expect("converges");
     assert_eq!(direct.desensitize, vec![0]);
     assert!(direct.violation <= 1e-9);
     let gap = direct.cost - robust.cost;

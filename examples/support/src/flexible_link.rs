@@ -2,15 +2,13 @@
 //! event-driven plant with stiction, with the sweeps, CSVs and SVG figures.
 
 use desens::analysis::{Output, Window, residual_spectrum};
-use desens::cases::flexible_link::exact::{
-    self, Desensitize, ExactOptions, LinkPlan,
-};
+use desens::cases::flexible_link::exact::{self, Desensitize, ExactOptions, LinkPlan};
 use desens::cases::flexible_link::{
     self as link_case, FlexibleLink, RESIDUAL_WINDOW, peak_residual_vibration,
 };
-use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
 use desens::friction::direct::{DirectArc, DirectError, DirectPlan};
 use desens::friction::plan::{ArcMode, ArcSpan};
+use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
 use desens::friction::{self, Mode};
 use desens::hybrid::{HybridOptions, HybridSimulation};
 use desens::simulate::Trajectory;
@@ -279,6 +277,8 @@ fn write_plan_csv(path: &Path, plan: &AnyPlan) -> Result<(), Box<dyn Error>> {
 pub struct LinkOptions {
     /// The robust smoothed-friction ε-chain (several minutes on 2 cores).
     pub smoothed_robust: bool,
+    /// The robust direct method with all four `S(tf) = 0` (it does not converge; about 5 s).
+    pub full_conditions: bool,
     /// The range study over `c ∈ [3, 7]` ([`super::flexible_link_range`], about 30 s).
     pub range: bool,
 }
@@ -287,6 +287,7 @@ impl Default for LinkOptions {
     fn default() -> Self {
         Self {
             smoothed_robust: false,
+            full_conditions: false,
             range: true,
         }
     }
@@ -297,11 +298,49 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     std::fs::create_dir_all(out)?;
     let options = ExactOptions::default();
     let runs = 5;
+    let clock = Instant::now();
+    // The smoothed-friction ε-chains need none of the exact plans: they run on a thread of
+    // their own while the exact plans are solved, and are reported in their place below.
+    let targets = [0.1, 0.03, 0.01];
+    let smoothed_robust = link.smoothed_robust;
+    let tf = options.tf;
+    let chains = std::thread::spawn(move || {
+        let start = Instant::now();
+        let nominal = eps_continuation(
+            &FlexibleLink::default(),
+            &exact::task(tf, false),
+            SmoothingModel::Tanh,
+            &targets,
+            &SmoothedOptions::default(),
+        );
+        let nominal_s = start.elapsed().as_secs_f64();
+        // The robust chain (vibration desensitized, S_θm(tf) free, as the exact robust plan)
+        // is slow: opt in with --smoothed-robust.
+        let robust = smoothed_robust.then(|| {
+            let start = Instant::now();
+            let smoothed_options = SmoothedOptions {
+                free_components: vec![0],
+                ..SmoothedOptions::default()
+            };
+            let chain = eps_continuation(
+                &FlexibleLink::default(),
+                &exact::task(tf, true),
+                SmoothingModel::Tanh,
+                &targets,
+                &smoothed_options,
+            );
+            (chain, start.elapsed().as_secs_f64())
+        });
+        ((nominal, nominal_s), robust)
+    });
 
-    eprintln!("  exact-friction nominal plans");
+    eprintln!(
+        "  [II {:5.1} s] exact-friction nominal plans",
+        clock.elapsed().as_secs_f64()
+    );
     let (nominal, nominal_ms) = timed(runs, || exact::nominal(&options))?;
     let (moving, moving_ms) = timed(runs, || exact::nominal_moving(&options))?;
-    println!(
+    crate::say!(
         "nominal (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, median {:.1} ms",
         nominal
             .structure()
@@ -313,14 +352,17 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         nominal.residual_norm,
         nominal_ms
     );
-    println!(
+    crate::say!(
         "nominal moving all the time (local extremal): J = {:.10}",
         moving.cost
     );
 
-    eprintln!("  exact-friction robust plan (vibration desensitized, indirect)");
+    eprintln!(
+        "  [II {:5.1} s] exact-friction robust plan (vibration desensitized, indirect)",
+        clock.elapsed().as_secs_f64()
+    );
     let (robust, robust_ms) = timed(runs, || exact::robust_vibration(&options))?;
-    println!(
+    crate::say!(
         "robust (exact friction, {:?}): J = {:.10}, motion ends at {:.4} s, residual {:.1e}, S(T-) = {:.3?}, median {:.1} ms",
         robust
             .structure()
@@ -338,9 +380,15 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     );
     // All four S(tf⁺) = 0: the robust direct method from the one-mode robust arc, on 30
     // intervals. It does not converge (docs/method.md §8 derives why); the last iterate is kept.
-    eprintln!("  robust plan with S(tf) = 0 (robust direct method on the real plant)");
+    // Opt in with --link-full-conditions (5 s).
+    eprintln!(
+        "  [II {:5.1} s] robust plan with S(tf) = 0 (robust direct method on the real plant)",
+        clock.elapsed().as_secs_f64()
+    );
     let start = Instant::now();
-    let robust_attempt = exact::full_conditions(&options, 30);
+    let robust_attempt = link
+        .full_conditions
+        .then(|| exact::full_conditions(&options, 30));
     let robust_full_ms = start.elapsed().as_secs_f64() * 1e3;
     let direct_json = |plan: &DirectPlan| {
         json!({
@@ -352,18 +400,28 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     };
     let method = "direct on the event-driven plant (friction::direct::plan_robust), 30 intervals";
     let (robust_full, robust_status) = match robust_attempt {
-        Ok(r) => {
-            println!(
+        None => {
+            crate::say!(
+                "robust with all four S(tf) = 0: not run (--link-full-conditions runs it; it does not converge, docs/method.md §8)"
+            );
+            (
+                None,
+                json!({"status": "not run by default (--link-full-conditions); it does not converge, docs/method.md §8", "method": method}),
+            )
+        }
+        Some(Ok(r)) => {
+            crate::say!(
                 "robust with all four S(tf) = 0: J = {:.6}, violation {:.1e}",
-                r.plan.cost, r.plan.violation
+                r.plan.cost,
+                r.plan.violation
             );
             let status = json!({"status": "converged", "method": method, "solve_ms": robust_full_ms, "plan": direct_json(&r.plan)});
             (Some(r.plan), status)
         }
-        Err(DirectError::NotConverged {
+        Some(Err(DirectError::NotConverged {
             violation, last, ..
-        }) => {
-            println!(
+        })) => {
+            crate::say!(
                 "robust with all four S(tf) = 0 does not converge: violation {violation:.1e} (last iterate J = {:.6}, S(tf) = {:?})",
                 last.cost,
                 last.sensitivity.first()
@@ -377,34 +435,42 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
             });
             (None, status)
         }
-        Err(e) => {
-            println!("robust plan with all four S(tf) = 0 failed: {e}");
-            (None, json!({"status": "failed", "method": method, "error": e.to_string()}))
+        Some(Err(e)) => {
+            crate::say!("robust plan with all four S(tf) = 0 failed: {e}");
+            (
+                None,
+                json!({"status": "failed", "method": method, "error": e.to_string()}),
+            )
         }
     };
     let (one_mode, one_mode_ms) = timed(1, || exact::robust_one_mode(&options))?;
 
     // The robust plan on the real plant by direct single shooting, from the nominal plan.
-    eprintln!("  robust plan by direct shooting on the real plant (S_θm', S_Γ, S_Γ' = 0 at tf)");
+    eprintln!(
+        "  [II {:5.1} s] robust plan by direct shooting on the real plant (S_θm', S_Γ, S_Γ' = 0 at tf)",
+        clock.elapsed().as_secs_f64()
+    );
     let direct_options = exact::direct_options();
     let mut direct_times = Vec::new();
     let mut direct_last = None;
     let guess = |t: f64| nominal.control(t)[0];
-    for _ in 0..runs {
+    // One timed solve: the check takes seconds, and `solve_runs` records the count.
+    let direct_runs = 1;
+    for _ in 0..direct_runs {
         let start = Instant::now();
         let p = exact::direct(guess, Desensitize::Vibration, &direct_options)?;
         direct_times.push(start.elapsed().as_secs_f64() * 1e3);
         direct_last = Some(p);
     }
     let direct_robust = direct_last.ok_or("no direct run")?;
-    println!(
+    crate::say!(
         "robust by direct shooting vs indirect: J difference {:.1e}",
         direct_robust.cost - robust.cost
     );
     let direct_ms = median(direct_times);
     let direct_arcs = spans(&direct_robust.structure(1e-3));
-    println!(
-        "robust (direct, exact plant, {:?}): J = {:.10}, violation {:.1e}, S(tf) = {:.2?}, {} LM iterations, {} simulations, median {:.0} ms",
+    crate::say!(
+        "robust (direct, exact plant, {:?}): J = {:.10}, violation {:.1e}, S(tf) = {:.2?}, {} LM iterations, {} simulations, {:.0} ms",
         direct_arcs
             .iter()
             .map(|a| mode_name(a.mode))
@@ -421,7 +487,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     let direct_nominal = exact::direct(guess, Desensitize::None, &direct_options)?;
     let direct_nominal_ms = start.elapsed().as_secs_f64() * 1e3;
     let direct_nominal_end = final_rest(&spans(&direct_nominal.structure(1e-3)));
-    println!(
+    crate::say!(
         "nominal by direct shooting (check): J = {:.10} (indirect {:.10}, difference {:.1e}), motion ends at {:?} s",
         direct_nominal.cost,
         nominal.cost,
@@ -429,116 +495,11 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         direct_nominal_end
     );
 
-    // Smoothed-friction nominal plans by ε-continuation, each applied to the exact plant.
-    eprintln!("  smoothed-friction nominal plans (tanh, ε-continuation 10 → 0.01)");
-    let start = Instant::now();
-    let targets = [0.1, 0.03, 0.01];
-    let mut smoothed = Vec::new();
-    match eps_continuation(
-        &FlexibleLink::default(),
-        &exact::task(options.tf, false),
-        SmoothingModel::Tanh,
-        &targets,
-        &SmoothedOptions::default(),
-    ) {
-        Ok(plans) => {
-            let p5 = FlexibleLink::default().parameters_with(&[("c", 5.0)])?;
-            for plan in &plans {
-                let sim = friction::feed_forward(
-                    &FlexibleLink::default(),
-                    &p5,
-                    &plan.problem,
-                    &plan.solution,
-                    plan.solution.tf + RESIDUAL_WINDOW,
-                    &HybridOptions::default(),
-                )?;
-                let peak = peak_residual_vibration(&sim.trajectory, plan.solution.tf, 5.0);
-                println!(
-                    "smoothed nominal ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 5 it leaves {:.3e} rad",
-                    plan.eps,
-                    plan.cost(),
-                    plan.nodes.len() - 1,
-                    plan.solution.boundary_residual,
-                    peak
-                );
-                smoothed.push(json!({
-                    "eps": plan.eps,
-                    "friction": "tanh",
-                    "nominal_cost": plan.cost(),
-                    "nominal_boundary_residual": plan.solution.boundary_residual,
-                    "nominal_intervals": plan.nodes.len() - 1,
-                    "nominal_newton_iterations": plan.iterations,
-                    "nominal_peak_residual_exact_plant_c5": peak,
-                    "robust_cost": Value::Null,
-                    "robust_status": "not run by default (6-11 min on 2 cores); run the example with --smoothed-robust",
-                }));
-            }
-        }
-        Err(e) => println!("smoothed ε-continuation failed: {e}"),
-    }
-    // The robust smoothed chain (vibration desensitized, S_θm(tf) free, as the exact robust
-    // plan) is slow: opt in with --smoothed-robust.
-    if link.smoothed_robust {
-        eprintln!(
-            "  smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)"
-        );
-        let start = Instant::now();
-        let smoothed_options = SmoothedOptions {
-            free_components: vec![0],
-            ..SmoothedOptions::default()
-        };
-        let task = exact::task(options.tf, true);
-        let link = FlexibleLink::default();
-        let model = SmoothingModel::Tanh;
-        match eps_continuation(&link, &task, model, &targets, &smoothed_options) {
-            Ok(plans) => {
-                for (plan, entry) in plans.iter().zip(smoothed.iter_mut()) {
-                    let mut peaks = Vec::new();
-                    for c in [4.0, 5.0, 6.0] {
-                        let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
-                        let sim = friction::feed_forward(
-                            &FlexibleLink::default(),
-                            &p,
-                            &plan.problem,
-                            &plan.solution,
-                            plan.solution.tf + RESIDUAL_WINDOW,
-                            &HybridOptions::default(),
-                        )?;
-                        peaks.push(peak_residual_vibration(
-                            &sim.trajectory,
-                            plan.solution.tf,
-                            c,
-                        ));
-                    }
-                    println!(
-                        "smoothed robust ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 4 / 5 / 6 it leaves {:.3e} / {:.3e} / {:.3e} rad",
-                        plan.eps,
-                        plan.cost(),
-                        plan.nodes.len() - 1,
-                        plan.solution.boundary_residual,
-                        peaks[0],
-                        peaks[1],
-                        peaks[2]
-                    );
-                    entry["robust_cost"] = json!(plan.cost());
-                    entry["robust_status"] =
-                        json!("converged (S_θm', S_Γ, S_Γ' = 0 at tf; S_θm free)");
-                    entry["robust_boundary_residual"] = json!(plan.solution.boundary_residual);
-                    entry["robust_intervals"] = json!(plan.nodes.len() - 1);
-                    entry["robust_peak_residual_exact_plant_c4_c5_c6"] = json!(peaks);
-                }
-            }
-            Err(e) => println!("smoothed robust ε-continuation failed: {e}"),
-        }
-        println!(
-            "smoothed robust chain: {:.0} s",
-            start.elapsed().as_secs_f64()
-        );
-    }
-    let smoothed_ms = start.elapsed().as_secs_f64() * 1e3;
-
     // Sweep of the peak residual vibration over c on the exact plant.
-    eprintln!("  sweep over c on the exact plant with stiction");
+    eprintln!(
+        "  [II {:5.1} s] sweep over c on the exact plant with stiction",
+        clock.elapsed().as_secs_f64()
+    );
     let values: Vec<f64> = (0..=80).map(|i| 1.0 + 0.1 * i as f64).collect();
     let mut plans: Vec<(&str, AnyPlan)> = vec![
         ("nominal", AnyPlan::Exact(nominal.clone())),
@@ -566,7 +527,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         series[i]
     };
     for ((name, _), p) in plans.iter().zip(&peaks) {
-        println!(
+        crate::say!(
             "peak residual on the exact plant, {name}: c=4 {:.3e}, c=5 {:.3e}, c=6 {:.3e} rad",
             at(p, 4.0),
             at(p, 5.0),
@@ -617,6 +578,10 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         spectra.push(rows);
     }
 
+    eprintln!(
+        "  [II {:5.1} s] dE/dc, spectra and figures",
+        clock.elapsed().as_secs_f64()
+    );
     // CSVs.
     for (name, plan) in &plans {
         write_plan_csv(&out.join(format!("{}.csv", name.replace(' ', "_"))), plan)?;
@@ -737,6 +702,127 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         )?;
     }
 
+    // Robust over c ∈ [3, 7]: range plans on the exact plant (docs/robustness.md), unless the
+    // run leaves them out (`--no-link-range`).
+    let range = if link.range {
+        eprintln!(
+            "  [II {:5.1} s] range plans over c in [3, 7] (direct method, copies on the exact plant)",
+            clock.elapsed().as_secs_f64()
+        );
+        super::flexible_link_range::run(
+            out,
+            &AnyPlan::Exact(nominal.clone()),
+            nominal.cost,
+            nominal.motion_end(),
+            &AnyPlan::Exact(robust.clone()),
+            robust.cost,
+            &direct_robust,
+        )?
+    } else {
+        json!({
+            "interval": [3.0, 7.0],
+            "skipped": "left out by --no-link-range (see docs/robustness.md)",
+        })
+    };
+
+    // Smoothed-friction nominal plans by ε-continuation, each applied to the exact plant.
+    eprintln!(
+        "  [II {:5.1} s] smoothed-friction nominal plans (tanh, ε-continuation 10 → 0.01)",
+        clock.elapsed().as_secs_f64()
+    );
+    let ((nominal_chain, nominal_chain_s), robust_chain) = chains
+        .join()
+        .map_err(|_| "the smoothed-friction thread panicked")?;
+    let mut smoothed = Vec::new();
+    match nominal_chain {
+        Ok(plans) => {
+            let p5 = FlexibleLink::default().parameters_with(&[("c", 5.0)])?;
+            for plan in &plans {
+                let sim = friction::feed_forward(
+                    &FlexibleLink::default(),
+                    &p5,
+                    &plan.problem,
+                    &plan.solution,
+                    plan.solution.tf + RESIDUAL_WINDOW,
+                    &HybridOptions::default(),
+                )?;
+                let peak = peak_residual_vibration(&sim.trajectory, plan.solution.tf, 5.0);
+                crate::say!(
+                    "smoothed nominal ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 5 it leaves {:.3e} rad",
+                    plan.eps,
+                    plan.cost(),
+                    plan.nodes.len() - 1,
+                    plan.solution.boundary_residual,
+                    peak
+                );
+                smoothed.push(json!({
+                    "eps": plan.eps,
+                    "friction": "tanh",
+                    "nominal_cost": plan.cost(),
+                    "nominal_boundary_residual": plan.solution.boundary_residual,
+                    "nominal_intervals": plan.nodes.len() - 1,
+                    "nominal_newton_iterations": plan.iterations,
+                    "nominal_peak_residual_exact_plant_c5": peak,
+                    "robust_cost": Value::Null,
+                    "robust_status": "not run by default (6-11 min on 2 cores); run the example with --smoothed-robust",
+                }));
+            }
+        }
+        Err(e) => crate::say!("smoothed ε-continuation failed: {e}"),
+    }
+    // The robust smoothed chain (vibration desensitized, S_θm(tf) free, as the exact robust
+    // plan) is slow: opt in with --smoothed-robust.
+    let chains_s = nominal_chain_s + robust_chain.as_ref().map_or(0.0, |(_, s)| *s);
+    if let Some((robust_chain, robust_chain_s)) = robust_chain {
+        eprintln!(
+            "  [II {:5.1} s] smoothed-friction robust plans (tanh, S_θm(tf) free, ε-continuation 3 → 0.01)",
+            clock.elapsed().as_secs_f64()
+        );
+        match robust_chain {
+            Ok(plans) => {
+                for (plan, entry) in plans.iter().zip(smoothed.iter_mut()) {
+                    let mut peaks = Vec::new();
+                    for c in [4.0, 5.0, 6.0] {
+                        let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
+                        let sim = friction::feed_forward(
+                            &FlexibleLink::default(),
+                            &p,
+                            &plan.problem,
+                            &plan.solution,
+                            plan.solution.tf + RESIDUAL_WINDOW,
+                            &HybridOptions::default(),
+                        )?;
+                        peaks.push(peak_residual_vibration(
+                            &sim.trajectory,
+                            plan.solution.tf,
+                            c,
+                        ));
+                    }
+                    crate::say!(
+                        "smoothed robust ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 4 / 5 / 6 it leaves {:.3e} / {:.3e} / {:.3e} rad",
+                        plan.eps,
+                        plan.cost(),
+                        plan.nodes.len() - 1,
+                        plan.solution.boundary_residual,
+                        peaks[0],
+                        peaks[1],
+                        peaks[2]
+                    );
+                    entry["robust_cost"] = json!(plan.cost());
+                    entry["robust_status"] =
+                        json!("converged (S_θm', S_Γ, S_Γ' = 0 at tf; S_θm free)");
+                    entry["robust_boundary_residual"] = json!(plan.solution.boundary_residual);
+                    entry["robust_intervals"] = json!(plan.nodes.len() - 1);
+                    entry["robust_peak_residual_exact_plant_c4_c5_c6"] = json!(peaks);
+                }
+            }
+            Err(e) => crate::say!("smoothed robust ε-continuation failed: {e}"),
+        }
+        crate::say!("smoothed robust chain: {robust_chain_s:.0} s");
+    }
+    // The chains' own solve time (they ran beside the exact plans).
+    let smoothed_ms = chains_s * 1e3;
+
     let mut summary = json!({
         "nominal": section(&nominal, nominal_ms, runs),
         "robust": section(&robust, robust_ms, runs),
@@ -745,7 +831,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
             Desensitize::Vibration,
             &direct_arcs,
             direct_ms,
-            runs,
+            direct_runs,
         ),
         "robust_full_conditions": robust_status,
         "nominal_direct_check": {
@@ -774,25 +860,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         summary["sweep"][name] = json!(peaks[i]);
         summary["dE_dc"][name] = json!(gradients[i]);
     }
-    // Robust over c ∈ [3, 7]: range plans on the exact plant (docs/robustness.md), unless the
-    // run leaves them out (`--no-link-range`).
-    summary["range"] = if link.range {
-        eprintln!("  range plans over c in [3, 7] (direct method, copies on the exact plant)");
-        super::flexible_link_range::run(
-            out,
-            &AnyPlan::Exact(nominal.clone()),
-            nominal.cost,
-            nominal.motion_end(),
-            &AnyPlan::Exact(robust.clone()),
-            robust.cost,
-            &direct_robust,
-        )?
-    } else {
-        json!({
-            "interval": [3.0, 7.0],
-            "skipped": "left out by --no-link-range (see docs/robustness.md)",
-        })
-    };
+    summary["range"] = range;
     summary["acceptance"] = json!({
         "nominal_peak_c5": at(&peaks[0], 5.0),
         "nominal_peak_c5_ok": at(&peaks[0], 5.0) <= 1e-4,
@@ -804,6 +872,6 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
         out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
-    println!("wrote {}", out.display());
+    crate::say!("wrote {}", out.display());
     Ok(summary)
 }

@@ -35,7 +35,9 @@
 
 use super::flexible_link::{AnyPlan, sweep_c};
 use super::{line_plot, line_plot_log};
-use desens::cases::flexible_link::{self as link_case, FINAL_TIME, FlexibleLink, peak_residual_vibration};
+use desens::cases::flexible_link::{
+    self as link_case, FINAL_TIME, FlexibleLink, peak_residual_vibration,
+};
 use desens::friction::FrictionPlant;
 use desens::friction::direct::{self, DirectPlan, SensitivityConditions, StateResiduals};
 use desens::friction::plan::FrictionTask;
@@ -330,9 +332,13 @@ fn member(
             "solve_s": seconds,
         }),
     )?;
-    println!(
+    crate::say!(
         "range: copies at c0 ± {spread:.4}: J = {:.6}, worst case on [3, 7] {:.4e} at c = {:.2}, violation {:.1e}, {} iterations, {seconds:.1} s",
-        plan.cost, entry.worst, entry.at, plan.violation, plan.iterations
+        plan.cost,
+        entry.worst,
+        entry.at,
+        plan.violation,
+        plan.iterations
     );
     Ok(Member {
         spread,
@@ -422,6 +428,36 @@ fn write_control_csv(path: &Path, control: &[f64]) -> Result<(), Box<dyn Error>>
     Ok(())
 }
 
+/// The spreads `d` of the family of copies at `c0 ± d`: √3, 1, 2.
+const SPREADS: [f64; 3] = [1.7320508075688772, 1.0, 2.0];
+
+/// The spread family, each member warm-started from the previous one: √3 first (from the
+/// first-order plan), then 1 and 2 from it (d = 1 from the first-order plan does not converge
+/// on 20 intervals: violation 0.115 after 720 iterations). Returns the members and the spreads
+/// that failed, with their errors.
+fn spread_family(direct_first_order: &DirectPlan) -> (Vec<Member>, Vec<(f64, String)>) {
+    let spreads = SPREADS;
+    let mut family: Vec<Member> = Vec::new();
+    let mut failures = Vec::new();
+    let mut guess: DirectPlan = direct_first_order.clone();
+    for &d in &spreads {
+        let g = guess.clone();
+        match member(
+            d,
+            &|t| g.control(t)[0],
+            &format!("copies_{d:.3}"),
+            "multi_model",
+        ) {
+            Ok(m) => {
+                guess = m.plan.clone();
+                family.push(m);
+            }
+            Err(e) => failures.push((d, e.to_string())),
+        }
+    }
+    (family, failures)
+}
+
 /// Runs the range study from the exact nominal plan, the first-order (vibration-robust) plan
 /// and its direct-method twin (the warm start of the copies' family).
 pub(super) fn run(
@@ -455,13 +491,21 @@ pub(super) fn run(
     let first_worst = entries[1].worst;
     let mut omitted: Vec<Value> = Vec::new();
 
-    // The spread family, each member warm-started from the previous one: √3 first (from the
-    // first-order plan), then 1 and 2 from it (d = 1 from the first-order plan does not converge
-    // on 20 intervals: violation 0.115 after 720 iterations).
     // The penalty multi-model plan at the first-order plan's cost: one copy at c = 3.5 (on the
     // side where the first-order plan's residual is worst) penalised, ½ w |C S_copy|², with w
     // found by the secant method on log w so that J(w) = J_first-order (J rises with w).
-    match penalty_at_cost(first_order_cost, direct_first_order) {
+    // The penalty plan and the spread family are independent: the penalty plan is solved on a
+    // thread of its own while the family is solved here.
+    let (penalty, family) = std::thread::scope(|s| {
+        let penalty = s.spawn(|| {
+            penalty_at_cost(first_order_cost, direct_first_order).map_err(|e| e.to_string())
+        });
+        let family = spread_family(direct_first_order);
+        (penalty.join(), family)
+    });
+    let (family, family_failures) = family;
+    let penalty = penalty.map_err(|_| "the penalty plan's thread panicked")?;
+    match penalty {
         Ok((plan, w, solves)) => {
             let any = AnyPlan::direct(plan.clone())?;
             let c0 = FlexibleLink::default().c;
@@ -483,7 +527,7 @@ pub(super) fn run(
                     "iterations": plan.iterations,
                 }),
             )?;
-            println!(
+            crate::say!(
                 "range: penalty copy at c = {:.2}, w = {w:.5}: J = {:.6} (first order {first_order_cost:.6}), worst case {:.4e} at c = {:.2} ({:.3} x first order), {solves} solves",
                 c0 + PENALTY_SHIFT,
                 plan.cost,
@@ -494,31 +538,13 @@ pub(super) fn run(
             entries.push(e);
         }
         Err(e) => {
-            println!("range: penalty multi-model plan failed: {e}");
+            crate::say!("range: penalty multi-model plan failed: {e}");
             omitted.push(json!({"plan": "multi_model_penalty", "reason": e.to_string()}));
         }
     }
-    let spreads = [3f64.sqrt(), 1.0, 2.0];
-    let mut family: Vec<Member> = Vec::new();
-    let mut guess: DirectPlan = direct_first_order.clone();
-    for &d in &spreads {
-        let g = guess.clone();
-        match member(
-            d,
-            &|t| g.control(t)[0],
-            &format!("copies_{d:.3}"),
-            "multi_model",
-        ) {
-            Ok(m) => {
-                guess = m.plan.clone();
-                family.push(m);
-            }
-            Err(e) => {
-                println!("range: copies at c0 ± {d:.4} failed: {e}");
-                omitted
-                    .push(json!({"plan": format!("copies at c0 ± {d}"), "reason": e.to_string()}));
-            }
-        }
+    for (d, e) in family_failures {
+        crate::say!("range: copies at c0 ± {d:.4} failed: {e}");
+        omitted.push(json!({"plan": format!("copies at c0 ± {d}"), "reason": e}));
     }
     let family_json: Vec<Value> = family
         .iter()
@@ -571,7 +597,7 @@ pub(super) fn run(
         .min_by(|a, b| a.entry.worst.total_cmp(&b.entry.worst))
     {
         let mut e = take(best.spread, "minimax", "minimax", "the member of the copies family (d in {1, sqrt 3, 2}) with the least worst case on the grid: minimax over the family, not over every control").ok_or("family member")?;
-        e.extra["family"] = json!(spreads);
+        e.extra["family"] = json!(SPREADS);
         entries.push(e);
     }
 
@@ -667,7 +693,7 @@ pub(super) fn run(
 
     let seconds = started.elapsed().as_secs_f64();
     for e in &entries {
-        println!(
+        crate::say!(
             "range c in [3, 7], {}: J = {:.6}, worst case {:.4e} at c = {:.2} ({:.3} x first order)",
             e.name,
             e.cost,
@@ -676,7 +702,7 @@ pub(super) fn run(
             e.worst / first_worst
         );
     }
-    println!("range study: {seconds:.1} s");
+    crate::say!("range study: {seconds:.1} s");
     Ok(json!({
         "parameter": "c",
         "interval": [INTERVAL.0, INTERVAL.1],

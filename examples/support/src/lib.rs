@@ -9,9 +9,42 @@ pub mod mass_spring;
 pub mod mass_spring_range;
 
 use plotters::prelude::*;
+use std::cell::RefCell;
 use std::error::Error;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+
+thread_local! {
+    /// The findings of the run on this thread, while [`capture`] collects them.
+    static REPORT: RefCell<Option<String>> = const { RefCell::new(None) };
+}
+
+/// Prints one line of findings (stdout), or appends it to the report that [`capture`] is
+/// collecting on this thread: test cases that run side by side keep their findings apart.
+pub fn report(line: std::fmt::Arguments<'_>) {
+    REPORT.with(|r| match r.borrow_mut().as_mut() {
+        Some(buffer) => {
+            let _ = writeln!(buffer, "{line}");
+        }
+        None => println!("{line}"),
+    });
+}
+
+/// [`report`] with `format!` arguments.
+#[macro_export]
+macro_rules! say {
+    ($($arg:tt)*) => {
+        $crate::report(format_args!($($arg)*))
+    };
+}
+
+/// Runs `f` with its findings collected instead of printed, and returns them with its value.
+pub fn capture<T>(f: impl FnOnce() -> T) -> (T, String) {
+    let previous = REPORT.with(|r| r.replace(Some(String::new())));
+    let value = f();
+    let text = REPORT.with(|r| r.replace(previous)).unwrap_or_default();
+    (value, text)
+}
 
 /// The examples' command line (parsed with clap, like the `desens` tool's).
 #[derive(Debug, clap::Parser)]
@@ -22,6 +55,10 @@ struct ExampleArgs {
     /// Test case II: also run the robust smoothed-friction ε-chain (slow: several minutes).
     #[arg(long)]
     smoothed_robust: bool,
+    /// Test case II: also run the robust direct method with all four S(tf) = 0 (it does not
+    /// converge; about 5 s).
+    #[arg(long)]
+    link_full_conditions: bool,
     /// Test case II: leave out the range study over c ∈ [3, 7] (copies of the link planned on
     /// the exact plant; about 30 s of the run).
     #[arg(long)]
@@ -45,6 +82,7 @@ pub fn options(default: &str) -> RunOptions {
         out: args.out.unwrap_or_else(|| PathBuf::from(default)),
         link: flexible_link::LinkOptions {
             smoothed_robust: args.smoothed_robust,
+            full_conditions: args.link_full_conditions,
             range: !args.no_link_range,
         },
     }

@@ -133,7 +133,7 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
         };
         let mut value = section(&s, problem, median(times));
         value["mesh_nodes"] = json!(s.nodes.len());
-        println!(
+        crate::say!(
             "collocation ({}): J = {:.10}, {} mesh nodes, median {:.3} ms",
             if problem.desensitized_names().is_empty() {
                 "nominal"
@@ -147,7 +147,7 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
         colloc_sections.push(value);
     }
 
-    println!(
+    crate::say!(
         "nominal: J = {:.10}, u(0) = {:.8}, residual {:.2e}, {} Newton iterations, median {:.3} ms",
         nominal.cost,
         nominal.control(&nominal_problem, 0.0)?[0],
@@ -155,7 +155,7 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
         nominal.counters.newton_iterations,
         median(nominal_ms.clone())
     );
-    println!(
+    crate::say!(
         "robust:  J = {:.10}, u(0) = {:.8}, residual {:.2e}, {} Newton iterations over {} σ-steps, median {:.3} ms",
         robust.cost,
         robust.control(&robust_problem, 0.0)?[0],
@@ -164,9 +164,11 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
         plan.path.len(),
         median(robust_ms.clone())
     );
-    println!(
+    crate::say!(
         "robust (direct from the default guess): J = {:.10}, {:?}, {} iterations",
-        direct.cost, direct.termination, direct.counters.newton_iterations
+        direct.cost,
+        direct.termination,
+        direct.counters.newton_iterations
     );
 
     // Residual-vibration sweep over k.
@@ -186,7 +188,7 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
         energy_nominal.push(en);
         energy_robust.push(er);
     }
-    println!("peak residual: simulation vs energy amplitude agree to {worst_mismatch:.2e}");
+    crate::say!("peak residual: simulation vs energy amplitude agree to {worst_mismatch:.2e}");
 
     write_csv(&out.join("nominal.csv"), &nominal_problem, &nominal)?;
     write_csv(&out.join("robust.csv"), &robust_problem, &robust)?;
@@ -284,7 +286,7 @@ pub fn run(out: &Path) -> Result<serde_json::Value, Box<dyn Error>> {
         out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
-    println!("wrote {}", out.display());
+    crate::say!("wrote {}", out.display());
     Ok(summary)
 }
 
@@ -641,7 +643,7 @@ mod analysis {
             .zip(dedk_n.iter().zip(&dedk_r))
             .filter(|(k, _)| (**k - 1.0).abs() > 1e-9)
             .all(|(_, (n, r))| r.abs() < n.abs());
-        println!(
+        crate::say!(
             "sweep: robust peak < nominal for all k != 1: {robust_below}; |dE/dk| robust < nominal: {sensitivity_below}; forward vs adjoint dE/dk: max difference {adjoint_gap:.1e} of max |dE/dk|, pointwise {adjoint_gap_pointwise:.1e} for |k - 1| > 0.05"
         );
         write_sweep_csv(
@@ -884,7 +886,7 @@ mod analysis {
             1e-9,
         )?;
         let km_u0 = km_solution.control(&km_problem, 0.0)?[0];
-        println!(
+        crate::say!(
             "robust (k, m): sigma = {km_sigma:.2} ({km_status}); J = {:.6}, u(0) = {:.4}, {:.2} s; J along the ramp: {}",
             km_solution.cost,
             km_u0,
@@ -924,9 +926,10 @@ mod analysis {
                 return Err(format!("{name} plan over 2 + 2π s: {:?}", s.termination).into());
             }
         }
-        println!(
+        crate::say!(
             "plans over 2 + 2π s: nominal J = {:.6}, robust J = {:.6}",
-            tc_nominal.cost, tc_robust.cost
+            tc_nominal.cost,
+            tc_robust.cost
         );
         let nominal_tc = FeedForward::from_plan(&tc_nominal_problem, &tc_nominal, &options)?;
         let robust_tc = FeedForward::from_plan(&tc_problem, &tc_robust, &options)?;
@@ -1118,7 +1121,7 @@ mod analysis {
             ],
         )?;
 
-        println!(
+        crate::say!(
             "analysis: sweeps {sweep_s:.1} s, shapers {shapers_s:.1} s, Monte Carlo {mc_s:.1} s, total {:.1} s",
             started.elapsed().as_secs_f64()
         );

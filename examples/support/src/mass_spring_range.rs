@@ -279,7 +279,7 @@ pub fn run(
             .collect::<Vec<_>>(),
     )?;
     let seconds = started.elapsed().as_secs_f64();
-    println!(
+    crate::say!(
         "range k in [{}, {}]: first order worst {first_worst:.4e} (J = {:.4}); minimax worst {minimax_worst:.4e} (J = {:.4}), ratio {:.3}; {seconds:.1} s",
         INTERVAL.0,
         INTERVAL.1,

@@ -113,7 +113,11 @@ pub fn arc_problem(
     duration: Duration,
     robust: bool,
 ) -> Result<Problem<ModePlant<FlexibleLink>>, FrictionPlanError> {
-    let after = if robust { Some(after_stick(&[])?) } else { None };
+    let after = if robust {
+        Some(after_stick(&[])?)
+    } else {
+        None
+    };
     arc_problem_with(
         &FlexibleLink::default(),
         FrictionModel::Sliding { sign },
@@ -146,13 +150,21 @@ pub fn vibration_problem() -> Result<Problem<ModePlant<FlexibleLink>>, FrictionP
 /// The nominal plan: [`plan_nominal`] (one forward arc of free duration, then rest).
 pub fn nominal(options: &ExactOptions) -> Result<LinkPlan, FrictionPlanError> {
     let link = FlexibleLink::default();
-    plan_nominal(&link, &task(options.tf, false), &options.plan_options(vec![]))
+    plan_nominal(
+        &link,
+        &task(options.tf, false),
+        &options.plan_options(vec![]),
+    )
 }
 
 /// The nominal plan that slides over the whole horizon: [`plan_over_horizon`].
 pub fn nominal_moving(options: &ExactOptions) -> Result<LinkPlan, FrictionPlanError> {
     let link = FlexibleLink::default();
-    plan_over_horizon(&link, &task(options.tf, false), &options.plan_options(vec![]))
+    plan_over_horizon(
+        &link,
+        &task(options.tf, false),
+        &options.plan_options(vec![]),
+    )
 }
 
 /// The paper's robust plan: [`plan_robust`] with the rest position free. Its motion must fit
@@ -174,7 +186,11 @@ pub fn robust_vibration(options: &ExactOptions) -> Result<LinkPlan, FrictionPlan
 /// the mode rules (it reverses).
 pub fn robust_one_mode(options: &ExactOptions) -> Result<LinkPlan, FrictionPlanError> {
     let link = FlexibleLink::default();
-    plan_robust_one_mode(&link, &task(options.tf, true), &options.plan_options(vec![]))
+    plan_robust_one_mode(
+        &link,
+        &task(options.tf, true),
+        &options.plan_options(vec![]),
+    )
 }
 
 /// All four `S(tf⁺) = 0` (no free direction) on the real plant by the robust direct method

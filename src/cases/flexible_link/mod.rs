@@ -241,7 +241,16 @@ pub fn apply_plan<U: Fn(f64) -> f64>(
         ..HybridOptions::default()
     };
     let feed = |t: f64, u: &mut [f64]| u[0] = control(t);
-    crate::friction::apply_plan(&link, &p, &[0.0; 4], 0.0, tf, tf + RESIDUAL_WINDOW, feed, &options)
+    crate::friction::apply_plan(
+        &link,
+        &p,
+        &[0.0; 4],
+        0.0,
+        tf,
+        tf + RESIDUAL_WINDOW,
+        feed,
+        &options,
+    )
 }
 
 /// The peak residual vibration ([`peak_residual_vibration`]) of `control` applied by
@@ -354,8 +363,8 @@ mod tests {
     fn energy_rate_is_input_power_minus_dissipation() {
         // dE/dt = k n u θm' - v n² θm'² - k n μr σ(θm') θm', checked with a dual number along f.
         let eps = 0.05;
-        let link = WithFriction::new(FlexibleLink::default(), FrictionModel::Tanh { eps })
-            .expect("valid");
+        let link =
+            WithFriction::new(FlexibleLink::default(), FrictionModel::Tanh { eps }).expect("valid");
         let p = link.plant.parameters_with(&[("c", 3.7)]).expect("c");
         let x = [0.4, -1.3, 0.9, 2.2];
         let u = 0.8;
