@@ -164,7 +164,6 @@ fn arcs_json(arcs: &[DirectArc]) -> serde_json::Value {
 
 fn main() -> Result<(), Box<dyn Error>> {
     let out = common::out_dir("results/cart_friction");
-    std::fs::create_dir_all(&out)?;
     let cart = CartFriction::default();
     let options = PlanOptions::default();
     let (nominal_ms, nominal) = median_ms(|| Ok(plan_nominal(&cart, &task(), &options)?))?;
@@ -353,52 +352,56 @@ fn main() -> Result<(), Box<dyn Error>> {
         },
         "sweep": {"parameter": "k", "values": values, "nominal": sweep_nominal, "robust": sweep_robust},
     });
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?,
-    )?;
-    write_control(
-        &out.join("nominal.csv"),
-        |t| nominal.control(t)[0],
-        |t| nominal.control_right(t)[0],
-        &nominal.breakpoints(),
-    )?;
-    write_control(
-        &out.join("robust.csv"),
-        |t| robust.control(t),
-        |t| robust.control_right(t),
-        &robust.switches(),
-    )?;
-    let t: Vec<f64> = (0..=600).map(|i| FINAL_TIME * i as f64 / 600.0).collect();
-    common::line_plot(
-        &out.join("controls.svg"),
-        "Cart with Coulomb friction: planned force",
-        "t [s]",
-        "u [N]",
-        &t,
-        &[
-            (
-                "nominal",
-                t.iter().map(|&s| nominal.control(s)[0]).collect(),
-            ),
-            (
-                &format!("robust ({method})"),
-                t.iter().map(|&s| robust.control(s)).collect(),
-            ),
-        ],
-    )?;
-    common::line_plot_log(
-        &out.join("sweep.svg"),
-        "Peak spring deflection on [tf, tf + 10 s] (event-driven plant)",
-        "k [N/m]",
-        "max |x_c - x_p| [m]",
-        &values,
-        &[
-            ("nominal", sweep_nominal.clone()),
-            ("robust", sweep_robust.clone()),
-        ],
-        1e-12,
-    )?;
+    // All or nothing: the files are written into a staging folder that replaces `out` at once.
+    common::staged(&out, "cart_friction", |dir| {
+        std::fs::write(
+            dir.join("summary.json"),
+            serde_json::to_string_pretty(&summary)?,
+        )?;
+        write_control(
+            &dir.join("nominal.csv"),
+            |t| nominal.control(t)[0],
+            |t| nominal.control_right(t)[0],
+            &nominal.breakpoints(),
+        )?;
+        write_control(
+            &dir.join("robust.csv"),
+            |t| robust.control(t),
+            |t| robust.control_right(t),
+            &robust.switches(),
+        )?;
+        let t: Vec<f64> = (0..=600).map(|i| FINAL_TIME * i as f64 / 600.0).collect();
+        common::line_plot(
+            &dir.join("controls.svg"),
+            "Cart with Coulomb friction: planned force",
+            "t [s]",
+            "u [N]",
+            &t,
+            &[
+                (
+                    "nominal",
+                    t.iter().map(|&s| nominal.control(s)[0]).collect(),
+                ),
+                (
+                    &format!("robust ({method})"),
+                    t.iter().map(|&s| robust.control(s)).collect(),
+                ),
+            ],
+        )?;
+        common::line_plot_log(
+            &dir.join("sweep.svg"),
+            "Peak spring deflection on [tf, tf + 10 s] (event-driven plant)",
+            "k [N/m]",
+            "max |x_c - x_p| [m]",
+            &values,
+            &[
+                ("nominal", sweep_nominal.clone()),
+                ("robust", sweep_robust.clone()),
+            ],
+            1e-12,
+        )?;
+        Ok(())
+    })?;
     println!("wrote {}", out.display());
     Ok(())
 }

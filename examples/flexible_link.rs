@@ -10,6 +10,9 @@ use desens_examples as common;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let run = common::options("results/flexible_link");
-    common::flexible_link::run(&run.out, &run.link)?;
+    common::staged(&run.out, "flexible_link", |dir| {
+        common::flexible_link::run(dir, &run.link)
+    })?;
+    println!("wrote {}", run.out.display());
     Ok(())
 }

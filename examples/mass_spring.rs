@@ -8,6 +8,7 @@ use desens_examples as common;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let out = common::out_dir("results/mass_spring");
-    common::mass_spring::run(&out)?;
+    common::staged(&out, "mass_spring", common::mass_spring::run)?;
+    println!("wrote {}", out.display());
     Ok(())
 }

@@ -5,10 +5,13 @@
 //! it) and `results/flexible_link/` for test case II (figures 11–18, planned with exact friction
 //! and evaluated on the event-driven plant with stiction); see `docs/paper-reproduction.md`.
 //! The two test cases run side by side on two threads; progress goes to stderr as it happens,
-//! and the findings of each test case go to stdout, in order, when both are done.
+//! and the findings of each test case go to stdout, in order, when both are done. The output
+//! folder is replaced all at once when both succeed (a failed run's files go to `DIR/failed/`,
+//! an interrupted or killed run leaves `DIR` as it was).
 
 use desens_examples as common;
 
+use std::path::Path;
 use std::time::Instant;
 
 /// A test case's result: its error as text (so that it can cross the thread), its findings,
@@ -31,11 +34,26 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let run = common::options("results");
     let root = run.out;
     let start = Instant::now();
+    // All or nothing: the run writes into a staging folder that replaces `root` only when both
+    // test cases succeed (`common::staged`).
+    common::staged(&root, "reproduce_paper", |dir| report(dir, &run.link))?;
+    println!(
+        "done in {:.1} s (the test cases side by side); results in {}",
+        start.elapsed().as_secs_f64(),
+        root.display()
+    );
+    Ok(())
+}
+
+/// Runs both test cases side by side into `dir` and prints their findings in order.
+fn report(
+    dir: &Path,
+    link: &common::flexible_link::LinkOptions,
+) -> Result<(), Box<dyn std::error::Error>> {
     let (one, two) = std::thread::scope(|s| {
         let first =
-            s.spawn(|| timed_capture(|| common::mass_spring::run(&root.join("mass_spring"))));
-        let second =
-            timed_capture(|| common::flexible_link::run(&root.join("flexible_link"), &run.link));
+            s.spawn(|| timed_capture(|| common::mass_spring::run(&dir.join("mass_spring"))));
+        let second = timed_capture(|| common::flexible_link::run(&dir.join("flexible_link"), link));
         (first.join(), second)
     });
     let one = one.map_err(|_| "test case I panicked")?;
@@ -66,10 +84,5 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     if !failed.is_empty() {
         return Err(failed.join("; ").into());
     }
-    println!(
-        "done in {:.1} s (the test cases side by side); results in {}",
-        start.elapsed().as_secs_f64(),
-        root.display()
-    );
     Ok(())
 }

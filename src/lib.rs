@@ -22,7 +22,7 @@
 //! | [`expr`] | plants given as equations: a parser and a compiled evaluator over the AD scalar ([`expr::ExprPlant`]) |
 //! | [`problem_file`] | the built-in cases as JSON problem files (strict serde, errors name the field); checked loading of saved solutions |
 //! | [`free_time`] | free-duration arcs: a plant on scaled time with its duration as a state (`H ≡ 0`) |
-//! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD; stick–slip simulation, event sensitivities and plan evaluation on the event-driven plant ([`friction::simulate`], [`friction::sensitivities`], [`friction::apply_plan`]); exact-friction planning ([`friction::plan`]: multi-arc PMP, the friction homotopy; [`friction::direct`]: direct shooting on the event-driven plant); smoothed friction by ε-continuation ([`friction::smoothed`]); friction plants given as equations ([`friction::ExprFrictionPlant`]) |
+//! | [`friction`] | plants with exact Coulomb friction and stiction: [`friction::FrictionPlant`], its modes and holding force by AD; stick–slip simulation, event sensitivities and plan evaluation on the event-driven plant ([`friction::simulate`], [`friction::sensitivities`], [`friction::apply_plan`]); exact-friction planning ([`friction::plan`]: multi-arc PMP; [`friction::direct`]: direct shooting on the event-driven plant); smoothed friction by ε-continuation ([`friction::smoothed`]); friction plants given as equations ([`friction::ExprFrictionPlant`]) |
 //! | [`hybrid`] | hybrid plants ([`hybrid::HybridPlant`]: modes, guards, resets, the mode rule); event-driven simulation with dense output, mode history and work outputs; sensitivities through the jumps (saltation matrices, `∂τ/∂η`) |
 //! | [`integrate`] | diffsol's integrators (tsit45, bdf, esdirk34, tr_bdf2) with forward sensitivities, behind one `dyn` boundary (each diffsol solver is compiled once, whatever the field) |
 //! | [`linalg`] | the factor/solve trait and its banded, block-bordered and small dense LU factorisations |
@@ -37,6 +37,7 @@
 //! | [`simulate`] | feed-forward evaluation of a plan on a perturbed plant |
 //! | [`analysis`] | robustness analysis: residual vibration, energy sensitivity (forward and adjoint), spectra, parallel sweeps, Monte Carlo, ZV/ZVD shapers |
 //! | [`cases`] | the paper's test cases and the cart as ready-made plants; test case II's link is a [`friction::FrictionPlant`] with its recipes on the generic friction layer ([`cases::flexible_link::exact`]) |
+//! | `output` (feature `cli`) | all-or-nothing output folders (lock, staging folder, manifest, atomic swap; a failed run goes to `DIR/failed/`), shared by the `desens` tool and the examples |
 //! | [`error`] | [`Error`], which collects the layers' own errors with `From`, and the robust chain's [`error::RobustError`] that wraps it |
 //!
 //! ## Example: a custom plant, planned nominally and robustly
@@ -98,6 +99,8 @@ pub mod integrate;
 pub mod linalg;
 pub mod multi_arc;
 pub mod nonlinear;
+#[cfg(feature = "cli")]
+pub mod output;
 pub mod plant;
 pub mod pmp;
 pub mod problem;

@@ -88,6 +88,44 @@ pub fn options(default: &str) -> RunOptions {
     }
 }
 
+/// Names an example's output folder may already hold and be replaced: what `desens` writes
+/// (`desens::output::KNOWN`), the test cases' folders, CSV files, figures and JSON summaries.
+fn example_file(name: &str) -> bool {
+    desens::output::known(name)
+        || name == "cart_friction"
+        || [".csv", ".svg", ".json"].iter().any(|e| name.ends_with(e))
+}
+
+/// Runs `f` on a staging folder beside `out` and swaps it in as `out` when `f` succeeds, with
+/// `desens`'s all-or-nothing output folders (`desens::output`): a failed run's files go to
+/// `out/failed/` and leave the rest of `out` as it was, a run that is interrupted or killed
+/// leaves `out` as it was, and a second run into the same folder is refused while the first is
+/// writing. `command` goes into the folder's `manifest.json`.
+pub fn staged<T>(
+    out: &Path,
+    command: &str,
+    f: impl FnOnce(&Path) -> Result<T, Box<dyn Error>>,
+) -> Result<T, Box<dyn Error>> {
+    desens::output::install_signal_handlers();
+    let target = desens::output::Target::prepare_with(out, example_file)?;
+    let staging = target.staging()?;
+    match f(staging.path()) {
+        Ok(value) => {
+            staging.commit_tree(command, "ok")?;
+            Ok(value)
+        }
+        Err(e) => {
+            let failed = staging.commit_tree_failed(command)?;
+            Err(format!(
+                "{e} (nothing in {} was replaced; this run's files are in {})",
+                out.display(),
+                failed.display()
+            )
+            .into())
+        }
+    }
+}
+
 /// The `--out DIR` argument, or `default` (see [`options`]).
 pub fn out_dir(default: &str) -> PathBuf {
     options(default).out
