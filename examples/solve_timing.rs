@@ -64,6 +64,24 @@ fn time<P: Plant + Clone>(
         r.counters.rhs_evaluations,
         r.counters.jacobian_vector_products
     );
+    let stages = &r.stages;
+    for (stage, c) in [
+        ("nominal", &stages.nominal),
+        ("embedding", &stages.embedding),
+        ("ramp", &stages.ramp),
+        ("polish", &stages.polish),
+    ] {
+        println!(
+            "{:<24}   {stage:<10} {} Newton, {} residuals, {} Jacobians, {} steps, {} rhs, {} jvp",
+            "",
+            c.newton_iterations,
+            c.residual_evaluations,
+            c.jacobian_evaluations,
+            c.integration_steps,
+            c.rhs_evaluations,
+            c.jacobian_vector_products
+        );
+    }
     (mn, mr)
 }
 

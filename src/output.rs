@@ -496,14 +496,24 @@ mod tests {
         std::fs::write(staging.path().join("b.csv"), "partial").expect("write");
         let failed = staging.commit_tree_failed("test").expect("commit failed");
         assert_eq!(failed, out.join("failed"));
-        assert_eq!(std::fs::read_to_string(out.join("b.csv")).expect("kept"), "x\n");
-        assert_eq!(std::fs::read_to_string(failed.join("b.csv")).expect("failed"), "partial");
+        assert_eq!(
+            std::fs::read_to_string(out.join("b.csv")).expect("kept"),
+            "x\n"
+        );
+        assert_eq!(
+            std::fs::read_to_string(failed.join("b.csv")).expect("failed"),
+            "partial"
+        );
         drop(target);
 
         // A folder with a file the policy does not know is not replaced.
         std::fs::write(out.join("notes.txt"), "mine").expect("write");
         let refused = Target::prepare_with(&out, csv_or_known);
-        assert!(refused.err().is_some_and(|e| e.to_string().contains("notes.txt")));
+        assert!(
+            refused
+                .err()
+                .is_some_and(|e| e.to_string().contains("notes.txt"))
+        );
         let _ = std::fs::remove_dir_all(&root);
     }
 }

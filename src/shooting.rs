@@ -410,6 +410,10 @@ pub(crate) struct ShootingSystem<'a, P: Plant> {
     last_flows: RefCell<Option<(DVector<f64>, Vec<crate::integrate::Flow>)>>,
     /// Whether residual-only evaluations record their flows (see `last_flows`).
     record_flows: bool,
+    /// The unknowns and the residual of the last residual-only evaluation: a second request
+    /// at the same unknowns (the polish of [`polished_newton`] starts from the converged
+    /// iterate, whose residual Newton has just computed) is answered without integrating.
+    last_residual: RefCell<Option<(DVector<f64>, DVector<f64>)>>,
     /// Checked before each interval's integration ([`ShootingError::TimeLimit`]), from the
     /// second evaluation on.
     deadline: Option<std::time::Instant>,
@@ -434,6 +438,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             jacobian_evaluations: Cell::new(0),
             failure: RefCell::new(None),
             last_flows: RefCell::new(None),
+            last_residual: RefCell::new(None),
             record_flows: true,
             deadline: None,
         }
@@ -708,10 +713,18 @@ impl<P: Plant> argmin::core::Operator for ShootingSystem<'_, P> {
     type Param = DVector<f64>;
     type Output = DVector<f64>;
     fn apply(&self, x: &Self::Param) -> Result<Self::Output, argmin::core::Error> {
+        if let Some((at, r)) = self.last_residual.borrow().as_ref()
+            && at == x
+        {
+            return Ok(r.clone());
+        }
         self.residual_evaluations
             .set(self.residual_evaluations.get() + 1);
         match self.evaluate(x, false) {
-            Ok((r, _)) => Ok(r),
+            Ok((r, _)) => {
+                *self.last_residual.borrow_mut() = Some((x.clone(), r.clone()));
+                Ok(r)
+            }
             Err(ShootingError::TimeLimit { .. }) => Err(nonlinear::DeadlinePassed.into()),
             Err(e) => {
                 // An unusable trial point (blow-up, NaN): the line search steps back. The typed
@@ -1096,6 +1109,34 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The residual at the unknowns of the last residual evaluation comes back without an
+    /// integration and equal to it; other unknowns are integrated.
+    #[test]
+    fn a_repeated_residual_is_not_integrated_again() {
+        use argmin::core::Operator;
+        let problem = mass_spring::problem(false).expect("valid");
+        let d = problem.dimension();
+        let nodes = ShootingOptions::default()
+            .node_times(problem.t0(), problem.tf())
+            .expect("valid");
+        let kk = nodes.len() - 1;
+        let system = ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
+        let x = DVector::from_fn(d * kk, |i, _| 0.3 * ((i as f64) * 0.7).sin());
+        let first = system.apply(&x).expect("integrates");
+        let steps = system.counters().integration_steps;
+        assert!(steps > 0);
+        let again = system.apply(&x).expect("cached");
+        assert_eq!(first, again);
+        assert_eq!(system.counters().integration_steps, steps);
+        assert_eq!(system.counters().residual_evaluations, 1);
+        let mut y = x.clone();
+        y[0] += 1e-3;
+        let other = system.apply(&y).expect("integrates");
+        assert!(system.counters().integration_steps > steps);
+        assert_eq!(system.counters().residual_evaluations, 2);
+        assert!((&other - &first).amax() > 0.0);
     }
 
     #[test]
