@@ -34,7 +34,8 @@
 
 use num_dual::Dual;
 
-use super::{FrictionModel, FrictionPlant, friction_force, holding_force};
+use super::{FrictionModel, FrictionPlant, friction_force, holding_force, lift};
+use crate::pmp::Buf;
 use crate::hybrid::{HybridError, HybridPlant};
 use crate::plant::Scalar;
 
@@ -100,7 +101,7 @@ impl<'a, P: FrictionPlant> StickSlip<'a, P> {
         if x[w] == 0.0 {
             return holding_force(self.plant, t, x, u, p);
         }
-        let mut rest = x.to_vec();
+        let mut rest: Buf<f64> = Buf::from_slice(x);
         rest[w] = 0.0;
         holding_force(self.plant, t, &rest, u, p)
     }
@@ -161,9 +162,8 @@ impl<P: FrictionPlant> HybridPlant for StickSlip<'_, P> {
         // that the slip acceleration is exactly zero and a row that is an exact multiple of it
         // (the link's Γ'' = c θm'' − …) has no round-off residue: a plant held at rest stays
         // exactly at rest.
-        let lift = |v: &[T]| -> Vec<Dual<T>> { v.iter().map(|&a| Dual::from_re(a)).collect() };
         let (xd, ud, pd) = (lift(x), lift(u), lift(p));
-        let mut out = vec![Dual::from_re(T::from(0.0)); x.len()];
+        let mut out: Buf<Dual<T>> = Buf::from_elem(Dual::from_re(T::from(0.0)), x.len());
         let f = Dual::new(T::from(0.0), T::from(1.0));
         self.plant.dynamics(t, &xd, &ud, &pd, f, &mut out);
         let w = self.plant.slip_velocity();

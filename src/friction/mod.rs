@@ -93,6 +93,7 @@ pub use events::{apply_plan, feed_forward, sensitivities, simulate};
 pub use hybrid::{Mode, StickSlip};
 
 use crate::plant::{Plant, Scalar};
+use crate::pmp::Buf;
 use crate::problem::ProblemError;
 
 pub mod direct;
@@ -242,9 +243,8 @@ pub fn holding_force<P: FrictionPlant, T: Scalar>(
     p: &[T],
 ) -> T {
     let n = x.len();
-    let lift = |v: &[T]| -> Vec<Dual<T>> { v.iter().map(|&a| Dual::from_re(a)).collect() };
     let (xd, ud, pd) = (lift(x), lift(u), lift(p));
-    let mut dx = vec![Dual::from_re(T::from(0.0)); n];
+    let mut dx: Buf<Dual<T>> = Buf::from_elem(Dual::from_re(T::from(0.0)), n);
     let f = Dual::new(T::from(0.0), T::from(1.0));
     plant.dynamics(t, &xd, &ud, &pd, f, &mut dx);
     let w = plant.slip_velocity();
@@ -253,6 +253,13 @@ pub fn holding_force<P: FrictionPlant, T: Scalar>(
         return T::from(f64::NAN);
     }
     -a / b
+}
+
+/// `v` lifted to first-order duals with zero derivative, on the stack for up to 8 values (no
+/// allocation in the simulator's hot loop, where the holding force is evaluated at every step
+/// of a stuck arc and at every guard evaluation).
+pub(crate) fn lift<T: Scalar>(v: &[T]) -> Buf<Dual<T>> {
+    v.iter().map(|&a| Dual::from_re(a)).collect()
 }
 
 /// The friction force that `model` applies at `(t, x, u, p)`.
