@@ -1079,17 +1079,27 @@ mod tests {
     use crate::cases::mass_spring;
     use crate::nonlinear::LinearSolve;
 
+    /// Test case I on the default nodes, with a point of the shooting unknowns away from the
+    /// solution.
+    fn test_case_one_point(
+        robust: bool,
+    ) -> (Problem<mass_spring::MassSpring>, Vec<f64>, DVector<f64>) {
+        let problem = mass_spring::problem(robust).expect("valid");
+        let d = problem.dimension();
+        let nodes = ShootingOptions::default()
+            .node_times(problem.t0(), problem.tf())
+            .expect("valid");
+        let kk = nodes.len() - 1;
+        let x = DVector::from_fn(d * kk, |i, _| 0.3 * ((i as f64) * 0.7).sin());
+        (problem, nodes, x)
+    }
+
     #[test]
     fn banded_solve_matches_dense_lu_on_the_shooting_jacobian() {
         for robust in [false, true] {
-            let problem = mass_spring::problem(robust).expect("valid");
+            let (problem, nodes, x) = test_case_one_point(robust);
             let d = problem.dimension();
-            let nodes = ShootingOptions::default()
-                .node_times(problem.t0(), problem.tf())
-                .expect("valid");
-            let kk = nodes.len() - 1;
             let system = ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
-            let x = DVector::from_fn(d * kk, |i, _| 0.3 * ((i as f64) * 0.7).sin());
             let (r, j) = system.evaluate(&x, true).expect("integrates");
             let j = j.expect("jacobian");
             let banded = BandedSolve::for_shooting(d).solve(&j, &r).expect("regular");
@@ -1116,14 +1126,8 @@ mod tests {
     #[test]
     fn a_repeated_residual_is_not_integrated_again() {
         use argmin::core::Operator;
-        let problem = mass_spring::problem(false).expect("valid");
-        let d = problem.dimension();
-        let nodes = ShootingOptions::default()
-            .node_times(problem.t0(), problem.tf())
-            .expect("valid");
-        let kk = nodes.len() - 1;
+        let (problem, nodes, x) = test_case_one_point(false);
         let system = ShootingSystem::new(&problem, nodes, IntegratorOptions::default(), false);
-        let x = DVector::from_fn(d * kk, |i, _| 0.3 * ((i as f64) * 0.7).sin());
         let first = system.apply(&x).expect("integrates");
         let steps = system.counters().integration_steps;
         assert!(steps > 0);

@@ -35,9 +35,9 @@
 use num_dual::Dual;
 
 use super::{FrictionModel, FrictionPlant, friction_force, holding_force, lift};
-use crate::pmp::Buf;
 use crate::hybrid::{HybridError, HybridPlant};
 use crate::plant::Scalar;
+use crate::pmp::Buf;
 
 /// The friction regime of a [`FrictionPlant`] simulated with events.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
