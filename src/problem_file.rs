@@ -1129,17 +1129,7 @@ impl ProblemFile {
             Case::FlexibleLink => {
                 let model: FrictionModel =
                     self.plant.smoothed_friction().unwrap_or_default().into();
-                let link = FlexibleLink {
-                    c: p[0],
-                    mu_r: p[1],
-                    m: p[2],
-                    length: p[3],
-                    jm: p[4],
-                    k: p[5],
-                    n: p[6],
-                    v: p[7],
-                };
-                let plant = WithFriction::new(link, model)?;
+                let plant = WithFriction::new(FlexibleLink::from_parameters(&p)?, model)?;
                 Ok(CaseProblem::FlexibleLink(self.builder(plant).build()?))
             }
         }

@@ -8,7 +8,7 @@ use desens::cases::flexible_link::{
 };
 use desens::friction::direct::{DirectArc, DirectError, DirectPlan};
 use desens::friction::plan::{ArcMode, ArcSpan};
-use desens::friction::smoothed::{SmoothedOptions, SmoothingModel, eps_continuation};
+use desens::friction::smoothed::{SmoothedOptions, SmoothedPlan, SmoothingModel, eps_continuation};
 use desens::friction::{self, Mode};
 use desens::hybrid::{HybridOptions, HybridSimulation};
 use desens::simulate::Trajectory;
@@ -291,6 +291,25 @@ impl Default for LinkOptions {
             range: true,
         }
     }
+}
+
+/// The peak residual vibration that a smoothed-friction plan leaves on the exact plant with
+/// stiction at stiffness `c` (its control fed forward, `u = 0` after `tf`).
+fn smoothed_peak(plan: &SmoothedPlan<FlexibleLink>, c: f64) -> Result<f64, Box<dyn Error>> {
+    let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
+    let sim = friction::feed_forward(
+        &FlexibleLink::default(),
+        &p,
+        &plan.problem,
+        &plan.solution,
+        plan.solution.tf + RESIDUAL_WINDOW,
+        &HybridOptions::default(),
+    )?;
+    Ok(peak_residual_vibration(
+        &sim.trajectory,
+        plan.solution.tf,
+        c,
+    ))
 }
 
 /// Runs test case II and writes everything into `out`.
@@ -736,17 +755,8 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
     let mut smoothed = Vec::new();
     match nominal_chain {
         Ok(plans) => {
-            let p5 = FlexibleLink::default().parameters_with(&[("c", 5.0)])?;
             for plan in &plans {
-                let sim = friction::feed_forward(
-                    &FlexibleLink::default(),
-                    &p5,
-                    &plan.problem,
-                    &plan.solution,
-                    plan.solution.tf + RESIDUAL_WINDOW,
-                    &HybridOptions::default(),
-                )?;
-                let peak = peak_residual_vibration(&sim.trajectory, plan.solution.tf, 5.0);
+                let peak = smoothed_peak(plan, 5.0)?;
                 crate::say!(
                     "smoothed nominal ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 5 it leaves {:.3e} rad",
                     plan.eps,
@@ -783,20 +793,7 @@ pub fn run(out: &Path, link: &LinkOptions) -> Result<Value, Box<dyn Error>> {
                 for (plan, entry) in plans.iter().zip(smoothed.iter_mut()) {
                     let mut peaks = Vec::new();
                     for c in [4.0, 5.0, 6.0] {
-                        let p = FlexibleLink::default().parameters_with(&[("c", c)])?;
-                        let sim = friction::feed_forward(
-                            &FlexibleLink::default(),
-                            &p,
-                            &plan.problem,
-                            &plan.solution,
-                            plan.solution.tf + RESIDUAL_WINDOW,
-                            &HybridOptions::default(),
-                        )?;
-                        peaks.push(peak_residual_vibration(
-                            &sim.trajectory,
-                            plan.solution.tf,
-                            c,
-                        ));
+                        peaks.push(smoothed_peak(plan, c)?);
                     }
                     crate::say!(
                         "smoothed robust ε = {}: J = {:.10} ({} intervals, residual {:.1e}); on the exact plant at c = 4 / 5 / 6 it leaves {:.3e} / {:.3e} / {:.3e} rad",

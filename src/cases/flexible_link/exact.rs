@@ -31,7 +31,6 @@ use crate::friction::plan::{
     FrictionTask, ModePlant, PlanOptions, arc_problem_with, plan_nominal, plan_over_horizon,
     plan_robust, plan_robust_one_mode,
 };
-use crate::integrate::IntegratorOptions;
 use crate::problem::Problem;
 use crate::robust::RobustOptions;
 use crate::shooting::ShootingOptions;
@@ -227,29 +226,10 @@ pub enum Desensitize {
 }
 
 /// The direct method's settings for the link: 60 intervals, simulation at 1e-11, `S` by
-/// central differences with the step `1e-3 c`.
+/// central differences with the step `1e-3 c`. These are [`direct::DirectOptions`]'s defaults;
+/// the function names them as the link's recipe.
 pub fn direct_options() -> direct::DirectOptions {
-    let defaults = direct::DirectOptions::default();
-    direct::DirectOptions {
-        intervals: 60,
-        sensitivity: direct::SensitivityMethod::CentralDifference,
-        parameter_step: 1e-3,
-        control_step: 1e-5,
-        cost_samples: 400,
-        tolerance: 1e-9,
-        initial_penalty: 100.0,
-        inner_iterations: 60,
-        outer_iterations: 12,
-        simulation: crate::hybrid::HybridOptions {
-            integrator: IntegratorOptions {
-                rtol: 1e-11,
-                atol: 1e-11,
-                ..IntegratorOptions::default()
-            },
-            ..defaults.simulation.clone()
-        },
-        ..defaults
-    }
+    direct::DirectOptions::default()
 }
 
 /// The direct plan on the real plant from the control `guess(t)`, with the link's running cost

@@ -117,6 +117,29 @@ impl<T: Copy> Parameters<T> {
 }
 
 impl FlexibleLink {
+    /// The link with the parameter vector `p`, in the order of [`PARAMETER_NAMES`] (the inverse
+    /// of [`FrictionPlant::nominal_parameters`]); another length than 8 is
+    /// [`ProblemError::DimensionMismatch`].
+    pub fn from_parameters(p: &[f64]) -> Result<Self, ProblemError> {
+        if p.len() != PARAMETER_NAMES.len() {
+            return Err(ProblemError::DimensionMismatch {
+                what: "flexible-link parameters",
+                expected: PARAMETER_NAMES.len(),
+                found: p.len(),
+            });
+        }
+        Ok(Self {
+            c: p[0],
+            mu_r: p[1],
+            m: p[2],
+            length: p[3],
+            jm: p[4],
+            k: p[5],
+            n: p[6],
+            v: p[7],
+        })
+    }
+
     /// The nominal parameters with some replaced by name; an unknown name is
     /// [`ProblemError::UnknownParameter`].
     pub fn parameters_with(&self, overrides: &[(&str, f64)]) -> Result<Vec<f64>, ProblemError> {
@@ -304,6 +327,24 @@ mod tests {
     use super::*;
     use crate::plant::Plant;
     use num_dual::Dual;
+
+    #[test]
+    fn from_parameters_inverts_nominal_parameters_and_checks_the_length() {
+        let link = FlexibleLink {
+            c: 4.5,
+            ..FlexibleLink::default()
+        };
+        let p = FrictionPlant::nominal_parameters(&link);
+        assert_eq!(FlexibleLink::from_parameters(&p), Ok(link));
+        assert!(matches!(
+            FlexibleLink::from_parameters(&p[..7]),
+            Err(ProblemError::DimensionMismatch {
+                expected: 8,
+                found: 7,
+                ..
+            })
+        ));
+    }
 
     #[test]
     fn dynamics_match_the_test_case_definition() {
