@@ -391,6 +391,7 @@ fn coarse_solver(solver: &MultipleShooting) -> Option<MultipleShooting> {
                 jacobian_tolerance: coarse.jacobian_tolerance,
                 coarse: None,
                 polish: false,
+                jacobian_reuse: fast.jacobian_reuse,
             }),
             ..options.clone()
         },

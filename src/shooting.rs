@@ -191,6 +191,12 @@ pub struct FastPath {
     /// just inside it, and the polish restores the accuracy of exact Newton (see
     /// `docs/performance.md`). The σ-steps of `solve_robust`'s coarse ramp run without it.
     pub polish: bool,
+    /// Jacobian reuse in both stages ([`NonlinearOptions::jacobian_reuse`], which takes
+    /// precedence when set): after a full step whose simplified correction contracts by `κ`
+    /// the Newton matrix is kept, and the fine stage starts from the coarse stage's last
+    /// matrix. Default `Some(0.1)`; `None` evaluates the variational equations at every
+    /// iteration.
+    pub jacobian_reuse: Option<f64>,
 }
 
 impl Default for FastPath {
@@ -199,6 +205,7 @@ impl Default for FastPath {
             jacobian_tolerance: 1e-6,
             coarse: Some(CoarseStage::default()),
             polish: true,
+            jacobian_reuse: Some(0.1),
         }
     }
 }
@@ -242,6 +249,14 @@ impl FastPath {
             }
         };
         check("fast_path.jacobian_tolerance", self.jacobian_tolerance)?;
+        if let Some(k) = self.jacobian_reuse
+            && !(k > 0.0 && k < 1.0)
+        {
+            return Err(ShootingError::InvalidOption {
+                name: "fast_path.jacobian_reuse",
+                reason: format!("{k} must be in (0, 1)"),
+            });
+        }
         if let Some(c) = &self.coarse {
             check(
                 "fast_path.coarse.integrator_tolerance",
@@ -685,6 +700,7 @@ impl<'a, P: Plant> ShootingSystem<'a, P> {
             counters: SolveCounters::default(),
             termination: nonlinear::Termination::Converged,
             log: Vec::new(),
+            newton_matrix: None,
         };
         solution.cost = quadrature_cost(problem, &solution).map_err(|e| ShootingError::Pmp {
             interval: kk - 1,
@@ -879,16 +895,24 @@ impl MultipleShooting {
     ) -> Result<Solution, ShootingError> {
         let nodes = self.options.node_times(problem.t0(), problem.tf())?;
         let x0 = self.unknowns(problem, guess)?;
+        // A warm start on the same nodes brings its Newton matrix (used where Jacobians are
+        // reused; one of the wrong shape is ignored by Newton).
+        let warm = match guess {
+            Guess::Solution(s) if s.nodes == nodes => s.newton_matrix.clone(),
+            _ => None,
+        };
         match (&jacobian, &self.options.fast_path) {
             (None, Some(fast)) => {
                 // Only a cold start runs the coarse stage: a warm start (a solution or a
                 // function of the caller's) goes straight to the fine stage.
                 let cold = matches!(guess, Guess::Default);
-                self.solve_fast(problem, nodes, x0, fast, cold)
+                self.solve_fast(problem, nodes, x0, fast, cold, warm)
             }
             _ => {
                 let system = self.system(problem, nodes, self.options.integrator.clone(), jacobian);
-                let outcome = run_newton(&system, x0, &self.options.nonlinear)?;
+                let nonlinear = &self.options.nonlinear;
+                let warm = warm.filter(|_| nonlinear.jacobian_reuse.is_some());
+                let outcome = run_newton(&system, x0, nonlinear, warm)?;
                 self.finish(&system, outcome, SolveCounters::default())
             }
         }
@@ -921,12 +945,20 @@ impl MultipleShooting {
         x0: DVector<f64>,
         fast: &FastPath,
         cold: bool,
+        warm: Option<DMatrix<f64>>,
     ) -> Result<Solution, ShootingError> {
         fast.validate()?;
         let integrator = &self.options.integrator;
-        let nonlinear = &self.options.nonlinear;
+        let nonlinear = &NonlinearOptions {
+            jacobian_reuse: self
+                .options
+                .nonlinear
+                .jacobian_reuse
+                .or(fast.jacobian_reuse),
+            ..self.options.nonlinear.clone()
+        };
         let mut spent = SolveCounters::default();
-        let mut start = None;
+        let (mut start, mut matrix) = (None, warm.filter(|_| nonlinear.jacobian_reuse.is_some()));
         if let Some(coarse) = fast.coarse.as_ref().filter(|_| cold) {
             let tol = coarse.integrator_tolerance;
             if integrator.rtol < tol || integrator.atol < tol {
@@ -947,12 +979,14 @@ impl MultipleShooting {
                     },
                     ..nonlinear.clone()
                 };
-                let outcome = run_newton(&system, x0.clone(), &options);
+                let outcome = run_newton(&system, x0.clone(), &options, None);
                 let mut counters = system.counters();
                 if let Ok(o) = outcome {
                     counters.newton_iterations = o.iterations;
                     if o.termination == nonlinear::Termination::Converged {
                         start = Some(o.x);
+                        // The coarse matrix steers the fine stage's first step.
+                        matrix = o.jacobian.filter(|_| nonlinear.jacobian_reuse.is_some());
                     }
                 }
                 spent.add(&counters);
@@ -968,9 +1002,19 @@ impl MultipleShooting {
             loose.then_some(jacobian),
         );
         let outcome = if loose && fast.polish {
-            polished_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear)
+            polished_newton(
+                &system,
+                start.unwrap_or_else(|| x0.clone()),
+                nonlinear,
+                matrix,
+            )
         } else {
-            run_newton(&system, start.unwrap_or_else(|| x0.clone()), nonlinear)
+            run_newton(
+                &system,
+                start.unwrap_or_else(|| x0.clone()),
+                nonlinear,
+                matrix,
+            )
         };
         let converged =
             matches!(&outcome, Ok(o) if o.termination == nonlinear::Termination::Converged);
@@ -984,7 +1028,7 @@ impl MultipleShooting {
         }
         spent.add(&fine);
         let system = self.system(problem, nodes, integrator.clone(), None);
-        let outcome = run_newton(&system, x0, nonlinear)?;
+        let outcome = run_newton(&system, x0, &self.options.nonlinear, None)?;
         self.finish(&system, outcome, spent)
     }
 
@@ -1008,19 +1052,22 @@ impl MultipleShooting {
         solution.counters = counters;
         solution.termination = outcome.termination;
         solution.log = outcome.log;
+        solution.newton_matrix = outcome.jacobian;
         Ok(solution)
     }
 }
 
-/// Newton (or LM, per `options`) on `system` from `x0`, with the banded linear solver; a
-/// failure is the typed failure the system recorded, if any.
+/// Newton (or LM, per `options`) on `system` from `x0`, with the banded linear solver and
+/// Newton's first matrix `jacobian` when given; a failure is the typed failure the system
+/// recorded, if any.
 fn run_newton<P: Plant>(
     system: &ShootingSystem<'_, P>,
     x0: DVector<f64>,
     options: &NonlinearOptions,
+    jacobian: Option<DMatrix<f64>>,
 ) -> Result<nonlinear::NonlinearOutcome, ShootingError> {
     let linear = BandedSolve::for_shooting(system.problem.dimension());
-    nonlinear::solve_with_linear_solver(system, x0, options, linear)
+    nonlinear::solve_from_jacobian(system, x0, options, linear, jacobian)
         .map_err(|e| system.take_failure().unwrap_or(ShootingError::Nonlinear(e)))
 }
 
@@ -1037,6 +1084,10 @@ const POLISH_FACTOR: f64 = 1e-3;
 /// At most this many polishing steps follow convergence with approximate Jacobians.
 const POLISH_STEPS: u64 = 2;
 
+/// Step reductions of a polishing step: a polish that does not contract at once has reached
+/// the integration noise, and the converged iterate stands.
+const POLISH_BACKTRACKS: u32 = 1;
+
 /// [`run_newton`] for a system with approximate Jacobians: Newton to the requested tolerance,
 /// then at most [`POLISH_STEPS`] more steps towards `POLISH_FACTOR × tolerance` from there (a
 /// separate run, so a polish that stalls in the integration noise costs two steps at most and
@@ -1045,17 +1096,29 @@ fn polished_newton<P: Plant>(
     system: &ShootingSystem<'_, P>,
     x0: DVector<f64>,
     options: &NonlinearOptions,
+    jacobian: Option<DMatrix<f64>>,
 ) -> Result<nonlinear::NonlinearOutcome, ShootingError> {
-    let first = run_newton(system, x0, options)?;
-    if first.termination != nonlinear::Termination::Converged || first.iterations == 0 {
+    let first = run_newton(system, x0, options, jacobian)?;
+    let target = options.tolerance * POLISH_FACTOR;
+    // Within a decade of the polish's target the residual is integration noise already.
+    if first.termination != nonlinear::Termination::Converged
+        || first.iterations == 0
+        || first.residual_norm <= 10.0 * target
+    {
         return Ok(first);
     }
     let tight = NonlinearOptions {
-        tolerance: options.tolerance * POLISH_FACTOR,
+        tolerance: target,
         max_iterations: POLISH_STEPS,
+        // A polish in the integration noise stops instead of backtracking.
+        max_backtracks: options.max_backtracks.min(POLISH_BACKTRACKS),
         ..options.clone()
     };
-    let polish = match run_newton(system, first.x.clone(), &tight) {
+    let matrix = first
+        .jacobian
+        .clone()
+        .filter(|_| options.jacobian_reuse.is_some());
+    let polish = match run_newton(system, first.x.clone(), &tight, matrix) {
         Ok(p) if p.residual_norm <= first.residual_norm => p,
         // A failed or worse polish keeps the converged iterate.
         _ => return Ok(first),
@@ -1119,6 +1182,57 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Jacobian reuse (the fast path's default) saves variational integrations and lands on
+    /// the same plan as a Jacobian at every iteration: test case I, nominal and robust chain.
+    #[test]
+    fn jacobian_reuse_saves_jacobians_and_keeps_the_plan() {
+        use crate::robust::{RobustOptions, solve_robust};
+        let reuse = MultipleShooting::default();
+        let every = MultipleShooting::new(ShootingOptions {
+            fast_path: Some(FastPath {
+                jacobian_reuse: None,
+                ..FastPath::default()
+            }),
+            ..ShootingOptions::default()
+        })
+        .expect("valid");
+        let robust = mass_spring::problem(true).expect("valid");
+        let nominal = robust.nominal();
+        let a = reuse.solve(&nominal, &Guess::Default).expect("solves");
+        let b = every.solve(&nominal, &Guess::Default).expect("solves");
+        assert!(a.converged() && b.converged());
+        assert!(
+            (a.cost - b.cost).abs() <= 1e-9 * b.cost,
+            "{} vs {}",
+            a.cost,
+            b.cost
+        );
+        assert!(a.residual_norm <= 1e-10);
+        assert!(
+            a.counters.jacobian_evaluations < b.counters.jacobian_evaluations,
+            "{} vs {}",
+            a.counters.jacobian_evaluations,
+            b.counters.jacobian_evaluations
+        );
+        // The solution brings its last Newton matrix for a warm start.
+        let d = a.newton_matrix.as_ref().map(|j| j.shape());
+        assert_eq!(d, Some((nominal.dimension() * 4, nominal.dimension() * 4)));
+        let warm = reuse.solve(&nominal, &Guess::Solution(&a)).expect("solves");
+        assert_eq!(warm.counters.jacobian_evaluations, 0);
+        assert!((warm.cost - b.cost).abs() <= 1e-9 * b.cost);
+        let options = RobustOptions::default();
+        let ra = solve_robust(&robust, &reuse, &options).expect("solves");
+        let rb = solve_robust(&robust, &every, &options).expect("solves");
+        let (ja, jb) = (ra.robust.cost, rb.robust.cost);
+        assert!((ja - jb).abs() <= 1e-9 * jb, "{ja} vs {jb}");
+        assert!(ra.robust.residual_norm <= 1e-10);
+        let (ka, kb) = (
+            ra.counters.jacobian_evaluations,
+            rb.counters.jacobian_evaluations,
+        );
+        assert!(ka < kb, "{ka} vs {kb}");
     }
 
     /// The residual at the unknowns of the last residual evaluation comes back without an

@@ -114,6 +114,14 @@ pub struct Solution {
     pub termination: Termination,
     /// Iteration log of the last nonlinear solve.
     pub log: Vec<IterationRecord>,
+    /// The last Newton matrix of the shooting unknowns (not serialized; `None` from
+    /// collocation or a file). A warm start from this solution on the same nodes
+    /// ([`crate::shooting::Guess::Solution`]) takes it as Newton's first matrix when the
+    /// solver reuses Jacobians ([`crate::nonlinear::NonlinearOptions::jacobian_reuse`]), so
+    /// the next continuation step or the polish of a coarse plan does not start by
+    /// integrating the variational equations.
+    #[serde(skip)]
+    pub newton_matrix: Option<nalgebra::DMatrix<f64>>,
 }
 
 /// Quintic Hermite basis on `s ∈ [0, 1]`.

@@ -435,6 +435,7 @@ impl<P: Plant> CollocationSystem<'_, P> {
             counters: SolveCounters::default(),
             termination: Termination::Converged,
             log: self.log.clone(),
+            newton_matrix: None,
         };
         solution.cost = quadrature_cost(problem, &solution)
             .map_err(|source| CollocationError::CostQuadrature { source })?;

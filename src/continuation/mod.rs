@@ -404,7 +404,9 @@ mod tests {
 
     #[test]
     fn adaptive_steps_reach_one_and_grow_after_easy_solves() {
-        let start = converged_solution();
+        let mut start = converged_solution();
+        // Every step "solves" in 3 Newton iterations: easy.
+        start.counters.newton_iterations = 3;
         let mut sigmas = Vec::new();
         let options = ContinuationOptions {
             initial_step: 0.25,

@@ -461,6 +461,13 @@ pub struct NonlinearOptions {
     pub correction_tolerance: f64,
     /// Newton: divergence threshold on `‖r‖∞ / ‖r₀‖∞`, finite and `> 1`. Default `1e12`.
     pub divergence_factor: f64,
+    /// Newton: Jacobian reuse (simplified Newton). `Some(κ)`, `κ` in `(0, 1)`: after a full
+    /// step `Δ` whose simplified correction contracts, `‖Δ̄‖ ≤ κ‖Δ‖`, the next iteration keeps
+    /// the Newton matrix and takes `Δ̄` as its step, without evaluating `J`; a kept matrix
+    /// whose step fails the damping test is replaced by a fresh `J` at once. Worth it where
+    /// `J` costs much more than `r` (multiple shooting: the variational equations). `None`
+    /// (the default) evaluates `J` at every iteration.
+    pub jacobian_reuse: Option<f64>,
     /// LM: `τ` in `μ₀ = τ·max diag(JᵀJ)`, finite and `> 0`. Default `1e-3`.
     pub initial_damping: f64,
     /// LM: also stop ([`Termination::Stagnated`]) after an accepted step that lowered the merit
@@ -500,6 +507,7 @@ impl Default for NonlinearOptions {
             globalization: Globalization::ErrorOriented,
             correction_tolerance: 1e-11,
             divergence_factor: 1e12,
+            jacobian_reuse: None,
             initial_damping: 1e-3,
             merit_tolerance: 0.0,
             scaled_damping: false,
@@ -519,6 +527,11 @@ impl NonlinearOptions {
         check_divergence_factor(self.divergence_factor)?;
         check_initial_damping(self.initial_damping)?;
         check_merit_tolerance(self.merit_tolerance)?;
+        if let Some(k) = self.jacobian_reuse
+            && !(k > 0.0 && k < 1.0)
+        {
+            return Err(invalid("jacobian_reuse", k, "must be in (0, 1)"));
+        }
         Ok(())
     }
 }
@@ -614,6 +627,9 @@ pub struct NonlinearOutcome {
     pub termination: Termination,
     /// One record per iteration.
     pub log: Vec<IterationRecord>,
+    /// Newton: the Newton matrix of the last iteration (evaluated or kept), for a later solve
+    /// near this one ([`solve_from_jacobian`]); `None` for LM or without iterations.
+    pub jacobian: Option<DMatrix<f64>>,
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -991,6 +1007,19 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
     options: &NonlinearOptions,
     linear_solver: L,
 ) -> Result<NonlinearOutcome, NonlinearError> {
+    solve_from_jacobian(problem, x0, options, linear_solver, None)
+}
+
+/// Like [`solve_with_linear_solver`], with Newton's first matrix given
+/// ([`Newton::with_initial_jacobian`]): the [`NonlinearOutcome::jacobian`] of an earlier solve
+/// near `x0`, which saves the first evaluation of `J` when it still steers well. LM ignores it.
+pub fn solve_from_jacobian<P: ResidualSystem, L: LinearSolve>(
+    problem: &P,
+    x0: DVector<f64>,
+    options: &NonlinearOptions,
+    linear_solver: L,
+    jacobian: Option<DMatrix<f64>>,
+) -> Result<NonlinearOutcome, NonlinearError> {
     options.validate()?;
     if !all_finite(&x0) {
         return Err(NonlinearError::NonFiniteInitialGuess);
@@ -1006,9 +1035,13 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
                 .with_line_search(options.line_search)
                 .with_globalization(options.globalization)
                 .with_correction_tolerance(options.correction_tolerance)?
+                .with_jacobian_reuse(options.jacobian_reuse)?
                 .with_deadline(options.deadline)
-                .with_linear_solver(linear_solver);
-            run(problem, x0, solver, options)
+                .with_linear_solver(linear_solver)
+                .with_initial_jacobian(jacobian);
+            let (mut outcome, solver) = run(problem, x0, solver, options)?;
+            outcome.jacobian = solver.last_jacobian().cloned();
+            Ok(outcome)
         }
         NonlinearMethod::LevenbergMarquardt => {
             let solver = LevenbergMarquardt::new()
@@ -1017,7 +1050,7 @@ pub fn solve_with_linear_solver<P: ResidualSystem, L: LinearSolve>(
                 .with_merit_tolerance(options.merit_tolerance)?
                 .with_scaled_damping(options.scaled_damping)
                 .with_deadline(options.deadline);
-            run(problem, x0, solver, options)
+            Ok(run(problem, x0, solver, options)?.0)
         }
     }
 }
@@ -1027,7 +1060,7 @@ fn run<'a, P, S>(
     x0: DVector<f64>,
     solver: S,
     options: &NonlinearOptions,
-) -> Result<NonlinearOutcome, NonlinearError>
+) -> Result<(NonlinearOutcome, S), NonlinearError>
 where
     P: ResidualSystem,
     S: Solver<ByRef<'a, P>, NonlinearState>,
@@ -1042,7 +1075,7 @@ where
         executor = executor.add_observer(ProgressObserver::new(hook.clone()), ObserverMode::Always);
     }
     let result = executor.run().map_err(from_argmin_error)?;
-    let state = result.state;
+    let (state, solver) = (result.state, result.solver);
     let x = state
         .get_param()
         .cloned()
@@ -1055,7 +1088,7 @@ where
     let count = |key: &str| counts.get(key).copied().unwrap_or(0);
     let initial_residual_norm = log.initial_residual_norm().unwrap_or(f64::NAN);
     let log = log.take();
-    Ok(NonlinearOutcome {
+    let outcome = NonlinearOutcome {
         residual_norm: inf_norm(&residual),
         initial_residual_norm,
         x,
@@ -1067,5 +1100,7 @@ where
             .get_termination_reason()
             .map_or(Termination::Interrupted, Termination::from_reason),
         log,
-    })
+        jacobian: None,
+    };
+    Ok((outcome, solver))
 }

@@ -29,6 +29,21 @@ pub struct Newton<L = DenseLinearSolve> {
     initial_residual_norm: f64,
     /// Error-oriented damping memory: `(‖Δx_{k-1}‖, Δx̄_k, λ_{k-1})`.
     previous: Option<(f64, DVector<f64>, f64)>,
+    /// The Newton matrix kept for the next iteration (Jacobian reuse, or the caller's
+    /// [`Newton::with_initial_jacobian`] once `init` has checked its shape).
+    kept: Option<Kept>,
+    /// The caller's first Newton matrix, taken by `init`.
+    initial_jacobian: Option<DMatrix<f64>>,
+    /// The last Newton matrix used, for [`Newton::last_jacobian`].
+    last_jacobian: Option<DMatrix<f64>>,
+}
+
+/// A Newton matrix kept from an earlier iterate, with the step it gives at the current one
+/// when that is already solved (the simplified correction of the accepted step).
+#[derive(Clone, Debug)]
+struct Kept {
+    j: DMatrix<f64>,
+    step: Option<DVector<f64>>,
 }
 
 impl Newton<DenseLinearSolve> {
@@ -53,6 +68,9 @@ impl Newton<DenseLinearSolve> {
             dims: None,
             initial_residual_norm: f64::NAN,
             previous: None,
+            kept: None,
+            initial_jacobian: None,
+            last_jacobian: None,
         }
     }
 }
@@ -145,7 +163,29 @@ impl<L> Newton<L> {
             dims: None,
             initial_residual_norm: f64::NAN,
             previous: None,
+            kept: None,
+            initial_jacobian: self.initial_jacobian,
+            last_jacobian: None,
         }
+    }
+
+    /// The Newton matrix of the first iteration: `J` from an earlier solve near `x₀` (a
+    /// coarse stage, the previous continuation step) instead of one evaluated at `x₀`. It is
+    /// used like a kept matrix of [`Newton::with_jacobian_reuse`]: replaced by a fresh `J`
+    /// as soon as a step with it fails the damping test or does not contract. A matrix of
+    /// the wrong shape is ignored.
+    pub fn with_initial_jacobian(mut self, jacobian: Option<DMatrix<f64>>) -> Self {
+        self.initial_jacobian = jacobian;
+        self
+    }
+
+    /// The Newton matrix of the last iteration (evaluated or kept), after a run; `None`
+    /// before the first iteration.
+    pub fn last_jacobian(&self) -> Option<&DMatrix<f64>> {
+        self.kept
+            .as_ref()
+            .map(|k| &k.j)
+            .or(self.last_jacobian.as_ref())
     }
 
     /// Convergence threshold on `‖r‖∞`.
@@ -185,9 +225,10 @@ impl<L: LinearSolve> Newton<L> {
         slope: f64,
         m: usize,
         iteration: u64,
+        budget: u32,
     ) -> Result<Option<Accepted>, NonlinearError> {
         let mut alpha = 1.0f64;
-        for k in 0..=self.max_backtracks {
+        for k in 0..=budget {
             if alpha < self.min_step || (k > 0 && expired(self.deadline)) {
                 return Ok(None);
             }
@@ -231,6 +272,7 @@ impl<L: LinearSolve> Newton<L> {
         dx: &DVector<f64>,
         m: usize,
         iteration: u64,
+        budget: u32,
     ) -> Result<Option<Accepted>, NonlinearError> {
         let dx_norm = dx.norm();
         if !(dx_norm > 0.0) {
@@ -250,7 +292,7 @@ impl<L: LinearSolve> Newton<L> {
             None => 1.0,
         };
         let mut raised = false;
-        for k in 0..=self.max_backtracks {
+        for k in 0..=budget {
             if lambda < self.min_step || (k > 0 && expired(self.deadline)) {
                 return Ok(None);
             }
@@ -305,6 +347,40 @@ impl<L: LinearSolve> Newton<L> {
     }
 }
 
+impl<L: LinearSolve> Newton<L> {
+    /// Jacobian reuse (simplified Newton): after a full Newton step `Δ` whose simplified
+    /// correction `Δ̄ = −J⁻¹ r(x + Δ)` contracts, `‖Δ̄‖ ≤ κ‖Δ‖`, the matrix is kept and `Δ̄` is
+    /// the next step; otherwise the next iteration evaluates `J` afresh. The error-oriented
+    /// damping has computed `Δ̄` already; the other globalizations solve for it here.
+    fn keep_or_drop(&mut self, j: DMatrix<f64>, dx: &DVector<f64>, newton: bool, a: &Accepted) {
+        let Some(kappa) = self.max_contraction.filter(|_| newton && a.alpha == 1.0) else {
+            self.last_jacobian = Some(j);
+            return;
+        };
+        let from_damping = match (self.line_search, self.globalization, &self.previous) {
+            (true, Globalization::ErrorOriented, Some((_, dxbar, lambda))) if *lambda == 1.0 => {
+                Some(dxbar.clone())
+            }
+            _ => None,
+        };
+        let next = from_damping.or_else(|| {
+            self.linear_solver
+                .solve(&j, &(-&a.r))
+                .filter(|v| v.len() == dx.len() && all_finite(v))
+        });
+        match next {
+            Some(step) if step.norm() <= kappa * dx.norm() => {
+                self.last_jacobian = None;
+                self.kept = Some(Kept {
+                    j,
+                    step: Some(step),
+                });
+            }
+            _ => self.last_jacobian = Some(j),
+        }
+    }
+}
+
 /// Regularised fallback step `(JᵀJ + μI) Δ = −g`; returns `(Δ, μ)`.
 fn regularised_step(j: &DMatrix<f64>, g: &DVector<f64>) -> Option<(DVector<f64>, f64)> {
     if inf_norm(g) == 0.0 || !all_finite(g) {
@@ -352,6 +428,12 @@ where
         }
         self.dims = Some((m, n));
         self.previous = None;
+        self.last_jacobian = None;
+        self.kept = self
+            .initial_jacobian
+            .take()
+            .filter(|j| j.shape() == (m, n) && j.iter().all(|e| e.is_finite()))
+            .map(|j| Kept { j, step: None });
         self.correction_converged = false;
         self.initial_residual_norm = inf_norm(&r);
         let kv = initial_kv(&r);
@@ -384,40 +466,83 @@ impl<L: LinearSolve> Newton<L> {
         state: NonlinearState,
     ) -> Result<(NonlinearState, Option<KV>), ArgminError> {
         let (iteration, dims @ (m, _), x, r) = iteration_start(&state, self.dims, "Newton")?;
-
-        let j = eval_jacobian(problem, &x, dims, iteration)?;
-        let g = j.tr_mul(&r);
         let phi0 = merit(&r);
-
-        let (dx, damping) = match self.newton_direction(&j, &r, &g) {
-            Some(dx) => (dx, None),
-            None => {
-                let (dx, mu) = regularised_step(&j, &g)
-                    .ok_or(NonlinearError::SingularJacobian { iteration })?;
-                (dx, Some(mu))
-            }
-        };
-        let slope = g.dot(&dx);
-
-        let accepted = if self.line_search {
-            // A regularised fallback step is not a Newton step, so the error-oriented test
-            // (built on simplified Newton corrections) does not apply to it.
-            let globalization = if damping.is_some() {
-                Globalization::Armijo
-            } else {
-                self.globalization
+        // A kept matrix first; should its step fail, `J` evaluated here and the step again.
+        let (j, dx, damping, accepted) = loop {
+            let fresh = self.kept.is_none();
+            let (j, dx, damping) = match self.kept.take() {
+                Some(Kept { j, step }) => {
+                    let step = step.or_else(|| {
+                        self.linear_solver
+                            .solve(&j, &(-&r))
+                            .filter(|v| v.len() == j.ncols() && all_finite(v))
+                    });
+                    match step {
+                        // Only a descent direction of the merit is tried.
+                        Some(dx) if j.tr_mul(&r).dot(&dx) < 0.0 => (j, dx, None),
+                        _ => {
+                            self.previous = None;
+                            continue;
+                        }
+                    }
+                }
+                None => {
+                    let j = eval_jacobian(problem, &x, dims, iteration)?;
+                    let g = j.tr_mul(&r);
+                    match self.newton_direction(&j, &r, &g) {
+                        Some(dx) => (j, dx, None),
+                        None => {
+                            let (dx, mu) = regularised_step(&j, &g)
+                                .ok_or(NonlinearError::SingularJacobian { iteration })?;
+                            (j, dx, Some(mu))
+                        }
+                    }
+                }
             };
-            let found = match globalization {
-                Globalization::Armijo => {
-                    self.backtrack(problem, &x, &dx, phi0, slope, m, iteration)?
+            let slope = j.tr_mul(&r).dot(&dx);
+            // A kept matrix gets one trial: a step that needs damping asks for a fresh `J`.
+            let budget = if fresh { self.max_backtracks } else { 0 };
+            let found = if self.line_search {
+                // A regularised fallback step is not a Newton step, so the error-oriented test
+                // (built on simplified Newton corrections) does not apply to it.
+                let globalization = if damping.is_some() {
+                    Globalization::Armijo
+                } else {
+                    self.globalization
+                };
+                match globalization {
+                    Globalization::Armijo => {
+                        self.backtrack(problem, &x, &dx, phi0, slope, m, iteration, budget)?
+                    }
+                    Globalization::ErrorOriented => {
+                        self.error_oriented(problem, &j, &x, &dx, m, iteration, budget)?
+                    }
                 }
-                Globalization::ErrorOriented => {
-                    self.error_oriented(problem, &j, &x, &dx, m, iteration)?
+            } else {
+                let xt = &x + &dx;
+                let rt = eval_residual(problem, &xt, Some(m), iteration)?;
+                if !usable(&rt) {
+                    if !fresh {
+                        continue;
+                    }
+                    return Err(NonlinearError::NonFiniteResidual { iteration }.into());
                 }
+                Some(Accepted {
+                    alpha: 1.0,
+                    x: xt,
+                    r: rt,
+                    backtracks: 0,
+                })
             };
             match found {
-                Some(a) => a,
+                Some(a) => break (j, dx, damping, a),
+                // The kept matrix is too far from the current one: evaluate `J` and retry.
+                None if !fresh => {
+                    self.previous = None;
+                    continue;
+                }
                 None => {
+                    self.last_jacobian = Some(j);
                     let kv = no_step_kv(&r, damping);
                     let state = state.terminate_with(TerminationReason::SolverExit(
                         EXIT_LINE_SEARCH_FAILED.to_owned(),
@@ -425,19 +550,8 @@ impl<L: LinearSolve> Newton<L> {
                     return Ok((state, Some(kv)));
                 }
             }
-        } else {
-            let xt = &x + &dx;
-            let rt = eval_residual(problem, &xt, Some(m), iteration)?;
-            if !usable(&rt) {
-                return Err(NonlinearError::NonFiniteResidual { iteration }.into());
-            }
-            Accepted {
-                alpha: 1.0,
-                x: xt,
-                r: rt,
-                backtracks: 0,
-            }
         };
+        self.keep_or_drop(j, &dx, damping.is_none(), &accepted);
 
         let residual_norm = inf_norm(&accepted.r);
         if residual_norm > self.divergence_factor * self.initial_residual_norm {

@@ -1105,3 +1105,110 @@ fn merit_tolerance_ends_a_least_squares_minimisation() {
         Err(NonlinearError::InvalidOption { .. })
     ));
 }
+
+/// Circle–line whose Jacobian is perturbed by a relative error `delta` (as a Jacobian from
+/// loosely integrated variational equations is).
+fn perturbed_circle_line(
+    delta: f64,
+) -> Sys<impl Fn(&DVector<f64>) -> Res, impl Fn(&DVector<f64>) -> Jac> {
+    Sys::new(
+        |x: &DVector<f64>| Ok(dvector![x[0] * x[0] + x[1] * x[1] - 4.0, x[0] - x[1]]),
+        move |x: &DVector<f64>| {
+            Ok(DMatrix::from_row_slice(
+                2,
+                2,
+                &[2.0 * x[0] * (1.0 + delta), 2.0 * x[1], 1.0, -1.0 - delta],
+            ))
+        },
+    )
+}
+
+#[test]
+fn jacobian_reuse_saves_evaluations_and_reaches_the_same_root() {
+    for globalization in [Globalization::ErrorOriented, Globalization::Armijo] {
+        let every = NonlinearOptions {
+            tolerance: 1e-13,
+            globalization,
+            ..NonlinearOptions::default()
+        };
+        let reuse = NonlinearOptions {
+            jacobian_reuse: Some(0.1),
+            ..every.clone()
+        };
+        // (Converged means `‖r‖∞ ≤ 1e-13` or a relative correction below `1e-11`.)
+        let p = perturbed_circle_line(1e-3);
+        let base = solve(&p, dvector![1.0, 0.5], &every).unwrap();
+        let q = perturbed_circle_line(1e-3);
+        let kept = solve(&q, dvector![1.0, 0.5], &reuse).unwrap();
+        for out in [&base, &kept] {
+            assert_eq!(out.termination, Termination::Converged);
+            assert_abs_diff_eq!(out.x[0], S2, epsilon = 1e-10);
+            assert_abs_diff_eq!(out.x[1], S2, epsilon = 1e-10);
+        }
+        // Fewer Jacobians, the counts are the problem's own, and the last matrix is returned.
+        assert!(
+            kept.jacobian_evaluations + 2 <= base.jacobian_evaluations,
+            "{globalization:?}: {} vs {}",
+            kept.jacobian_evaluations,
+            base.jacobian_evaluations
+        );
+        assert!(
+            kept.iterations > kept.jacobian_evaluations,
+            "{globalization:?}"
+        );
+        assert_eq!(q.n_jac.get(), kept.jacobian_evaluations);
+        assert_eq!(kept.jacobian.as_ref().map(|j| j.shape()), Some((2, 2)));
+    }
+}
+
+#[test]
+fn an_initial_jacobian_replaces_the_first_evaluation_and_a_bad_one_is_replaced() {
+    let o = NonlinearOptions {
+        tolerance: 1e-13,
+        jacobian_reuse: Some(0.1),
+        ..NonlinearOptions::default()
+    };
+    // Near the root, the matrix of an earlier solve steers: no Jacobian is evaluated.
+    let p = perturbed_circle_line(1e-3);
+    let near = dvector![S2 + 1e-4, S2 - 2e-4];
+    let first = solve(&p, near.clone(), &o).unwrap();
+    let p = perturbed_circle_line(1e-3);
+    let warm = solve_from_jacobian(&p, near.clone(), &o, DenseLinearSolve, first.jacobian).unwrap();
+    assert_eq!(warm.termination, Termination::Converged);
+    assert_eq!(warm.jacobian_evaluations, 0);
+    assert_abs_diff_eq!(warm.x[0], S2, epsilon = 1e-10);
+    // A matrix that points the wrong way (here −J) fails its one trial and is replaced.
+    let wrong = -DMatrix::from_row_slice(2, 2, &[2.0 * S2, 2.0 * S2, 1.0, -1.0]);
+    let p = perturbed_circle_line(1e-3);
+    let out = solve_from_jacobian(&p, near.clone(), &o, DenseLinearSolve, Some(wrong)).unwrap();
+    assert_eq!(out.termination, Termination::Converged);
+    assert!(out.jacobian_evaluations >= 1);
+    assert_abs_diff_eq!(out.x[1], S2, epsilon = 1e-10);
+    // One of the wrong shape is ignored.
+    let p = perturbed_circle_line(1e-3);
+    let out =
+        solve_from_jacobian(&p, near, &o, DenseLinearSolve, Some(DMatrix::zeros(3, 2))).unwrap();
+    assert_eq!(out.termination, Termination::Converged);
+    assert!(out.jacobian_evaluations >= 1);
+}
+
+#[test]
+fn jacobian_reuse_outside_the_unit_interval_is_rejected() {
+    for k in [0.0, 1.0, -0.5, f64::NAN] {
+        let o = NonlinearOptions {
+            jacobian_reuse: Some(k),
+            ..NonlinearOptions::default()
+        };
+        let err = solve(&circle_line(), dvector![1.0, 0.5], &o).unwrap_err();
+        assert!(
+            matches!(
+                err,
+                NonlinearError::InvalidOption {
+                    name: "jacobian_reuse",
+                    ..
+                }
+            ),
+            "{k}: {err:?}"
+        );
+    }
+}
