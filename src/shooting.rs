@@ -171,6 +171,13 @@ impl Default for ShootingOptions {
 /// [`CoarseStage::integrator_tolerance`]) lands within about that tolerance of the fine root,
 /// from where one or two fine steps with a Jacobian at `1e-6` converge to `1e-10`.
 ///
+/// Both stages reuse Newton matrices ([`FastPath::jacobian_reuse`], simplified Newton, see
+/// [`crate::nonlinear`]): a matrix whose step contracted by at least `κ` serves the next
+/// iteration too, the fine stage starts from the coarse stage's last matrix, and a warm start
+/// from a [`Solution`] on the same nodes from that solution's ([`Solution::newton_matrix`]).
+/// With a Jacobian of relative error `1e-4 … 1e-6` the contraction is far below `κ`, so most
+/// fine iterations cost one residual and no variational integration.
+///
 /// The coarse stage runs on a cold start ([`Guess::Default`]) only; from a solution or a
 /// function of the caller's, Newton starts at the fine stage.
 ///

@@ -149,7 +149,8 @@ pub struct SmoothedOptions {
     /// Jacobians cost more than they save: the steps converge slowly near the small-`ε`
     /// friction kink, and with loose Jacobians they take more Newton iterations (the link's
     /// nominal chain to `ε = 0.01`: 19.3 s with the default fast path, 14.3 s without,
-    /// `docs/performance.md`).
+    /// `docs/performance.md`; with the fast path's Jacobian reuse 14.0 s against 14.6 s
+    /// without a fast path, so no gain worth its looser path).
     pub fast_path: Option<FastPath>,
     /// Newton options (default: undamped Newton, at most 20 iterations, tolerance `1e-9` on the
     /// max-norm of the whole shooting residual).
@@ -507,14 +508,7 @@ fn solver_on(
         } else {
             options.nonlinear.clone()
         },
-        fast_path: match std::env::var("ZZ_FAST").ok().as_deref() {
-            Some("none") => None,
-            Some(v) => Some(crate::shooting::FastPath {
-                jacobian_tolerance: v.parse().unwrap_or(1e-6),
-                ..Default::default()
-            }),
-            None => Some(Default::default()),
-        },
+        fast_path: options.fast_path.clone(),
         ..Default::default()
     })
 }

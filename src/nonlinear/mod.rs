@@ -52,6 +52,21 @@
 //! The line search can be switched off to get undamped Newton iterations
 //! ([`Newton::with_line_search`]).
 //!
+//! **Jacobian reuse** ([`NonlinearOptions::jacobian_reuse`]` = Some(κ)`, simplified Newton).
+//! Where `J` costs much more than `r` (multiple shooting integrates `2N` variational directions
+//! for it), a matrix that still steers well is kept. After a full step `Δ` (`α = 1`, not the
+//! regularised fallback) the simplified correction `Δ̄ = −J⁻¹ r(x + Δ)` with the *same* `J` is
+//! known (the error-oriented damping has computed it; the Armijo search solves for it). If it
+//! contracts, `‖Δ̄‖ ≤ κ‖Δ‖`, the next iteration takes `Δ̄` as its step and evaluates no `J`; the
+//! iteration then converges linearly with factor about `κ` instead of quadratically, each step
+//! costing one residual instead of a residual and a Jacobian. A kept matrix gets one trial: if
+//! its step fails the damping test (or is not a descent direction) `J` is evaluated at the
+//! current iterate and the iteration proceeds as plain Newton. The same rule with a first
+//! matrix from elsewhere ([`solve_from_jacobian`], [`Newton::with_initial_jacobian`]: a coarse
+//! stage's or the previous continuation step's [`NonlinearOutcome::jacobian`]) saves the first
+//! evaluation. The root and the convergence test are those of `r`, so reuse changes the path,
+//! never the answer.
+//!
 //! # Levenberg–Marquardt ([`LevenbergMarquardt`])
 //!
 //! Each iteration solves `(JᵀJ + μI) h = −Jᵀr` (Cholesky) and computes the gain ratio
