@@ -905,7 +905,7 @@ impl MultipleShooting {
         // A warm start on the same nodes brings its Newton matrix (used where Jacobians are
         // reused; one of the wrong shape is ignored by Newton).
         let warm = match guess {
-            Guess::Solution(s) if s.nodes == nodes => s.newton_matrix.clone(),
+            Guess::Solution(s) if s.nodes == nodes => s.newton_matrix.as_deref().cloned(),
             _ => None,
         };
         match (&jacobian, &self.options.fast_path) {
@@ -944,6 +944,13 @@ impl MultipleShooting {
         .with_deadline(self.options.nonlinear.deadline)
     }
 
+    /// The Jacobian reuse of this solver's Newton runs: [`NonlinearOptions::jacobian_reuse`],
+    /// else the fast path's.
+    fn jacobian_reuse(&self) -> Option<f64> {
+        let fast = self.options.fast_path.as_ref();
+        (self.options.nonlinear.jacobian_reuse).or(fast.and_then(|f| f.jacobian_reuse))
+    }
+
     /// The coarse-to-fine recipe of [`FastPath`].
     fn solve_fast<P: Plant>(
         &self,
@@ -957,11 +964,7 @@ impl MultipleShooting {
         fast.validate()?;
         let integrator = &self.options.integrator;
         let nonlinear = &NonlinearOptions {
-            jacobian_reuse: self
-                .options
-                .nonlinear
-                .jacobian_reuse
-                .or(fast.jacobian_reuse),
+            jacobian_reuse: self.jacobian_reuse(),
             ..self.options.nonlinear.clone()
         };
         let mut spent = SolveCounters::default();
@@ -1059,7 +1062,10 @@ impl MultipleShooting {
         solution.counters = counters;
         solution.termination = outcome.termination;
         solution.log = outcome.log;
-        solution.newton_matrix = outcome.jacobian;
+        solution.newton_matrix = outcome
+            .jacobian
+            .filter(|_| self.jacobian_reuse().is_some())
+            .map(std::sync::Arc::new);
         Ok(solution)
     }
 }

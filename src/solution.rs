@@ -119,9 +119,10 @@ pub struct Solution {
     /// ([`crate::shooting::Guess::Solution`]) takes it as Newton's first matrix when the
     /// solver reuses Jacobians ([`crate::nonlinear::NonlinearOptions::jacobian_reuse`]), so
     /// the next continuation step or the polish of a coarse plan does not start by
-    /// integrating the variational equations.
+    /// integrating the variational equations. Kept only by solvers that reuse Jacobians, and
+    /// shared between clones (a continuation path holds one per step, not one per copy).
     #[serde(skip)]
-    pub newton_matrix: Option<nalgebra::DMatrix<f64>>,
+    pub newton_matrix: Option<std::sync::Arc<nalgebra::DMatrix<f64>>>,
 }
 
 /// Quintic Hermite basis on `s ∈ [0, 1]`.

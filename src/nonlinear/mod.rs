@@ -1054,8 +1054,8 @@ pub fn solve_from_jacobian<P: ResidualSystem, L: LinearSolve>(
                 .with_deadline(options.deadline)
                 .with_linear_solver(linear_solver)
                 .with_initial_jacobian(jacobian);
-            let (mut outcome, solver) = run(problem, x0, solver, options)?;
-            outcome.jacobian = solver.last_jacobian().cloned();
+            let (mut outcome, mut solver) = run(problem, x0, solver, options)?;
+            outcome.jacobian = solver.take_last_jacobian();
             Ok(outcome)
         }
         NonlinearMethod::LevenbergMarquardt => {

@@ -188,6 +188,11 @@ impl<L> Newton<L> {
             .or(self.last_jacobian.as_ref())
     }
 
+    /// [`Newton::last_jacobian`], moved out of the solver.
+    pub fn take_last_jacobian(&mut self) -> Option<DMatrix<f64>> {
+        self.kept.take().map(|k| k.j).or(self.last_jacobian.take())
+    }
+
     /// Convergence threshold on `‖r‖∞`.
     pub fn tolerance(&self) -> f64 {
         self.tolerance
@@ -470,16 +475,17 @@ impl<L: LinearSolve> Newton<L> {
         // A kept matrix first; should its step fail, `J` evaluated here and the step again.
         let (j, dx, damping, accepted) = loop {
             let fresh = self.kept.is_none();
-            let (j, dx, damping) = match self.kept.take() {
+            let (j, dx, damping, slope) = match self.kept.take() {
                 Some(Kept { j, step }) => {
                     let step = step.or_else(|| {
                         self.linear_solver
                             .solve(&j, &(-&r))
                             .filter(|v| v.len() == j.ncols() && all_finite(v))
                     });
-                    match step {
+                    let slope = step.as_ref().map(|dx| j.tr_mul(&r).dot(dx));
+                    match (step, slope) {
                         // Only a descent direction of the merit is tried.
-                        Some(dx) if j.tr_mul(&r).dot(&dx) < 0.0 => (j, dx, None),
+                        (Some(dx), Some(slope)) if slope < 0.0 => (j, dx, None, slope),
                         _ => {
                             self.previous = None;
                             continue;
@@ -489,17 +495,18 @@ impl<L: LinearSolve> Newton<L> {
                 None => {
                     let j = eval_jacobian(problem, &x, dims, iteration)?;
                     let g = j.tr_mul(&r);
-                    match self.newton_direction(&j, &r, &g) {
-                        Some(dx) => (j, dx, None),
+                    let (dx, damping) = match self.newton_direction(&j, &r, &g) {
+                        Some(dx) => (dx, None),
                         None => {
                             let (dx, mu) = regularised_step(&j, &g)
                                 .ok_or(NonlinearError::SingularJacobian { iteration })?;
-                            (j, dx, Some(mu))
+                            (dx, Some(mu))
                         }
-                    }
+                    };
+                    let slope = g.dot(&dx);
+                    (j, dx, damping, slope)
                 }
             };
-            let slope = j.tr_mul(&r).dot(&dx);
             // A kept matrix gets one trial: a step that needs damping asks for a fresh `J`.
             let budget = if fresh { self.max_backtracks } else { 0 };
             let found = if self.line_search {

@@ -128,15 +128,18 @@ impl FlexibleLink {
                 found: p.len(),
             });
         }
+        // The order is `Parameters::from_slice`'s; μr, which it leaves out, is the Coulomb
+        // level that `coulomb` reads at index 1.
+        let q = Parameters::from_slice(p);
         Ok(Self {
-            c: p[0],
+            c: q.c,
             mu_r: p[1],
-            m: p[2],
-            length: p[3],
-            jm: p[4],
-            k: p[5],
-            n: p[6],
-            v: p[7],
+            m: q.m,
+            length: q.length,
+            jm: q.jm,
+            k: q.k,
+            n: q.n,
+            v: q.v,
         })
     }
 
