@@ -20,7 +20,9 @@
 //!   `ū`, which is exact to first order.
 //!
 //! Derivative orders: `F` contains `f_x`, `G` contains `F_z`, and `G_y` contains `F_zz`, so the
-//! plant is evaluated with up to three nested [`num_dual::Dual`] levels. All buffers are
+//! plant is evaluated with up to three nested [`num_dual::Dual`] levels. The field of a
+//! desensitized system uses the structure of the sensitivity equations (`F_{S_j}` is affine in
+//! `S_j`): `n q` plant passes instead of `n(1+q) q` (the `structured` submodule). All buffers are
 //! `SmallVec`s with inline storage, so evaluations do not allocate for `2N ≤ 32`.
 
 use crate::linalg::dense::{TINY_PIVOT, lu_factor, lu_solve, positive_definite};
@@ -31,6 +33,7 @@ use smallvec::SmallVec;
 use std::cell::{Ref, RefCell};
 
 mod fixed;
+mod structured;
 
 /// Inline buffer used in the hot evaluation loops.
 pub(crate) type Buf<T> = SmallVec<[T; 8]>;
@@ -598,7 +601,7 @@ impl<P: Plant> HamiltonianSystem<P> {
     pub fn field(&self, t: f64, y: &[f64], out: &mut [f64]) -> Result<(), PmpError> {
         check_length("G(t, y)", self.dimension(), out.len())?;
         let cp = self.control_point(t, y)?;
-        if !self.field_fixed(t, y, &cp.u, out) {
+        if !self.field_fixed(t, y, &cp.u, out) && !self.field_structured(t, y, &cp.u, out) {
             self.field_with_control(t, y, &cp.u, out);
         }
         if out.iter().any(|v| !v.is_finite()) {

@@ -48,7 +48,12 @@
 //! rejected and `α` is cut to `α/4`. A problem can therefore return a NaN residual to say
 //! "this trial point is unusable, step back" (for example, when an integration blows up).
 //! If no acceptable `α` is found within `max_backtracks` reductions, or before `α` drops
-//! below `min_step`, the solver stops with [`Termination::LineSearchFailed`] (stagnation).
+//! below `min_step`, the regularised step above is tried with the same search before the
+//! solver gives up: on a (nearly) rank-deficient `J`, such as a shooting system with redundant
+//! boundary conditions whose Jacobian is regular only by integration noise, the null-space
+//! component of the LU step is that noise amplified (the step can be of length `10³` where
+//! the solution is at distance 1), and the regularised step damps it. Only if that search fails
+//! too does the solver stop with [`Termination::LineSearchFailed`] (stagnation).
 //! The line search can be switched off to get undamped Newton iterations
 //! ([`Newton::with_line_search`]).
 //!

@@ -549,6 +549,23 @@ impl<L: LinearSolve> Newton<L> {
                     continue;
                 }
                 None => {
+                    // No damping makes the Newton step acceptable. On a (nearly) rank-deficient
+                    // `J`, such as redundant boundary conditions, its null-space component is
+                    // rounding noise and can be huge: the regularised step damps it, and is
+                    // tried before the iteration gives up.
+                    if damping.is_none() {
+                        let g = j.tr_mul(&r);
+                        if let Some((dx, mu)) = regularised_step(&j, &g) {
+                            let slope = g.dot(&dx);
+                            let budget = self.max_backtracks;
+                            if let Some(a) =
+                                self.backtrack(problem, &x, &dx, phi0, slope, m, iteration, budget)?
+                            {
+                                self.previous = None;
+                                break (j, dx, Some(mu), a);
+                            }
+                        }
+                    }
                     self.last_jacobian = Some(j);
                     let kv = no_step_kv(&r, damping);
                     let state = state.terminate_with(TerminationReason::SolverExit(

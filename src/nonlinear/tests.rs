@@ -1212,3 +1212,60 @@ fn jacobian_reuse_outside_the_unit_interval_is_rejected() {
         );
     }
 }
+
+/// Redundant conditions with a noisy Jacobian, as in a shooting system with dependent boundary
+/// conditions: `r = [g, 2g + 1e-9]`, `g = x₀ + x₁ + x₁²/2 − 1`, and a `J` whose second row is
+/// off by `1e-12` (integration noise). `J` passes the pivot test, and its Newton step has a
+/// null-space component of about `1e3`. Far along it the residual cannot be evaluated (as a
+/// shooting integration fails far from the solution): `|x₁| > 5` gives NaN.
+fn redundant_noisy() -> Sys<impl Fn(&DVector<f64>) -> Res, impl Fn(&DVector<f64>) -> Jac> {
+    Sys::new(
+        |x: &DVector<f64>| {
+            if x[1].abs() > 5.0 {
+                return Ok(dvector![f64::NAN, f64::NAN]);
+            }
+            let g = x[0] + x[1] + 0.5 * x[1] * x[1] - 1.0;
+            Ok(dvector![g, 2.0 * g + 1e-9])
+        },
+        |x: &DVector<f64>| {
+            let b = 1.0 + x[1];
+            Ok(DMatrix::from_row_slice(
+                2,
+                2,
+                &[1.0, b, 2.0, 2.0 * b + 1e-12],
+            ))
+        },
+    )
+}
+
+#[test]
+fn a_newton_step_that_no_damping_accepts_falls_back_to_the_regularised_step() {
+    let p = redundant_noisy();
+    let x0 = dvector![0.0, 0.0];
+    let j0 = Jacobian::jacobian(&p, &x0).unwrap();
+    let r0 = Operator::apply(&p, &x0).unwrap();
+    let step = DenseLinearSolve
+        .solve(&j0, &(-r0))
+        .expect("passes the pivot test");
+    assert!(step.amax() > 100.0, "the Newton step is {step}");
+    for globalization in [Globalization::ErrorOriented, Globalization::Armijo] {
+        // Three backtracks end the damping before it reaches the evaluable region; before the
+        // fallback the solve ended there with `LineSearchFailed`.
+        let options = NonlinearOptions {
+            method: NonlinearMethod::Newton,
+            globalization,
+            tolerance: 1e-8,
+            max_backtracks: 3,
+            ..NonlinearOptions::default()
+        };
+        let out = solve(&p, x0.clone(), &options).unwrap();
+        assert_eq!(out.termination, Termination::Converged, "{globalization:?}");
+        assert!(
+            out.log[0].damping.is_some(),
+            "the first step is the fallback"
+        );
+        // On the solution set g = 0, near the start (no excursion along the null direction).
+        let g = out.x[0] + out.x[1] + 0.5 * out.x[1] * out.x[1] - 1.0;
+        assert!(g.abs() < 1e-8 && out.x.amax() < 2.0, "{}", out.x);
+    }
+}

@@ -17,7 +17,8 @@
 //!   with `H_ww = L_ww + Σᵢ λᵢ (Fᵢ)_ww`.
 //!
 //! Padding slots (when `K` exceeds the dimension) carry zero derivatives. Dimensions beyond the
-//! largest bucket fall back to the scalar passes (the field and `H_u` passes beyond `N = 2`,
+//! largest bucket fall back to the scalar passes, or for the field of a desensitized system to
+//! the structured pass of `super::structured` (the field and `H_u` passes beyond `N = 2`,
 //! see [`MAX_FIELD`]). The forward-mode product `G_y v` runs the
 //! field pass on `DualSVec<Dual64, K>` (the direction in the inner dual).
 
@@ -345,6 +346,22 @@ mod tests {
                 assert!(e < 1e-14, "field differs by {e:e}");
             }
 
+            // The structured pass of a desensitized system, against the generic passes.
+            let mut structured = vec![0.0; d];
+            let desensitized = !system.desensitized().is_empty();
+            assert_eq!(
+                system.field_structured(t, &y, &cp.u, &mut structured),
+                desensitized
+            );
+            if desensitized {
+                let mut scalar = vec![0.0; d];
+                system.field_with_control(t, &y, &cp.u, &mut scalar);
+                let e = rel(&structured, &scalar);
+                assert!(e < 1e-13, "structured field differs by {e:e}");
+                let costates = scalar[nz..].iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+                assert!(costates > 1e-3, "the costate field is not trivial");
+            }
+
             // Away from u* (where ∂H/∂u vanishes).
             let u: Vec<f64> = cp.u.iter().map(|v| v + 0.3).collect();
             let mut g_fixed = vec![0.0; system.controls()];
@@ -398,6 +415,10 @@ mod tests {
             let problem = crate::cases::mass_spring::problem(robust).expect("valid");
             check(problem.system());
         }
+        // The smoothed flexible link, n = 4 with a friction term (structured pass, N = 8).
+        let model = crate::friction::FrictionModel::Tanh { eps: 0.1 };
+        let link = crate::cases::flexible_link::problem(true, model).expect("valid");
+        check(link.system());
     }
 
     #[test]
