@@ -254,8 +254,8 @@ fn main() -> Result<(), Box<dyn Error>> {
     if let Robust::Direct(p) = &robust {
         let (reversals, rests) = p.reversals_and_rests(1e-3);
         println!(
-            "robust (direct): {reversals} reversals, {rests} rests, violation {:.1e}, S_k(tf) = {:?}",
-            p.violation, p.sensitivity
+            "robust (direct): {reversals} reversals, {rests} rests, violation {:.1e}, S_k(tf) = {:?}, {} LM iterations, {} simulations",
+            p.violation, p.sensitivity, p.iterations, p.simulations
         );
     }
     if let Robust::Indirect(p) = &robust

@@ -43,6 +43,8 @@ pub(crate) type Buf<T> = SmallVec<[T; 8]>;
 const SMALL_SCALAR_BYTES: usize = 32;
 /// Most parameters lifted on that stack array.
 const SMALL_PARAMETERS: usize = 8;
+/// Most states, controls and parameters of the sensitivity passes on stack arrays.
+const SMALL_DUALS: usize = 8;
 /// Most controls of the stack-array control solve ([`HamiltonianSystem::solve_control_quadratic`]).
 const QUADRATIC_CONTROLS: usize = 4;
 /// Most plant states of the stack-array control solve.
@@ -251,10 +253,53 @@ impl<P: Plant> HamiltonianSystem<P> {
             self.plant.dynamics(t, &z[..n], u, p, &mut out[..n]);
             return;
         }
+        let (m, np) = (u.len(), p.len());
+        if n <= SMALL_DUALS && m <= SMALL_DUALS && np <= SMALL_DUALS {
+            // Stack arrays: filling inline buffers element by element was 5 % of the robust
+            // chain's instructions.
+            let zero = Dual::from_re(T::from(0.0));
+            let mut ud = [zero; SMALL_DUALS];
+            for (d, &a) in ud.iter_mut().zip(u) {
+                *d = Dual::from_re(a);
+            }
+            let mut pd = [zero; SMALL_DUALS];
+            for (d, &a) in pd.iter_mut().zip(p) {
+                *d = Dual::from_re(a);
+            }
+            let mut xd = [zero; SMALL_DUALS];
+            let mut fd = [zero; SMALL_DUALS];
+            self.sensitivity_passes(
+                t,
+                z,
+                &ud[..m],
+                &mut pd[..np],
+                &mut xd[..n],
+                &mut fd[..n],
+                out,
+            );
+            return;
+        }
         lift!(ud = u);
         buf!(xd: Dual<T> = [Dual::from_re(T::from(0.0)); n]);
         lift!(pd = p);
         buf!(fd: Dual<T> = [Dual::from_re(T::from(0.0)); n]);
+        self.sensitivity_passes(t, z, &ud, &mut pd, &mut xd, &mut fd, out);
+    }
+
+    /// The `q` directional passes of [`Self::augmented_dynamics_with`] on the caller's lifted
+    /// buffers (`xd`, `fd` of length `n`).
+    #[allow(clippy::too_many_arguments)]
+    fn sensitivity_passes<T: Scalar>(
+        &self,
+        t: f64,
+        z: &[T],
+        ud: &[Dual<T>],
+        pd: &mut [Dual<T>],
+        xd: &mut [Dual<T>],
+        fd: &mut [Dual<T>],
+        out: &mut [T],
+    ) {
+        let n = self.n;
         for (j, &eta) in self.desensitized.iter().enumerate() {
             let s = &z[n * (1 + j)..n * (2 + j)];
             for i in 0..n {
@@ -264,7 +309,7 @@ impl<P: Plant> HamiltonianSystem<P> {
                 pk.eps = T::from(if k == eta { 1.0 } else { 0.0 });
             }
             fd.fill(Dual::from_re(T::from(0.0)));
-            self.plant.dynamics(t, &xd, &ud, &pd, &mut fd);
+            self.plant.dynamics(t, xd, ud, pd, fd);
             for i in 0..n {
                 if j == 0 {
                     out[i] = fd[i].re;

@@ -19,11 +19,11 @@
 //! passes (and `n` first-order passes of `L`) instead of `n(1+q) q + q`. The values agree with
 //! the generic passes to rounding (the sums are accumulated in another order).
 
-use super::{Buf, HamiltonianSystem};
+use super::HamiltonianSystem;
 use crate::plant::Plant;
 use num_dual::Dual;
 
-/// Largest plant state count of the structured pass (its buffers are inline up to this).
+/// Largest plant state, control and parameter count of the structured pass (its stack arrays).
 pub(super) const MAX_STRUCTURED_STATES: usize = 8;
 
 type D2 = Dual<Dual<f64>>;
@@ -31,42 +31,55 @@ type D2 = Dual<Dual<f64>>;
 impl<P: Plant> HamiltonianSystem<P> {
     /// `G(t, y) = [F, −∂H/∂z]` at the control `u` into `out` by `n q` structured plant passes.
     /// Returns `false` (and leaves `out` untouched) when nothing is desensitized or the plant
-    /// has more than [`MAX_STRUCTURED_STATES`] states or parameters.
+    /// has more than [`MAX_STRUCTURED_STATES`] states, controls or parameters.
     pub(super) fn field_structured(&self, t: f64, y: &[f64], u: &[f64], out: &mut [f64]) -> bool {
         let n = self.n;
         let q = self.desensitized.len();
-        if q == 0 || n > MAX_STRUCTURED_STATES || self.parameters.len() > MAX_STRUCTURED_STATES {
+        if q == 0
+            || n > MAX_STRUCTURED_STATES
+            || self.m > MAX_STRUCTURED_STATES
+            || self.parameters.len() > MAX_STRUCTURED_STATES
+        {
             return false;
         }
         let nz = self.augmented_states();
         let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
         let (dz, dl) = out[..2 * nz].split_at_mut(nz);
         let c2 = |a: f64| -> D2 { Dual::from_re(Dual::from_re(a)) };
-        // ∂L/∂x_k: L depends on x and u only.
+        const M: usize = MAX_STRUCTURED_STATES;
+        let controls = u.len();
+        // ∂L/∂x_k: L depends on x and u only. Stack arrays throughout: no buffer to fill.
         {
-            let mut xd: Buf<Dual<f64>> = Buf::new();
-            xd.extend(z[..n].iter().map(|&a| Dual::from_re(a)));
-            let mut ud: Buf<Dual<f64>> = Buf::new();
-            ud.extend(u.iter().map(|&a| Dual::from_re(a)));
+            let mut xd = [Dual::from_re(0.0); M];
+            for (d, &a) in xd.iter_mut().zip(&z[..n]) {
+                *d = Dual::from_re(a);
+            }
+            let mut ud = [Dual::from_re(0.0); M];
+            for (d, &a) in ud.iter_mut().zip(u) {
+                *d = Dual::from_re(a);
+            }
             for k in 0..n {
                 xd[k].eps = 1.0;
-                dl[k] = self.plant.running_cost(t, &xd, &ud).eps;
+                dl[k] = self.plant.running_cost(t, &xd[..n], &ud[..controls]).eps;
                 xd[k].eps = 0.0;
             }
         }
-        let mut ud: Buf<D2> = Buf::new();
-        ud.extend(u.iter().map(|&a| c2(a)));
-        let mut pd: Buf<D2> = Buf::new();
-        pd.extend(self.parameters.iter().map(|&a| c2(a)));
-        let mut xd: Buf<D2> = Buf::new();
-        xd.resize(n, c2(0.0));
-        let mut fd: Buf<D2> = Buf::new();
-        fd.resize(n, c2(0.0));
+        let mut ud = [c2(0.0); M];
+        for (d, &a) in ud.iter_mut().zip(u) {
+            *d = c2(a);
+        }
+        let np = self.parameters.len();
+        let mut pd = [c2(0.0); M];
+        for (d, &a) in pd.iter_mut().zip(&self.parameters) {
+            *d = c2(a);
+        }
+        let mut xd = [c2(0.0); M];
+        let mut fd = [c2(0.0); M];
         let lambda_x = &lambda[..n];
         for (j, &eta) in self.desensitized.iter().enumerate() {
             let s = &z[n * (1 + j)..n * (2 + j)];
             let lambda_s = &lambda[n * (1 + j)..n * (2 + j)];
-            for (k, pk) in pd.iter_mut().enumerate() {
+            for (k, pk) in pd[..np].iter_mut().enumerate() {
                 pk.eps = Dual::from_re(if k == eta { 1.0 } else { 0.0 });
             }
             for k in 0..n {
@@ -76,8 +89,9 @@ impl<P: Plant> HamiltonianSystem<P> {
                         Dual::from_re(s[i]),
                     );
                 }
-                fd.fill(c2(0.0));
-                self.plant.dynamics(t, &xd, &ud, &pd, &mut fd);
+                fd[..n].fill(c2(0.0));
+                self.plant
+                    .dynamics(t, &xd[..n], &ud[..controls], &pd[..np], &mut fd[..n]);
                 if k == 0 {
                     for i in 0..n {
                         if j == 0 {
