@@ -204,6 +204,11 @@ pub struct DirectOptions {
     pub outer_iterations: usize,
     /// Relative merit decrease that ends an inner solve (default `1e-13`).
     pub merit_tolerance: f64,
+    /// Broyden updates of the Jacobian between finite-difference evaluations in the inner
+    /// solves ([`NonlinearOptions::broyden_updates`]; default 6; 0 evaluates a Jacobian, one
+    /// column of simulations per grid value, at every iteration). Measured: the link's robust
+    /// plan 13 146 → 8 793 simulations, the cart's 62 847 → 15 132 (`docs/performance.md`).
+    pub broyden_updates: u32,
     /// Restoration steps when the multiplier iterations end above the tolerance: least-norm
     /// Gauss–Newton steps on the constraints alone, `δ = −Gᵀ(GGᵀ)⁻¹ g` with a backtracking line
     /// search on `‖g‖∞`, `G` by forward differences with a step of `control_step / 100`
@@ -236,6 +241,7 @@ impl Default for DirectOptions {
             inner_iterations: 60,
             outer_iterations: 12,
             merit_tolerance: 1e-13,
+            broyden_updates: 6,
             restoration_steps: 8,
             simulation: HybridOptions {
                 integrator: IntegratorOptions {
@@ -1110,6 +1116,7 @@ where
         max_iterations: options.inner_iterations,
         merit_tolerance: options.merit_tolerance,
         scaled_damping: true,
+        broyden_updates: options.broyden_updates,
         ..NonlinearOptions::default()
     };
     let nc = evaluator.constraint_count();

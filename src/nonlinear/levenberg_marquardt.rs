@@ -8,6 +8,12 @@ pub const LM_MAX_DAMPING: f64 = 1e16;
 /// Hard cap on step trials within one LM iteration (the damping limit normally ends it first).
 const LM_MAX_TRIALS: u32 = 200;
 
+/// Step trials on a Broyden-updated matrix before `J` is evaluated afresh.
+const BROYDEN_TRIALS: u32 = 2;
+
+/// Gain ratio below which a step does not earn a Broyden update (the model predicted it badly).
+const BROYDEN_MIN_GAIN: f64 = 0.25;
+
 /// Levenberg–Marquardt with Nielsen's damping update (see the module docs).
 ///
 /// `LevenbergMarquardt::new().with_tolerance(1e-12)?.with_initial_damping(1e-3)?`.
@@ -21,6 +27,10 @@ pub struct LevenbergMarquardt {
     nu: f64,
     dims: Option<(usize, usize)>,
     deadline: Option<Instant>,
+    /// Most consecutive Broyden updates of `J` (0 = evaluate `J` at every iteration).
+    broyden: u32,
+    /// The updated matrix for the next iteration, and how many updates it carries.
+    kept: Option<(DMatrix<f64>, u32)>,
 }
 
 impl LevenbergMarquardt {
@@ -36,6 +46,8 @@ impl LevenbergMarquardt {
             nu: 2.0,
             dims: None,
             deadline: None,
+            broyden: d.broyden_updates,
+            kept: None,
         }
     }
 
@@ -72,6 +84,13 @@ impl LevenbergMarquardt {
         self
     }
 
+    /// At most `updates` consecutive Broyden updates of `J` between evaluations (see
+    /// [`NonlinearOptions::broyden_updates`]); 0 evaluates `J` at every iteration.
+    pub fn with_broyden_updates(mut self, updates: u32) -> Self {
+        self.broyden = updates;
+        self
+    }
+
     /// Convergence threshold on `‖r‖∞`.
     pub fn tolerance(&self) -> f64 {
         self.tolerance
@@ -101,6 +120,7 @@ where
         self.dims = Some((r.len(), x.len()));
         self.mu = None;
         self.nu = 2.0;
+        self.kept = None;
         let kv = initial_kv(&r);
         let cost = merit(&r);
         Ok((state.residuals(r).cost(cost), Some(kv)))
@@ -130,98 +150,140 @@ impl LevenbergMarquardt {
         let (iteration, dims @ (m, _), x, r) =
             iteration_start(&state, self.dims, "LevenbergMarquardt")?;
 
-        let j = eval_jacobian(problem, &x, dims, iteration)?;
-        let a = j.tr_mul(&j);
-        let g = j.tr_mul(&r);
-        if !(a.iter().all(|e| e.is_finite()) && all_finite(&g)) {
-            return Err(NonlinearError::NonFiniteJacobian { iteration }.into());
-        }
-        let a_max = max_diag(&a);
-        let mut mu = match self.mu {
-            Some(mu) => mu,
-            None if self.scaled_damping => self.initial_damping,
-            None if a_max > 0.0 => self.initial_damping * a_max,
-            None => self.initial_damping,
-        };
-        let mu_cap = LM_MAX_DAMPING * a_max.max(1.0);
         let phi0 = merit(&r);
-
         let stagnated = |state: NonlinearState, mu: f64| {
             let kv = no_step_kv(&r, Some(mu));
             let state =
                 state.terminate_with(TerminationReason::SolverExit(EXIT_STAGNATED.to_owned()));
             Ok((state, Some(kv)))
         };
-
-        if inf_norm(&g) == 0.0 {
-            self.mu = Some(mu);
-            return stagnated(state, mu);
-        }
-
-        let x_norm = x.norm();
-        let mut rejections: u32 = 0;
-        for trial in 0..LM_MAX_TRIALS {
-            if !(mu.is_finite() && mu <= mu_cap) || (trial > 0 && expired(self.deadline)) {
-                break;
-            }
-            let step = if self.scaled_damping {
-                scaled_solve(&a, &g, mu)
-            } else {
-                damped_solve(&a, &g, mu)
+        // A Broyden-updated matrix first; should it give no acceptable step (or a stationary
+        // point of its model), `J` evaluated here and the iteration again.
+        loop {
+            let (j, updates) = match self.kept.take() {
+                Some(kept) => kept,
+                None => (eval_jacobian(problem, &x, dims, iteration)?, 0),
             };
-            let Some(h) = step else {
+            let fresh = updates == 0;
+            let a = j.tr_mul(&j);
+            let g = j.tr_mul(&r);
+            if !(a.iter().all(|e| e.is_finite()) && all_finite(&g)) {
+                if !fresh {
+                    continue;
+                }
+                return Err(NonlinearError::NonFiniteJacobian { iteration }.into());
+            }
+            let a_max = max_diag(&a);
+            let mut mu = match self.mu {
+                Some(mu) => mu,
+                None if self.scaled_damping => self.initial_damping,
+                None if a_max > 0.0 => self.initial_damping * a_max,
+                None => self.initial_damping,
+            };
+            let mu_cap = LM_MAX_DAMPING * a_max.max(1.0);
+
+            if inf_norm(&g) == 0.0 {
+                if !fresh {
+                    continue;
+                }
+                self.mu = Some(mu);
+                return stagnated(state, mu);
+            }
+
+            let x_norm = x.norm();
+            let mut rejections: u32 = 0;
+            let trials = if fresh { LM_MAX_TRIALS } else { BROYDEN_TRIALS };
+            for trial in 0..trials {
+                if !(mu.is_finite() && mu <= mu_cap) || (trial > 0 && expired(self.deadline)) {
+                    break;
+                }
+                let step = if self.scaled_damping {
+                    scaled_solve(&a, &g, mu)
+                } else {
+                    damped_solve(&a, &g, mu)
+                };
+                let Some(h) = step else {
+                    mu *= self.nu;
+                    self.nu *= 2.0;
+                    rejections += 1;
+                    continue;
+                };
+                let h_norm = h.norm();
+                if h_norm <= f64::EPSILON * (x_norm + f64::EPSILON) {
+                    break;
+                }
+                let xt = &x + &h;
+                let rt = eval_residual(problem, &xt, Some(m), iteration)?;
+                let damped = if self.scaled_damping {
+                    h.component_mul(&a.diagonal().add_scalar(1.0)) * mu
+                } else {
+                    &h * mu
+                };
+                let predicted = 0.5 * h.dot(&(damped - &g));
+                let rho = if usable(&rt) && predicted > 0.0 {
+                    (phi0 - merit(&rt)) / predicted
+                } else {
+                    f64::NEG_INFINITY
+                };
+                if rho > 0.0 {
+                    let residual_norm = inf_norm(&rt);
+                    let used_mu = mu;
+                    let t = 2.0 * rho - 1.0;
+                    mu *= (1.0f64 / 3.0).max(1.0 - t * t * t);
+                    self.nu = 2.0;
+                    self.mu = Some(mu);
+                    let cost = merit(&rt);
+                    let kv = argmin::kv!(
+                        "residual_norm" => residual_norm;
+                        "merit" => cost;
+                        "step_length" => 1.0;
+                        "step_norm" => h_norm;
+                        "damping" => used_mu;
+                        "gain_ratio" => rho;
+                        "rejections" => rejections;
+                        "broyden" => !fresh;
+                    );
+                    // Broyden's update J ← J + (Δr − J h) hᵀ / hᵀh keeps the matrix for the
+                    // next iteration, after a step its model predicted well.
+                    self.kept = (updates < self.broyden && rho >= BROYDEN_MIN_GAIN)
+                        .then(|| broyden_update(j, &h, &(&rt - &r)))
+                        .filter(|jn| jn.iter().all(|e| e.is_finite()))
+                        .map(|jn| (jn, updates + 1));
+                    let mut state = state.param(xt).residuals(rt).cost(cost);
+                    if phi0 - cost <= self.merit_tolerance * phi0 {
+                        if fresh {
+                            // A least-squares minimum: the merit no longer decreases.
+                            state = state.terminate_with(TerminationReason::SolverExit(
+                                EXIT_STAGNATED.to_owned(),
+                            ));
+                        } else {
+                            // Only the updated model says so: ask the real `J` next.
+                            self.kept = None;
+                        }
+                    }
+                    return Ok((state, Some(kv)));
+                }
                 mu *= self.nu;
                 self.nu *= 2.0;
                 rejections += 1;
+            }
+            if !fresh {
                 continue;
-            };
-            let h_norm = h.norm();
-            if h_norm <= f64::EPSILON * (x_norm + f64::EPSILON) {
-                break;
             }
-            let xt = &x + &h;
-            let rt = eval_residual(problem, &xt, Some(m), iteration)?;
-            let damped = if self.scaled_damping {
-                h.component_mul(&a.diagonal().add_scalar(1.0)) * mu
-            } else {
-                &h * mu
-            };
-            let predicted = 0.5 * h.dot(&(damped - &g));
-            let rho = if usable(&rt) && predicted > 0.0 {
-                (phi0 - merit(&rt)) / predicted
-            } else {
-                f64::NEG_INFINITY
-            };
-            if rho > 0.0 {
-                let residual_norm = inf_norm(&rt);
-                let used_mu = mu;
-                let t = 2.0 * rho - 1.0;
-                mu *= (1.0f64 / 3.0).max(1.0 - t * t * t);
-                self.nu = 2.0;
-                self.mu = Some(mu);
-                let cost = merit(&rt);
-                let kv = argmin::kv!(
-                    "residual_norm" => residual_norm;
-                    "merit" => cost;
-                    "step_length" => 1.0;
-                    "step_norm" => h_norm;
-                    "damping" => used_mu;
-                    "gain_ratio" => rho;
-                    "rejections" => rejections;
-                );
-                let mut state = state.param(xt).residuals(rt).cost(cost);
-                if phi0 - cost <= self.merit_tolerance * phi0 {
-                    // A least-squares minimum: the merit no longer decreases.
-                    state = state
-                        .terminate_with(TerminationReason::SolverExit(EXIT_STAGNATED.to_owned()));
-                }
-                return Ok((state, Some(kv)));
-            }
-            mu *= self.nu;
-            self.nu *= 2.0;
-            rejections += 1;
+            self.mu = Some(mu);
+            return stagnated(state, mu);
         }
-        self.mu = Some(mu);
-        stagnated(state, mu)
     }
+}
+
+/// Broyden's rank-one update `J + (y − J h) hᵀ / hᵀh` of `j` for the step `h` and the residual
+/// change `y` (the secant condition `J⁺ h = y` with the least change in the Frobenius norm).
+fn broyden_update(mut j: DMatrix<f64>, h: &DVector<f64>, y: &DVector<f64>) -> DMatrix<f64> {
+    let hh = h.norm_squared();
+    if !(hh > 0.0) {
+        return j;
+    }
+    let defect = (y - &j * h) / hh;
+    j.ger(1.0, &defect, h, 1.0);
+    j
 }

@@ -488,6 +488,13 @@ pub struct NonlinearOptions {
     /// `J` costs much more than `r` (multiple shooting: the variational equations). `None`
     /// (the default) evaluates `J` at every iteration.
     pub jacobian_reuse: Option<f64>,
+    /// LM: at most this many consecutive Broyden updates of `J` between evaluations. After an
+    /// accepted step `h` with gain ratio `ρ ≥ ¼`, `J ← J + (Δr − J h) hᵀ / hᵀh` serves the
+    /// next iteration; a matrix so updated gets two trial steps, and if neither is accepted
+    /// (or its model calls the point stationary) `J` is evaluated afresh at the same point.
+    /// Worth it where `J` costs many residuals (the direct method's finite differences). 0
+    /// (the default) evaluates `J` at every iteration.
+    pub broyden_updates: u32,
     /// LM: `τ` in `μ₀ = τ·max diag(JᵀJ)`, finite and `> 0`. Default `1e-3`.
     pub initial_damping: f64,
     /// LM: also stop ([`Termination::Stagnated`]) after an accepted step that lowered the merit
@@ -528,6 +535,7 @@ impl Default for NonlinearOptions {
             correction_tolerance: 1e-11,
             divergence_factor: 1e12,
             jacobian_reuse: None,
+            broyden_updates: 0,
             initial_damping: 1e-3,
             merit_tolerance: 0.0,
             scaled_damping: false,
@@ -1069,6 +1077,7 @@ pub fn solve_from_jacobian<P: ResidualSystem, L: LinearSolve>(
                 .with_initial_damping(options.initial_damping)?
                 .with_merit_tolerance(options.merit_tolerance)?
                 .with_scaled_damping(options.scaled_damping)
+                .with_broyden_updates(options.broyden_updates)
                 .with_deadline(options.deadline);
             Ok(run(problem, x0, solver, options)?.0)
         }

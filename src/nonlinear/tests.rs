@@ -1269,3 +1269,60 @@ fn a_newton_step_that_no_damping_accepts_falls_back_to_the_regularised_step() {
         assert!(g.abs() < 1e-8 && out.x.amax() < 2.0, "{}", out.x);
     }
 }
+
+#[test]
+fn broyden_updates_save_lm_jacobians_and_reach_the_same_points() {
+    let lm = |broyden_updates| NonlinearOptions {
+        method: NonlinearMethod::LevenbergMarquardt,
+        max_iterations: 200,
+        broyden_updates,
+        ..NonlinearOptions::default()
+    };
+    // A consistent overdetermined system: the same root, fewer Jacobians.
+    let (plain, updated) = (overdetermined(), overdetermined());
+    let a = solve(&plain, dvector![3.0, 0.5], &lm(0)).unwrap();
+    let b = solve(&updated, dvector![3.0, 0.5], &lm(6)).unwrap();
+    assert_eq!(b.termination, Termination::Converged);
+    assert_abs_diff_eq!(b.x[0], S2, epsilon = 1e-10);
+    assert_abs_diff_eq!(b.x[1], S2, epsilon = 1e-10);
+    assert_eq!(plain.n_jac.get(), a.iterations);
+    assert!(
+        updated.n_jac.get() < plain.n_jac.get(),
+        "{} vs {} Jacobians",
+        updated.n_jac.get(),
+        plain.n_jac.get()
+    );
+    // A least-squares minimisation ended by the merit tolerance (the direct method's use):
+    // the updated model never ends it by itself, so it stops at the same minimiser.
+    let least_squares = || {
+        Sys::new(
+            |x: &DVector<f64>| {
+                Ok(dvector![
+                    x[0] - 1.0,
+                    x[0] - 3.0,
+                    (x[1] - 2.0).powi(2) + x[0]
+                ])
+            },
+            |x: &DVector<f64>| {
+                Ok(DMatrix::from_row_slice(
+                    3,
+                    2,
+                    &[1.0, 0.0, 1.0, 0.0, 1.0, 2.0 * (x[1] - 2.0)],
+                ))
+            },
+        )
+    };
+    let with = |broyden_updates| NonlinearOptions {
+        merit_tolerance: 1e-12,
+        ..lm(broyden_updates)
+    };
+    let (plain, updated) = (least_squares(), least_squares());
+    let a = solve(&plain, dvector![0.0, 0.0], &with(0)).unwrap();
+    let b = solve(&updated, dvector![0.0, 0.0], &with(6)).unwrap();
+    assert_eq!(b.termination, Termination::Stagnated);
+    // The minimiser is (4/3, 2), where the x₁ column of J vanishes (the merit is quartic in
+    // x₁ there, so x₁ converges slowly): both runs end at the same point.
+    assert_abs_diff_eq!(b.x[0], 4.0 / 3.0, epsilon = 1e-6);
+    assert!((&a.x - &b.x).amax() < 1e-5, "{} vs {}", a.x, b.x);
+    assert!(updated.n_jac.get() < plain.n_jac.get());
+}
