@@ -78,7 +78,10 @@
 //! `t_{i−1}` from the base point's states there, which every evaluation keeps at the grid nodes,
 //! and the cost samples before `t_{i−1}` are the base's: on average half the integration, and
 //! the same values up to the simulator's noise (the nodes are breakpoints, where the simulator
-//! re-classifies the mode anyway). A trial control whose simulation fails (chattering, an
+//! re-classifies the mode anyway). Between those evaluations the inner LM updates the matrix
+//! by Broyden's formula after every well-predicted step, at most
+//! [`DirectOptions::broyden_updates`] times in a row, and evaluates it afresh when an updated
+//! matrix gives no acceptable step. A trial control whose simulation fails (chattering, an
 //! integrator failure) is a rejected step, not an error. The iteration stops when `‖g‖∞` is
 //! below [`DirectOptions::tolerance`]; if the multiplier iterations end above it, a few
 //! least-norm Gauss–Newton steps on the constraints alone follow
@@ -1238,7 +1241,7 @@ where
 /// slip velocity changes sign without friction changing sign). At the default penalty 100 the
 /// inner minimisations trade the sensitivity conditions for cost and walk down to the cheap,
 /// non-robust plans (the cart: J = 4.9 with a violation of 6.6e-2 after 145 iterations); from
-/// 1e6 they keep the conditions first and the outer loop converges (J = 18.22, violation 4e-10).
+/// 1e6 they keep the conditions first and the outer loop converges (J = 18.26, violation 5e-10).
 pub const ROBUST_PENALTY: f64 = 1e6;
 
 impl DirectOptions {

@@ -89,6 +89,16 @@
 //! residual does not vanish at the solution (the direct method of [`crate::friction::direct`]).
 //! LM accepts any shape of system, including underdetermined ones.
 //!
+//! **Broyden updates** ([`NonlinearOptions::broyden_updates`]` = k > 0`). Where `J` costs many
+//! residuals (finite differences of a simulator), an accepted step `h` whose gain ratio is at
+//! least ¼ updates the matrix by Broyden's rank-one formula, `J ← J + (Δr − J h) hᵀ / hᵀh`
+//! (the least change, in the Frobenius norm, that makes the secant condition `J h = Δr` hold),
+//! and the next iteration uses it without evaluating `J` (Madsen, Nielsen & Tingleff 2004,
+//! §3.4). At most `k` updates follow each other. An updated matrix gets two trial steps; if
+//! neither is accepted, or if its model calls the point stationary (`Jᵀr = 0`, or a merit
+//! decrease below the merit tolerance), `J` is evaluated at the same point and the iteration
+//! proceeds as plain LM. So the stopping tests are always those of a fresh `J`.
+//!
 //! # Termination rules
 //!
 //! * **Converged**: `‖r(xₖ)‖∞ ≤ tolerance` (default 10⁻¹⁰). This is checked before every

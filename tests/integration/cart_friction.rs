@@ -338,7 +338,7 @@ fn robust_direct_plan_of_the_cart_desensitizes_the_real_plant() {
         plan.structure(1e-3)
     );
     assert!(plan.violation <= 1e-9, "violation {:e}", plan.violation);
-    // The robust plan costs about 20 times the nominal one (18.23 against 0.919).
+    // The robust plan costs about 20 times the nominal one (18.26 against 0.919).
     assert!(
         plan.cost > 15.0 * nominal.cost && plan.cost < 25.0 * nominal.cost,
         "J = {}",
