@@ -755,7 +755,11 @@ impl<P: Plant> HamiltonianSystem<P> {
         });
         // Invalid (t = NaN never matches) until the new Jacobian is complete and finite.
         jp.t = f64::NAN;
-        if !self.field_jacobian_fixed(t, y, &cp, &mut jp.jac) {
+        // A desensitized system: the structured blocks (faster than the fixed-size pass too,
+        // docs/performance.md); otherwise the fixed-size pass, then the scalar passes.
+        if let Some([hzz, hzu, fz, fu]) = self.field_jacobian_blocks_structured(t, y, &cp.u) {
+            jp.jac = self.assemble_field_jacobian(&cp, &hzz, &hzu, &fz, &fu);
+        } else if !self.field_jacobian_fixed(t, y, &cp, &mut jp.jac) {
             jp.jac = self.compute_field_jacobian(t, y, &cp);
         }
         if jp.jac.iter().any(|v| !v.is_finite()) {
@@ -825,6 +829,22 @@ impl<P: Plant> HamiltonianSystem<P> {
             }
             ud[c].eps = 0.0;
         }
+        self.assemble_field_jacobian(cp, &hzz, &hzu, &fz, &fu)
+    }
+
+    /// `G_y = 𝕁 (H_yy − H_yu H_uu⁻¹ H_uy)` from the blocks `H_zz`, `H_zu`, `F_z`, `F_u` at the
+    /// control point `cp`.
+    fn assemble_field_jacobian(
+        &self,
+        cp: &ControlPoint,
+        hzz: &DMatrix<f64>,
+        hzu: &DMatrix<f64>,
+        fz: &DMatrix<f64>,
+        fu: &DMatrix<f64>,
+    ) -> DMatrix<f64> {
+        let nz = self.augmented_states();
+        let m = self.m;
+        let d = 2 * nz;
         let huu_inv = DMatrix::from_row_slice(m, m, &cp.huu_inv);
         // H_uy = [H_zuᵀ, F_uᵀ] (m × d).
         let mut huy = DMatrix::<f64>::zeros(m, d);
@@ -833,12 +853,12 @@ impl<P: Plant> HamiltonianSystem<P> {
         let k = &huu_inv * &huy; // u*_y = -k
         let mut jac = DMatrix::<f64>::zeros(d, d);
         // Rows of z': [F_z, 0] - F_u k.
-        jac.view_mut((0, 0), (nz, nz)).copy_from(&fz);
-        let fk = &fu * &k;
+        jac.view_mut((0, 0), (nz, nz)).copy_from(fz);
+        let fk = fu * &k;
         let mut top = jac.view_mut((0, 0), (nz, d));
         top -= &fk;
         // Rows of λ': -([H_zz, F_zᵀ] - H_zu k).
-        let hk = &hzu * &k;
+        let hk = hzu * &k;
         for r in 0..nz {
             for c in 0..nz {
                 jac[(nz + r, c)] = -(hzz[(r, c)] - hk[(r, c)]);

@@ -220,6 +220,12 @@ pub struct DirectOptions {
     /// the multiplier iteration can stall at `‖g‖ ≈ 1e-6` near a kink; these steps reach the
     /// tolerance.
     pub restoration_steps: usize,
+    /// Restarts from the last iterate, with fresh multipliers and the first penalty, when an
+    /// attempt ends above the tolerance (default 1). Near a kink of the event-driven flow
+    /// (the cart's robust plan reverses through a stick of 0.1 ms) the multiplier iteration can
+    /// stall at `‖g‖ ≈ 1e-8 … 1e-7` depending on the last bits of its start; the second
+    /// attempt from that nearly feasible point converges (`docs/cart_friction.md`).
+    pub restarts: usize,
     /// The event-driven simulator (default: tsit45, `rtol = atol = 1e-11`); the grid nodes are
     /// added to its breakpoints.
     pub simulation: HybridOptions,
@@ -246,6 +252,7 @@ impl Default for DirectOptions {
             merit_tolerance: 1e-13,
             broyden_updates: 6,
             restoration_steps: 8,
+            restarts: 1,
             simulation: HybridOptions {
                 integrator: IntegratorOptions {
                     rtol: 1e-11,
@@ -296,6 +303,9 @@ impl DirectOptions {
             && !(w.is_finite() && w >= 0.0)
         {
             return bad("soft_conditions", w.to_string());
+        }
+        if self.restarts > 100 {
+            return bad("restarts", self.restarts.to_string());
         }
         self.simulation
             .validate()
@@ -935,7 +945,60 @@ where
 
 /// [`plan`] with the state part of the running cost given as residuals
 /// (`L − ½ uᵀ R u = ½ |ρ(t, x)|²`).
+///
+/// When the multiplier iterations and the restoration end above the tolerance, the method
+/// starts again from its last iterate, with fresh multipliers and the first penalty, up to
+/// [`DirectOptions::restarts`] times; the plan's iteration and simulation counts are those of
+/// all attempts.
 pub fn plan_with_residuals<P, G>(
+    plant: &P,
+    task: &FrictionTask,
+    conditions: &SensitivityConditions,
+    residuals: Option<StateResiduals>,
+    guess: G,
+    options: &DirectOptions,
+) -> Result<DirectPlan, DirectError>
+where
+    P: FrictionPlant + Sync,
+    G: Fn(f64, &mut [f64]),
+{
+    let mut result = plan_attempt(plant, task, conditions, residuals.clone(), guess, options);
+    for _ in 0..options.restarts {
+        let Err(DirectError::NotConverged { last, .. }) = &result else {
+            break;
+        };
+        let (iterations, simulations) = (last.iterations, last.simulations);
+        let from = last.clone();
+        result = plan_attempt(
+            plant,
+            task,
+            conditions,
+            residuals.clone(),
+            |t, u| from.control_into(t, u),
+            options,
+        );
+        match &mut result {
+            Ok(plan) => {
+                plan.iterations += iterations;
+                plan.simulations += simulations;
+            }
+            Err(DirectError::NotConverged {
+                iterations: i,
+                last,
+                ..
+            }) => {
+                *i += iterations;
+                last.iterations += iterations;
+                last.simulations += simulations;
+            }
+            Err(_) => {}
+        }
+    }
+    result
+}
+
+/// One run of the augmented Lagrangian of [`plan_with_residuals`] from `guess`.
+fn plan_attempt<P, G>(
     plant: &P,
     task: &FrictionTask,
     conditions: &SensitivityConditions,
@@ -1400,6 +1463,10 @@ mod tests {
             },
             DirectOptions {
                 merit_tolerance: 1.0,
+                ..DirectOptions::default()
+            },
+            DirectOptions {
+                restarts: 101,
                 ..DirectOptions::default()
             },
         ] {

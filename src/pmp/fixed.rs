@@ -385,6 +385,16 @@ mod tests {
             let mut jac = DMatrix::zeros(0, 0);
             assert!(system.field_jacobian_fixed(t, &y, &cp, &mut jac));
             let reference = system.compute_field_jacobian(t, &y, &cp);
+            // The structured blocks of a desensitized system, assembled.
+            match system.field_jacobian_blocks_structured(t, &y, &cp.u) {
+                Some([hzz, hzu, fz, fu]) => {
+                    assert!(desensitized);
+                    let structured = system.assemble_field_jacobian(&cp, &hzz, &hzu, &fz, &fu);
+                    let e = rel(structured.as_slice(), reference.as_slice());
+                    assert!(e < 1e-13, "structured Jacobian differs by {e:e}");
+                }
+                None => assert!(!desensitized),
+            }
             let e = rel(jac.as_slice(), reference.as_slice());
             assert!(e < 1e-13, "Jacobian differs by {e:e}");
             assert!(reference.amax() > 1e-3, "the Jacobian is not trivial");

@@ -21,6 +21,7 @@
 
 use super::HamiltonianSystem;
 use crate::plant::Plant;
+use nalgebra::DMatrix;
 use num_dual::Dual;
 
 /// Largest plant state, control and parameter count of the structured pass (its stack arrays).
@@ -119,5 +120,184 @@ impl<P: Plant> HamiltonianSystem<P> {
             *v = -*v;
         }
         true
+    }
+}
+
+type D3 = Dual<D2>;
+
+/// `v` with first-order parts `a` (inner), `b` (middle) and the direction `e` (outer).
+#[inline]
+fn d3(v: f64, a: f64, b: f64, e: f64) -> D3 {
+    Dual::new(
+        Dual::new(Dual::new(v, a), Dual::from_re(b)),
+        Dual::from_re(Dual::from_re(e)),
+    )
+}
+
+impl<P: Plant> HamiltonianSystem<P> {
+    /// The blocks `H_zz`, `H_zu`, `F_z`, `F_u` of the field Jacobian of a desensitized system
+    /// from the structure of its sensitivity equations (module docs), or `None` when nothing
+    /// is desensitized or the plant has more than [`MAX_STRUCTURED_STATES`] states, controls
+    /// or parameters.
+    ///
+    /// With `D_j f = f_x S_j + f_{η_j}` (the directional derivative in `(S_j, e_{η_j})`):
+    ///
+    /// ```text
+    /// H_{x_a x_b}    = L_ab + λ_xᵀ f_ab + Σ_j λ_{S_j}ᵀ ∂_a∂_b D_j f      H_{S S} = 0
+    /// H_{x_a S_j,b}  = λ_{S_j}ᵀ f_ab
+    /// H_{x_a u_c}    = L_ac + λ_xᵀ f_ac + Σ_j λ_{S_j}ᵀ ∂_a∂_c D_j f
+    /// H_{S_j,a u_c}  = λ_{S_j}ᵀ f_ac
+    /// ```
+    ///
+    /// One plant pass on `Dual<Dual<Dual<f64>>>` per pair `a ≤ b` of states (and per pair of a
+    /// state and a control) and parameter `j`, with `x_a` and `x_b` (or `u_c`) in the two inner
+    /// levels and the direction in the outer one, gives all of `f_ab` and `∂_a∂_b D_j f`; the
+    /// diagonal passes also give the first-order blocks. That is `q (n(n+1)/2 + n m)` passes
+    /// where the generic Hessian takes `N(N+1)/2 + N m` passes of `H`, each with `q` plant
+    /// passes at the same depth.
+    pub(super) fn field_jacobian_blocks_structured(
+        &self,
+        t: f64,
+        y: &[f64],
+        u: &[f64],
+    ) -> Option<[DMatrix<f64>; 4]> {
+        let n = self.n;
+        let m = self.m;
+        let q = self.desensitized.len();
+        let np = self.parameters.len();
+        if q == 0
+            || n > MAX_STRUCTURED_STATES
+            || m > MAX_STRUCTURED_STATES
+            || np > MAX_STRUCTURED_STATES
+        {
+            return None;
+        }
+        const M: usize = MAX_STRUCTURED_STATES;
+        let nz = self.augmented_states();
+        let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
+        let lambda_x = &lambda[..n];
+        let mut hzz = DMatrix::<f64>::zeros(nz, nz);
+        let mut hzu = DMatrix::<f64>::zeros(nz, m);
+        let mut fz = DMatrix::<f64>::zeros(nz, nz);
+        let mut fu = DMatrix::<f64>::zeros(nz, m);
+        // L_ab and L_ac (L depends on x and u only).
+        {
+            let c2 = |v: f64| -> D2 { Dual::from_re(Dual::from_re(v)) };
+            let mut xd = [c2(0.0); M];
+            for (d, &v) in xd.iter_mut().zip(&z[..n]) {
+                *d = c2(v);
+            }
+            let mut ud = [c2(0.0); M];
+            for (d, &v) in ud.iter_mut().zip(u) {
+                *d = c2(v);
+            }
+            for a in 0..n {
+                xd[a].re.eps = 1.0;
+                for b in a..n {
+                    xd[b].eps.re = 1.0;
+                    let l = self.plant.running_cost(t, &xd[..n], &ud[..m]).eps.eps;
+                    hzz[(a, b)] += l;
+                    if b != a {
+                        hzz[(b, a)] += l;
+                    }
+                    xd[b].eps.re = 0.0;
+                }
+                for c in 0..m {
+                    ud[c].eps.re = 1.0;
+                    hzu[(a, c)] += self.plant.running_cost(t, &xd[..n], &ud[..m]).eps.eps;
+                    ud[c].eps.re = 0.0;
+                }
+                xd[a].re.eps = 0.0;
+            }
+        }
+        let mut ud = [d3(0.0, 0.0, 0.0, 0.0); M];
+        let mut pd = [d3(0.0, 0.0, 0.0, 0.0); M];
+        let mut xd = [d3(0.0, 0.0, 0.0, 0.0); M];
+        let mut fd = [d3(0.0, 0.0, 0.0, 0.0); M];
+        for (j, &eta) in self.desensitized.iter().enumerate() {
+            let s = &z[n * (1 + j)..n * (2 + j)];
+            let lambda_s = &lambda[n * (1 + j)..n * (2 + j)];
+            let row = n * (1 + j);
+            for (k, (d, &v)) in pd.iter_mut().zip(&self.parameters).enumerate() {
+                *d = d3(v, 0.0, 0.0, if k == eta { 1.0 } else { 0.0 });
+            }
+            for (d, &v) in ud.iter_mut().zip(u) {
+                *d = d3(v, 0.0, 0.0, 0.0);
+            }
+            let mut pass = |xa: usize, xb: Option<usize>, uc: Option<usize>, fd: &mut [D3; M]| {
+                for i in 0..n {
+                    let a = if i == xa { 1.0 } else { 0.0 };
+                    let b = if Some(i) == xb { 1.0 } else { 0.0 };
+                    xd[i] = d3(z[i], a, b, s[i]);
+                }
+                if let Some(c) = uc {
+                    ud[c].re.eps.re = 1.0;
+                }
+                fd[..n].fill(d3(0.0, 0.0, 0.0, 0.0));
+                self.plant
+                    .dynamics(t, &xd[..n], &ud[..m], &pd[..np], &mut fd[..n]);
+                if let Some(c) = uc {
+                    ud[c].re.eps.re = 0.0;
+                }
+            };
+            for a in 0..n {
+                for b in a..n {
+                    pass(a, Some(b), None, &mut fd);
+                    // f_ab = v.re.eps.eps; ∂_a∂_b D_j f = v.eps.eps.eps.
+                    let mut h_x = 0.0;
+                    let mut h_s = 0.0;
+                    for i in 0..n {
+                        if j == 0 {
+                            h_x += lambda_x[i] * fd[i].re.eps.eps;
+                        }
+                        h_x += lambda_s[i] * fd[i].eps.eps.eps;
+                        h_s += lambda_s[i] * fd[i].re.eps.eps;
+                    }
+                    hzz[(a, b)] += h_x;
+                    hzz[(row + b, a)] = h_s;
+                    hzz[(a, row + b)] = h_s;
+                    if b != a {
+                        hzz[(b, a)] += h_x;
+                        hzz[(row + a, b)] = h_s;
+                        hzz[(b, row + a)] = h_s;
+                    }
+                    if b == a {
+                        // First-order blocks: f_{x_a} = v.re.re.eps, ∂_a D_j f = v.eps.re.eps.
+                        for i in 0..n {
+                            if j == 0 {
+                                fz[(i, a)] = fd[i].re.re.eps;
+                            }
+                            fz[(row + i, a)] = fd[i].eps.re.eps;
+                            fz[(row + i, row + a)] = fd[i].re.re.eps;
+                        }
+                    }
+                }
+                for c in 0..m {
+                    pass(a, None, Some(c), &mut fd);
+                    // f_ac = v.re.eps.eps; ∂_a∂_c D_j f = v.eps.eps.eps.
+                    let mut h_x = 0.0;
+                    let mut h_s = 0.0;
+                    for i in 0..n {
+                        if j == 0 {
+                            h_x += lambda_x[i] * fd[i].re.eps.eps;
+                        }
+                        h_x += lambda_s[i] * fd[i].eps.eps.eps;
+                        h_s += lambda_s[i] * fd[i].re.eps.eps;
+                    }
+                    hzu[(a, c)] += h_x;
+                    hzu[(row + a, c)] = h_s;
+                    if a == 0 {
+                        // f_{u_c} = v.re.eps.re, ∂_c D_j f = v.eps.eps.re.
+                        for i in 0..n {
+                            if j == 0 {
+                                fu[(i, c)] = fd[i].re.eps.re;
+                            }
+                            fu[(row + i, c)] = fd[i].eps.eps.re;
+                        }
+                    }
+                }
+            }
+        }
+        Some([hzz, hzu, fz, fu])
     }
 }
