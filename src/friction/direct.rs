@@ -1304,7 +1304,7 @@ where
 /// slip velocity changes sign without friction changing sign). At the default penalty 100 the
 /// inner minimisations trade the sensitivity conditions for cost and walk down to the cheap,
 /// non-robust plans (the cart: J = 4.9 with a violation of 6.6e-2 after 145 iterations); from
-/// 1e6 they keep the conditions first and the outer loop converges (J = 18.26, violation 5e-10).
+/// 1e6 they keep the conditions first and the outer loop converges (J = 18.26, violation 1e-10).
 pub const ROBUST_PENALTY: f64 = 1e6;
 
 impl DirectOptions {
