@@ -134,6 +134,23 @@ fn d3(v: f64, a: f64, b: f64, e: f64) -> D3 {
     )
 }
 
+/// The second-order parts of one pass in the pair `(a, b)` (a state and a state, or a state
+/// and a control), contracted with the costates: `(λ_xᵀ f_ab + λ_{S_j}ᵀ ∂_a∂_b D_j f,
+/// λ_{S_j}ᵀ f_ab)`, the first term's `λ_x` part only when `with_x` (once over the parameters).
+/// `f_ab` is `v.re.eps.eps`, `∂_a∂_b D_j f` is `v.eps.eps.eps`.
+fn contract(fd: &[D3], lambda_x: &[f64], lambda_s: &[f64], with_x: bool) -> (f64, f64) {
+    let mut h_x = 0.0;
+    let mut h_s = 0.0;
+    for ((v, &lx), &ls) in fd.iter().zip(lambda_x).zip(lambda_s) {
+        if with_x {
+            h_x += lx * v.re.eps.eps;
+        }
+        h_x += ls * v.eps.eps.eps;
+        h_s += ls * v.re.eps.eps;
+    }
+    (h_x, h_s)
+}
+
 impl<P: Plant> HamiltonianSystem<P> {
     /// The blocks `H_zz`, `H_zu`, `F_z`, `F_u` of the field Jacobian of a desensitized system
     /// from the structure of its sensitivity equations (module docs), or `None` when nothing
@@ -243,16 +260,7 @@ impl<P: Plant> HamiltonianSystem<P> {
             for a in 0..n {
                 for b in a..n {
                     pass(a, Some(b), None, &mut fd);
-                    // f_ab = v.re.eps.eps; ∂_a∂_b D_j f = v.eps.eps.eps.
-                    let mut h_x = 0.0;
-                    let mut h_s = 0.0;
-                    for i in 0..n {
-                        if j == 0 {
-                            h_x += lambda_x[i] * fd[i].re.eps.eps;
-                        }
-                        h_x += lambda_s[i] * fd[i].eps.eps.eps;
-                        h_s += lambda_s[i] * fd[i].re.eps.eps;
-                    }
+                    let (h_x, h_s) = contract(&fd[..n], lambda_x, lambda_s, j == 0);
                     hzz[(a, b)] += h_x;
                     hzz[(row + b, a)] = h_s;
                     hzz[(a, row + b)] = h_s;
@@ -274,16 +282,7 @@ impl<P: Plant> HamiltonianSystem<P> {
                 }
                 for c in 0..m {
                     pass(a, None, Some(c), &mut fd);
-                    // f_ac = v.re.eps.eps; ∂_a∂_c D_j f = v.eps.eps.eps.
-                    let mut h_x = 0.0;
-                    let mut h_s = 0.0;
-                    for i in 0..n {
-                        if j == 0 {
-                            h_x += lambda_x[i] * fd[i].re.eps.eps;
-                        }
-                        h_x += lambda_s[i] * fd[i].eps.eps.eps;
-                        h_s += lambda_s[i] * fd[i].re.eps.eps;
-                    }
+                    let (h_x, h_s) = contract(&fd[..n], lambda_x, lambda_s, j == 0);
                     hzu[(a, c)] += h_x;
                     hzu[(row + a, c)] = h_s;
                     if a == 0 {
