@@ -136,6 +136,48 @@ struct JacobianPoint {
     t: f64,
     y: Vec<f64>,
     jac: DMatrix<f64>,
+    work: JacobianWork,
+}
+
+/// The blocks of the field Jacobian and the products of its assembly, kept with the cached
+/// point so that a new Jacobian allocates nothing once the shapes are set.
+#[derive(Clone, Debug)]
+pub(super) struct JacobianWork {
+    pub(super) hzz: DMatrix<f64>,
+    pub(super) hzu: DMatrix<f64>,
+    pub(super) fz: DMatrix<f64>,
+    pub(super) fu: DMatrix<f64>,
+    huu_inv: DMatrix<f64>,
+    huy: DMatrix<f64>,
+    k: DMatrix<f64>,
+    fk: DMatrix<f64>,
+    hk: DMatrix<f64>,
+}
+
+impl JacobianWork {
+    fn new() -> Self {
+        let e = || DMatrix::zeros(0, 0);
+        Self {
+            hzz: e(),
+            hzu: e(),
+            fz: e(),
+            fu: e(),
+            huu_inv: e(),
+            huy: e(),
+            k: e(),
+            fk: e(),
+            hk: e(),
+        }
+    }
+}
+
+/// `a` as an `rows × cols` matrix of zeros, in its own storage when the shape is unchanged.
+pub(super) fn zeroed(a: &mut DMatrix<f64>, rows: usize, cols: usize) {
+    if a.shape() == (rows, cols) {
+        a.fill(0.0);
+    } else {
+        *a = DMatrix::zeros(rows, cols);
+    }
 }
 
 /// Automatic desensitization and PMP derivation for a plant.
@@ -752,15 +794,16 @@ impl<P: Plant> HamiltonianSystem<P> {
             t: f64::NAN,
             y: Vec::new(),
             jac: DMatrix::zeros(0, 0),
+            work: JacobianWork::new(),
         });
         // Invalid (t = NaN never matches) until the new Jacobian is complete and finite.
         jp.t = f64::NAN;
         // A desensitized system: the structured blocks (faster than the fixed-size pass too,
         // docs/performance.md); otherwise the fixed-size pass, then the scalar passes.
-        if let Some([hzz, hzu, fz, fu]) = self.field_jacobian_blocks_structured(t, y, &cp.u) {
-            jp.jac = self.assemble_field_jacobian(&cp, &hzz, &hzu, &fz, &fu);
+        if self.field_jacobian_blocks_structured(t, y, &cp.u, &mut jp.work) {
+            self.assemble_field_jacobian(&cp, &mut jp.work, &mut jp.jac);
         } else if !self.field_jacobian_fixed(t, y, &cp, &mut jp.jac) {
-            jp.jac = self.compute_field_jacobian(t, y, &cp);
+            self.compute_field_jacobian(t, y, &cp, &mut jp.work, &mut jp.jac);
         }
         if jp.jac.iter().any(|v| !v.is_finite()) {
             return Err(PmpError::NonFinite { time: t });
@@ -771,7 +814,15 @@ impl<P: Plant> HamiltonianSystem<P> {
         Ok(())
     }
 
-    fn compute_field_jacobian(&self, t: f64, y: &[f64], cp: &ControlPoint) -> DMatrix<f64> {
+    /// The field Jacobian by the generic scalar passes, into `jac`.
+    fn compute_field_jacobian(
+        &self,
+        t: f64,
+        y: &[f64],
+        cp: &ControlPoint,
+        work: &mut JacobianWork,
+        jac: &mut DMatrix<f64>,
+    ) {
         let nz = self.augmented_states();
         let m = self.m;
         let d = 2 * nz;
@@ -829,43 +880,58 @@ impl<P: Plant> HamiltonianSystem<P> {
             }
             ud[c].eps = 0.0;
         }
-        self.assemble_field_jacobian(cp, &hzz, &hzu, &fz, &fu)
+        (work.hzz, work.hzu, work.fz, work.fu) = (hzz, hzu, fz, fu);
+        self.assemble_field_jacobian(cp, work, jac);
     }
 
-    /// `G_y = 𝕁 (H_yy − H_yu H_uu⁻¹ H_uy)` from the blocks `H_zz`, `H_zu`, `F_z`, `F_u` at the
-    /// control point `cp`.
+    /// `G_y = 𝕁 (H_yy − H_yu H_uu⁻¹ H_uy)` into `jac` from the blocks `H_zz`, `H_zu`, `F_z`,
+    /// `F_u` in `work` at the control point `cp`, on `work`'s buffers.
     fn assemble_field_jacobian(
         &self,
         cp: &ControlPoint,
-        hzz: &DMatrix<f64>,
-        hzu: &DMatrix<f64>,
-        fz: &DMatrix<f64>,
-        fu: &DMatrix<f64>,
-    ) -> DMatrix<f64> {
+        work: &mut JacobianWork,
+        jac: &mut DMatrix<f64>,
+    ) {
         let nz = self.augmented_states();
         let m = self.m;
         let d = 2 * nz;
-        let huu_inv = DMatrix::from_row_slice(m, m, &cp.huu_inv);
+        let JacobianWork {
+            hzz,
+            hzu,
+            fz,
+            fu,
+            huu_inv,
+            huy,
+            k,
+            fk,
+            hk,
+        } = work;
+        zeroed(huu_inv, m, m);
+        for (i, &v) in cp.huu_inv.iter().enumerate() {
+            huu_inv[(i / m, i % m)] = v;
+        }
         // H_uy = [H_zuᵀ, F_uᵀ] (m × d).
-        let mut huy = DMatrix::<f64>::zeros(m, d);
-        huy.view_mut((0, 0), (m, nz)).copy_from(&hzu.transpose());
-        huy.view_mut((0, nz), (m, nz)).copy_from(&fu.transpose());
-        let k = &huu_inv * &huy; // u*_y = -k
-        let mut jac = DMatrix::<f64>::zeros(d, d);
+        zeroed(huy, m, d);
+        huy.view_mut((0, 0), (m, nz)).tr_copy_from(hzu);
+        huy.view_mut((0, nz), (m, nz)).tr_copy_from(fu);
+        zeroed(k, m, d);
+        huu_inv.mul_to(huy, k); // u*_y = -k
+        zeroed(jac, d, d);
         // Rows of z': [F_z, 0] - F_u k.
         jac.view_mut((0, 0), (nz, nz)).copy_from(fz);
-        let fk = fu * &k;
+        zeroed(fk, nz, d);
+        fu.mul_to(k, fk);
         let mut top = jac.view_mut((0, 0), (nz, d));
-        top -= &fk;
+        top -= &*fk;
         // Rows of λ': -([H_zz, F_zᵀ] - H_zu k).
-        let hk = hzu * &k;
+        zeroed(hk, nz, d);
+        hzu.mul_to(k, hk);
         for r in 0..nz {
             for c in 0..nz {
                 jac[(nz + r, c)] = -(hzz[(r, c)] - hk[(r, c)]);
                 jac[(nz + r, nz + c)] = -(fz[(c, r)] - hk[(r, nz + c)]);
             }
         }
-        jac
     }
 
     /// Running cost `L(t, x, u*(t, y))` at a Hamiltonian state (`y` of length `2N`).

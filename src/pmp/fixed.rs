@@ -384,16 +384,21 @@ mod tests {
 
             let mut jac = DMatrix::zeros(0, 0);
             assert!(system.field_jacobian_fixed(t, &y, &cp, &mut jac));
-            let reference = system.compute_field_jacobian(t, &y, &cp);
-            // The structured blocks of a desensitized system, assembled.
-            match system.field_jacobian_blocks_structured(t, &y, &cp.u) {
-                Some([hzz, hzu, fz, fu]) => {
-                    assert!(desensitized);
-                    let structured = system.assemble_field_jacobian(&cp, &hzz, &hzu, &fz, &fu);
+            let mut work = super::super::JacobianWork::new();
+            let mut reference = DMatrix::zeros(0, 0);
+            system.compute_field_jacobian(t, &y, &cp, &mut work, &mut reference);
+            // The structured blocks of a desensitized system, assembled (twice on the same
+            // buffers: the second assembly reuses them).
+            let structured_pass = system.field_jacobian_blocks_structured(t, &y, &cp.u, &mut work);
+            assert_eq!(structured_pass, desensitized);
+            if structured_pass {
+                let mut structured = DMatrix::zeros(0, 0);
+                for _ in 0..2 {
+                    system.field_jacobian_blocks_structured(t, &y, &cp.u, &mut work);
+                    system.assemble_field_jacobian(&cp, &mut work, &mut structured);
                     let e = rel(structured.as_slice(), reference.as_slice());
                     assert!(e < 1e-13, "structured Jacobian differs by {e:e}");
                 }
-                None => assert!(!desensitized),
             }
             let e = rel(jac.as_slice(), reference.as_slice());
             assert!(e < 1e-13, "Jacobian differs by {e:e}");

@@ -19,9 +19,8 @@
 //! passes (and `n` first-order passes of `L`) instead of `n(1+q) q + q`. The values agree with
 //! the generic passes to rounding (the sums are accumulated in another order).
 
-use super::HamiltonianSystem;
+use super::{HamiltonianSystem, JacobianWork, zeroed};
 use crate::plant::Plant;
-use nalgebra::DMatrix;
 use num_dual::Dual;
 
 /// Largest plant state, control and parameter count of the structured pass (its stack arrays).
@@ -153,9 +152,9 @@ fn contract(fd: &[D3], lambda_x: &[f64], lambda_s: &[f64], with_x: bool) -> (f64
 
 impl<P: Plant> HamiltonianSystem<P> {
     /// The blocks `H_zz`, `H_zu`, `F_z`, `F_u` of the field Jacobian of a desensitized system
-    /// from the structure of its sensitivity equations (module docs), or `None` when nothing
-    /// is desensitized or the plant has more than [`MAX_STRUCTURED_STATES`] states, controls
-    /// or parameters.
+    /// from the structure of its sensitivity equations (module docs), into `work`'s buffers;
+    /// `false` (and `work` untouched) when nothing is desensitized or the plant has more than
+    /// [`MAX_STRUCTURED_STATES`] states, controls or parameters.
     ///
     /// With `D_j f = f_x S_j + f_{η_j}` (the directional derivative in `(S_j, e_{η_j})`):
     ///
@@ -177,7 +176,8 @@ impl<P: Plant> HamiltonianSystem<P> {
         t: f64,
         y: &[f64],
         u: &[f64],
-    ) -> Option<[DMatrix<f64>; 4]> {
+        work: &mut JacobianWork,
+    ) -> bool {
         let n = self.n;
         let m = self.m;
         let q = self.desensitized.len();
@@ -187,16 +187,19 @@ impl<P: Plant> HamiltonianSystem<P> {
             || m > MAX_STRUCTURED_STATES
             || np > MAX_STRUCTURED_STATES
         {
-            return None;
+            return false;
         }
         const M: usize = MAX_STRUCTURED_STATES;
         let nz = self.augmented_states();
         let (z, lambda) = (&y[..nz], &y[nz..2 * nz]);
         let lambda_x = &lambda[..n];
-        let mut hzz = DMatrix::<f64>::zeros(nz, nz);
-        let mut hzu = DMatrix::<f64>::zeros(nz, m);
-        let mut fz = DMatrix::<f64>::zeros(nz, nz);
-        let mut fu = DMatrix::<f64>::zeros(nz, m);
+        zeroed(&mut work.hzz, nz, nz);
+        zeroed(&mut work.hzu, nz, m);
+        zeroed(&mut work.fz, nz, nz);
+        zeroed(&mut work.fu, nz, m);
+        let JacobianWork {
+            hzz, hzu, fz, fu, ..
+        } = work;
         // L_ab and L_ac (L depends on x and u only).
         {
             let c2 = |v: f64| -> D2 { Dual::from_re(Dual::from_re(v)) };
@@ -297,6 +300,6 @@ impl<P: Plant> HamiltonianSystem<P> {
                 }
             }
         }
-        Some([hzz, hzu, fz, fu])
+        true
     }
 }
